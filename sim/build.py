@@ -1,0 +1,299 @@
+"""Body + world -> padded `Model` (host side, NumPy, once per body)."""
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import constants as C
+from .bbtree import build_tree, leaf_paths
+from .mesh import build_mesh
+from .types import Model, Window
+from .world import World, check_robot, load_order, load_world, place_robot
+
+MAX_INCIDENCE = 8
+SELF_RADIUS = 3          # cells: anchored objects only collide with themselves this close
+WINDOW_MARGIN = 0.3      # metres of x drift allowed to anchored field cells
+
+
+def robot_capacities(size):
+    """Point and edge capacity of any fully connected robot within an (h, w) box."""
+    h, w = size
+    points = (h + 1) * (w + 1) + (h - 1) * (w - 1)   # <= 2 points per interior vertex
+    edges = h * (w + 1) + w * (h + 1) + 2 * h * w
+    return points, edges
+
+
+@functools.lru_cache(maxsize=None)
+def _world(name: str) -> World:
+    return load_world(name)
+
+
+_TERRAIN_CACHE: dict = {}
+
+
+def _terrain_mesh(world, obj, n_p, n_e):
+    key = ("mesh", id(world), obj.name, n_p, n_e)
+    if key not in _TERRAIN_CACHE:
+        _TERRAIN_CACHE[key] = build_mesh(obj.structure, obj.connections, obj.pos, n_p, n_e)
+    return _TERRAIN_CACHE[key]
+
+
+def _terrain_tree(world, obj, mesh):
+    key = ("tree", id(world), obj.name, id(mesh))
+    if key not in _TERRAIN_CACHE:
+        _TERRAIN_CACHE[key] = build_tree(mesh)
+    return _TERRAIN_CACHE[key]
+
+
+def _objects(world, body, robot_pos, connections, robot_size):
+    s, conns = check_robot(body, connections, robot_size)
+    robot = place_robot(world, s, conns, robot_pos)
+    return load_order(robot, world)
+
+
+def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
+    """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
+
+    `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
+    always give Models of identical shapes, dtypes and static fields.
+    """
+    if isinstance(world, str):
+        world = _world(world)
+    objs = _objects(world, body, robot_pos, connections, tuple(robot_size))
+    if objs[0].name != "robot" or any(o.has_actuator for o in objs[1:]):
+        raise ValueError("only the robot may contain actuator voxels")
+    rh, rw = robot_size
+    rp_cap, re_cap = robot_capacities(robot_size)
+    rc_cap = rh * rw
+
+    meshes, trees, p_off, e_off = [], [], [], []
+    n_p, n_e = rp_cap, re_cap
+    for k, o in enumerate(objs):
+        if k == 0:
+            m = build_mesh(o.structure, o.connections, o.pos, 0, 0)
+            if len(m.points) > rp_cap or len(m.edge_a) > re_cap:
+                raise ValueError(f"robot needs {len(m.points)} points / {len(m.edge_a)} edges, "
+                                 f"more than the capacity {rp_cap} / {re_cap} of size {robot_size}")
+            p_off.append(0)
+            e_off.append(0)
+        else:
+            m = _terrain_mesh(world, o, n_p, n_e)
+            p_off.append(n_p)
+            e_off.append(n_e)
+            n_p += len(m.points)
+            n_e += len(m.edge_a)
+        meshes.append(m)
+        trees.append(build_tree(m) if k == 0 else _terrain_tree(world, o, m))
+    N, E = n_p, n_e
+
+    pos0 = np.zeros((N, 2))
+    fixed = np.ones(N, dtype=bool)
+    point_mask = np.zeros(N, dtype=bool)
+    edge_a = np.zeros(E, np.int64)
+    edge_b = np.ones(E, np.int64)
+    rest = np.full(E, C.CELL)
+    stiff = np.zeros(E)
+    edge_mask = np.zeros(E, dtype=bool)
+    on_surface = np.zeros(E, dtype=bool)
+    for m, po, eo in zip(meshes, p_off, e_off):
+        n, ne = len(m.points), len(m.edge_a)
+        pos0[po:po + n] = m.points
+        fixed[po:po + n] = m.fixed
+        point_mask[po:po + n] = True
+        edge_a[eo:eo + ne] = m.edge_a + po
+        edge_b[eo:eo + ne] = m.edge_b + po
+        rest[eo:eo + ne] = m.rest
+        stiff[eo:eo + ne] = m.stiff
+        edge_mask[eo:eo + ne] = True
+        on_surface[eo:eo + ne] = m.on_surface
+
+    # per-point incidence in the C++ accumulation order: a-sides ascending, then b-sides
+    inc = [[] for _ in range(N)]
+    for e in np.flatnonzero(edge_mask):
+        inc[edge_a[e]].append((e, -1.0))
+    for e in np.flatnonzero(edge_mask):
+        inc[edge_b[e]].append((e, 1.0))
+    inc_edge = np.zeros((N, MAX_INCIDENCE), np.int64)
+    inc_sign = np.zeros((N, MAX_INCIDENCE))
+    for p, lst in enumerate(inc):
+        if len(lst) > MAX_INCIDENCE:
+            raise ValueError(f"point {p} has {len(lst)} springs (at most {MAX_INCIDENCE} expected)")
+        for j, (e, sgn) in enumerate(lst):
+            inc_edge[p, j], inc_sign[p, j] = e, sgn
+
+    # actuators: robot cells in scan order, keep H/V actuators; edges owned by each
+    robot_mesh = meshes[0]
+    act_slot = np.full((E, 2), -1, np.int64)
+    act_count = np.zeros(E)
+    n_act = 0
+    for c in robot_mesh.cells:
+        if c.kind in (C.H_ACT, C.V_ACT):
+            for e in ((c.et, c.eb) if c.kind == C.H_ACT else (c.el, c.er)):
+                act_slot[e, int(act_count[e])] = n_act
+                act_count[e] += 1
+            n_act += 1
+
+    # RIGID Gauss-Seidel sequence: objects in load order, cells in scan order, top right bottom left
+    gs = []
+    for m, eo in zip(meshes, e_off):
+        for c in m.cells:
+            if c.kind == C.RIGID:
+                gs += [c.et + eo, c.er + eo, c.eb + eo, c.el + eo]
+    G = 4 * rc_cap + sum(4 * sum(c.kind == C.RIGID for c in m.cells) for m in meshes[1:])
+    gs_edge = np.zeros(G, np.int64)
+    gs_mask = np.zeros(G, dtype=bool)
+    gs_edge[:len(gs)] = gs
+    gs_mask[:len(gs)] = True
+
+    # surface cells: robot block indexed by grid cell, then every other object's tree order
+    cell_off = [0]
+    for k, t in enumerate(trees[:-1]):
+        cell_off.append(cell_off[-1] + (rc_cap if k == 0 else len(t.surface)))
+    Ccap = cell_off[-1] + (len(trees[-1].surface) if len(trees) > 1 else rc_cap)
+    cell_pts = np.zeros((Ccap, 4), np.int64)
+    cell_edges = np.zeros((Ccap, 4), np.int64)
+    cell_mask = np.zeros(Ccap, dtype=bool)
+    cell_gxy = np.zeros((Ccap, 2), np.int64)
+    cell_obj = np.zeros(Ccap, np.int64)
+    cell_of = []          # per object: surface position in mesh.cells -> global cell slot
+    for k, (m, t, po, eo) in enumerate(zip(meshes, trees, p_off, e_off)):
+        table = {}
+        for j, ci in enumerate(t.surface):
+            c = m.cells[ci]
+            slot = c.y * rw + c.x if k == 0 else cell_off[k] + j
+            table[ci] = slot
+            cell_pts[slot] = np.array([c.tl, c.tr, c.br, c.bl]) + po
+            cell_edges[slot] = np.array([c.et, c.er, c.eb, c.el]) + eo
+            cell_mask[slot] = True
+            cell_gxy[slot] = (c.x, c.y)
+        cell_obj[cell_off[k]:cell_off[k] + (rc_cap if k == 0 else len(t.surface))] = k
+        cell_of.append(table)
+
+    # trees: global node ids, robot block padded to 2 * rc_cap - 1 nodes
+    node_off = [0]
+    for k, t in enumerate(trees[:-1]):
+        node_off.append(node_off[-1] + (2 * rc_cap - 1 if k == 0 else len(t.child)))
+    M = node_off[-1] + (len(trees[-1].child) if len(trees) > 1 else 2 * rc_cap - 1)
+    node_child = np.full((M, 2), -1, np.int64)
+    node_cell = np.full(M, -1, np.int64)
+    depth_cap = [max(rc_cap - 1, 1)] + [max((len(p[0]) - 1 for p in leaf_paths(t).values()),
+                                             default=0) for t in trees[1:]]
+    D = max(depth_cap)
+    cell_path = np.zeros((Ccap, D + 1), np.int64)
+    cell_bits = np.zeros((Ccap, D), np.int64)
+    cell_depth = np.zeros(Ccap, np.int64)
+    for k, t in enumerate(trees):
+        no = node_off[k]
+        for nd in range(len(t.child)):
+            a, b = t.child[nd]
+            if a >= 0:
+                node_child[no + nd] = (a + no, b + no)
+            else:
+                node_cell[no + nd] = cell_of[k][t.leaf_cell[nd]]
+        for leaf, (nodes, bits) in leaf_paths(t).items():
+            slot = cell_of[k][t.leaf_cell[leaf]]
+            d = len(bits)
+            cell_path[slot, :d + 1] = np.asarray(nodes) + no
+            cell_path[slot, d + 1:] = nodes[-1] + no
+            cell_bits[slot, :d] = bits
+            cell_depth[slot] = d
+
+    # candidate pairs
+    n_obj = len(objs)
+    anchored = [bool((o.structure == C.FIXED).any()) for o in objs]
+    movable_obj = [bool((~m.fixed).any()) for m in meshes]
+    cell_movable = np.zeros(Ccap, dtype=bool)
+    cell_movable[cell_mask] = ~fixed[cell_pts[cell_mask]].all(axis=1)
+    init_min = np.zeros((Ccap, 2))
+    init_min[cell_mask] = pos0[cell_pts[cell_mask]].min(axis=1)
+
+    def obj_cells(k):
+        hi = cell_off[k] + (rc_cap if k == 0 else len(trees[k].surface))
+        return np.arange(cell_off[k], hi)
+
+    px, py, prank, pself = [], [], [], []
+    windows = []
+    for i in range(n_obj):
+        for j in range(i, n_obj):
+            if not (movable_obj[i] or movable_obj[j]):
+                continue
+            rank = i * n_obj + j
+            ci, cj = obj_cells(i), obj_cells(j)
+            if i == j:
+                X, Y = np.meshgrid(ci, ci, indexing="ij")
+                keep = X != Y
+                if i == 0:
+                    pass                           # the robot: every ordered pair of slots
+                else:
+                    keep &= cell_movable[X] | cell_movable[Y]
+                    if anchored[i]:
+                        d = np.abs(init_min[X] - init_min[Y]).max(axis=-1)
+                        keep &= d <= SELF_RADIUS * C.CELL + 1e-9
+            elif anchored[i] != anchored[j]:
+                drv, fld = (i, j) if not anchored[i] else (j, i)
+                fc = obj_cells(fld)
+                order = np.argsort(init_min[fc, 0], kind="stable")
+                fc, fx = fc[order], init_min[fc[order], 0]
+                dc = obj_cells(drv)
+                span = (max(rw, rh) + 4) * C.CELL + 2 * WINDOW_MARGIN
+                size = int(max(np.sum((fx >= x0 - 1e-9) & (fx <= x0 + span)) for x0 in fx))
+                windows.append(Window(field_cells=jnp.asarray(fc, jnp.int32),
+                                      field_minx=jnp.asarray(fx),
+                                      driver_lo=int(dc[0]), driver_hi=int(dc[-1]) + 1,
+                                      size=min(size, len(fc)), driver_first=drv < fld,
+                                      rank=rank, margin=WINDOW_MARGIN))
+                continue
+            else:
+                X, Y = np.meshgrid(ci, cj, indexing="ij")
+                keep = np.ones(X.shape, dtype=bool)
+                if anchored[i]:
+                    d = np.abs(init_min[X] - init_min[Y]).max(axis=-1)
+                    keep &= (d <= SELF_RADIUS * C.CELL + 1e-9) & (cell_movable[X] | cell_movable[Y])
+            px.append(X[keep])
+            py.append(Y[keep])
+            prank.append(np.full(int(keep.sum()), rank))
+            pself.append(np.full(int(keep.sum()), i == 0 and j == 0))
+    pair_x = np.concatenate(px) if px else np.zeros(0, np.int64)
+    pair_y = np.concatenate(py) if py else np.zeros(0, np.int64)
+    pair_rank = np.concatenate(prank) if prank else np.zeros(0, np.int64)
+    pair_is_robot = np.concatenate(pself) if pself else np.zeros(0, dtype=bool)
+    pair_mask = cell_mask[pair_x] & cell_mask[pair_y]
+    gx, gy = cell_gxy[pair_x], cell_gxy[pair_y]
+    neighbours = (np.abs(gx[:, 0] - gy[:, 0]) < 1.001) & (np.abs(gx[:, 1] - gy[:, 1]) < 1.001)
+    robot_self = pair_is_robot & pair_mask & ~neighbours
+
+    # how many overlapping pairs / contacts to keep per substep
+    static_nonrobot = int(np.sum(pair_mask & ~pair_is_robot))
+    active_cap = int(min(len(pair_x) + sum(rc_cap * w.size for w in windows),
+                         8 * rc_cap + static_nonrobot + 16 * rc_cap * len(windows) + 64))
+    contact_cap = 256
+    path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
+    if path_length > 62:
+        raise ValueError("bounding-box trees too deep for the exact contact order")
+
+    i32 = lambda a: jnp.asarray(a, jnp.int32)
+    return Model(
+        pos0=jnp.asarray(pos0), movable=jnp.asarray(point_mask & ~fixed),
+        point_mask=jnp.asarray(point_mask),
+        edge_a=i32(edge_a), edge_b=i32(edge_b), rest=jnp.asarray(rest), stiff=jnp.asarray(stiff),
+        edge_mask=jnp.asarray(edge_mask), on_surface=jnp.asarray(on_surface),
+        act_slot=i32(act_slot), act_count=jnp.asarray(act_count),
+        inc_edge=i32(inc_edge), inc_sign=jnp.asarray(inc_sign),
+        gs_edge=i32(gs_edge), gs_mask=jnp.asarray(gs_mask),
+        cell_pts=i32(cell_pts), cell_edges=i32(cell_edges), cell_mask=jnp.asarray(cell_mask),
+        cell_gxy=i32(cell_gxy),
+        node_child=i32(node_child), node_cell=i32(node_cell), cell_path=i32(cell_path),
+        cell_bits=i32(cell_bits), cell_depth=i32(cell_depth),
+        pair_x=i32(pair_x), pair_y=i32(pair_y), pair_rank=i32(pair_rank),
+        pair_mask=jnp.asarray(pair_mask), robot_self=jnp.asarray(robot_self),
+        windows=tuple(windows),
+        n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
+        n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
+        six=jnp.full((N, 2), 6.0), dt=jnp.full((N, 2), C.DT),
+        action_capacity=rc_cap, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
+        robot_size=(rh, rw),
+        objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),
+        active_capacity=active_cap, contact_capacity=contact_cap,
+        path_length=int(path_length), tree_depth=int(D))

@@ -1,0 +1,248 @@
+"""Contact forces between surface cells (spec §4), evaluated at the start of every substep.
+
+Broad phase: fixed candidate cell pairs (static lists plus an x-window over x-sorted terrain
+cells), box overlap, compaction to `model.active_capacity` pairs. Narrow phase per pair, per
+direction (main, ref) and per main corner: point-in-quad, the nearest crossed surface edge of
+ref, the penalty, damping and friction forces. Fast mode sums the contributions with a scatter
+add; exact mode sums them per point in the C++ bounding-box-tree traversal order.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import constants as C
+from .exactmath import libm_tanh
+from .types import Model
+
+# the two side edges (top, right, bottom, left = 0..3) of a cell that meet at each corner,
+# corners in resolve order TL, TR, BR, BL
+_MAIN_EDGES = jnp.array([[0, 3], [0, 1], [2, 1], [2, 3]], dtype=jnp.int32)
+
+
+def cell_boxes(model: Model, pos: jax.Array) -> jax.Array:
+    """(C, 4) min x, min y, max x, max y of every surface cell."""
+    P = pos[model.cell_pts]                                  # (C, 4, 2)
+    return jnp.concatenate([P.min(axis=1), P.max(axis=1)], axis=-1)
+
+
+def overlap(A, B):
+    return ((A[..., 0] <= B[..., 2]) & (A[..., 2] >= B[..., 0])
+            & (A[..., 1] <= B[..., 3]) & (A[..., 3] >= B[..., 1]))
+
+
+def candidate_pairs(model: Model, boxes: jax.Array):
+    """All candidate cell pairs this substep: (x, y, rank, valid), and a window-overflow flag."""
+    xs, ys, ranks, valid = [model.pair_x], [model.pair_y], [model.pair_rank], [model.pair_mask]
+    overflow = jnp.bool_(False)
+    for w in model.windows:
+        d = jnp.arange(w.driver_lo, w.driver_hi, dtype=jnp.int32)
+        dm = model.cell_mask[d]
+        lo = jnp.min(jnp.where(dm, boxes[d, 0], jnp.inf)) - C.CELL - w.margin
+        hi = jnp.max(jnp.where(dm, boxes[d, 2], -jnp.inf)) + w.margin
+        F = w.field_cells.shape[0]
+        start = jnp.clip(jnp.searchsorted(w.field_minx, lo), 0, F - w.size).astype(jnp.int32)
+        win = lax.dynamic_slice(w.field_cells, (start,), (w.size,))
+        nxt = jnp.minimum(start + w.size, F - 1)
+        overflow |= (start + w.size < F) & (w.field_minx[nxt] <= hi)
+        D, W = jnp.meshgrid(d, win, indexing="ij")
+        X, Y = (D, W) if w.driver_first else (W, D)
+        X, Y = X.reshape(-1), Y.reshape(-1)
+        xs.append(X)
+        ys.append(Y)
+        ranks.append(jnp.full(X.shape, w.rank, jnp.int32))
+        valid.append(model.cell_mask[X] & model.cell_mask[Y])
+    return (jnp.concatenate(xs), jnp.concatenate(ys), jnp.concatenate(ranks),
+            jnp.concatenate(valid), overflow)
+
+
+def _cross(ax, ay, bx, by):
+    return ax * by - ay * bx
+
+
+def _inside(P, p, quad):
+    """Point-in-quad test of evogym (boundary counts), quad = (..., 4) points TL TR BR BL."""
+    px, py = P[p, 0], P[p, 1]
+    q = P[quad]                                              # (..., 4, 2)
+    tlx, tly = q[..., 0, 0] - px, q[..., 0, 1] - py
+    trx, try_ = q[..., 1, 0] - px, q[..., 1, 1] - py
+    brx, bry = q[..., 2, 0] - px, q[..., 2, 1] - py
+    blx, bly = q[..., 3, 0] - px, q[..., 3, 1] - py
+    a = _cross(tlx, tly, trx, try_)
+    b = _cross(trx, try_, brx, bry)
+    c = _cross(brx, bry, tlx, tly)
+    d = _cross(tlx, tly, blx, bly)
+    e = _cross(blx, bly, brx, bry)
+    first = (c * a >= 0.0) & (c * b >= 0.0)
+    second = (c * d >= 0.0) & (c * e >= 0.0)
+    return first | second
+
+
+def _intersect(P, a1, b1, a2, b2):
+    d1x, d1y = P[b1, 0] - P[a1, 0], P[b1, 1] - P[a1, 1]
+    d2x, d2y = P[b2, 0] - P[a2, 0], P[b2, 1] - P[a2, 1]
+    det = -d1x * d2y + d2x * d1y
+    parallel = jnp.abs(det) < 0.0001
+    safe = jnp.where(parallel, 1.0, det)
+    xd, yd = P[a2, 0] - P[a1, 0], P[a2, 1] - P[a1, 1]
+    t = (-d2y * xd + d2x * yd) / safe
+    s = (-d1y * xd + d1x * yd) / safe
+    return ~parallel & (0.0 <= t) & (t <= 1) & (0.0 <= s) & (s <= 1)
+
+
+def _point_edge_distance(P, p, a, b):
+    bx, by = P[b, 0] - P[a, 0], P[b, 1] - P[a, 1]
+    L = jnp.sqrt(bx * bx + by * by)
+    sx, sy = P[p, 0] - P[a, 0], P[p, 1] - P[a, 1]
+    short = L < 0.000001
+    return jnp.where(short, 1000.0, jnp.abs(bx * sy - sx * by) / jnp.where(short, 1.0, L))
+
+
+def _normalized(x, y):
+    n = jnp.sqrt(x * x + y * y)
+    ok = n > 0
+    safe = jnp.where(ok, n, 1.0)
+    return jnp.where(ok, x / safe, x), jnp.where(ok, y / safe, y)
+
+
+def narrow_phase(model: Model, pos, vel_true, x, y, ok, exact: bool):
+    """Contacts of pairs (x, y): main/ref in both directions, 4 main corners each.
+
+    Returns per slot (K, 2, 4): active flag, the three points (p, a, b) and the two force terms
+    each receives ((2,) vectors), in C++ order: p += tp1, tp2; a += ta1, ta2; b += tb1, tb2.
+    """
+    P = pos
+    main = jnp.stack([x, y], axis=1)                         # (K, 2)
+    ref = jnp.stack([y, x], axis=1)
+    main = jnp.broadcast_to(main[:, :, None], main.shape + (4,))   # (K, 2, 4)
+    ref = jnp.broadcast_to(ref[:, :, None], ref.shape + (4,))
+    corner = jnp.broadcast_to(jnp.arange(4, dtype=jnp.int32), main.shape)
+    p = model.cell_pts[main, corner]                         # (K, 2, 4)
+    rpts = model.cell_pts[ref]                               # (K, 2, 4, 4)
+    shared = jnp.any(rpts == p[..., None], axis=-1)
+    inside = _inside(P, p, rpts)
+    me = jnp.take_along_axis(model.cell_edges[main], _MAIN_EDGES[corner], axis=-1)  # (K,2,4,2)
+    re = model.cell_edges[ref]                               # (K, 2, 4, 4) top right bottom left
+    ea, eb = model.edge_a, model.edge_b
+    hit = _intersect(P, ea[me][..., :, None], eb[me][..., :, None],
+                     ea[re][..., None, :], eb[re][..., None, :])   # (K,2,4,2,4)
+    cand = model.on_surface[re] & jnp.any(hit, axis=-2)      # (K, 2, 4, 4)
+    dist = _point_edge_distance(P, p[..., None], ea[re], eb[re])
+    best = jnp.argmin(jnp.where(cand, dist, jnp.inf), axis=-1)     # first minimum wins
+    active = ok[:, None, None] & ~shared & inside & jnp.any(cand, axis=-1)
+    e = jnp.take_along_axis(re, best[..., None], axis=-1)[..., 0]
+    md = jnp.take_along_axis(dist, best[..., None], axis=-1)[..., 0]
+    a, b = ea[e], eb[e]
+
+    nx, ny = _normalized(-(P[b, 1] - P[a, 1]), P[b, 0] - P[a, 0])
+    fnx = nx * C.K_CONTACT * (C.BASE_OFFSET + md)
+    fny = ny * C.K_CONTACT * (C.BASE_OFFSET + md)
+    ux, uy = _normalized(nx, ny)
+    vt = vel_true
+    dp = ux * vt[p, 0] + uy * vt[p, 1]
+    da = ux * vt[a, 0] + uy * vt[a, 1]
+    db = ux * vt[b, 0] + uy * vt[b, 1]
+    v1x, v1y = ux * -1 * dp * C.C_DAMP, uy * -1 * dp * C.C_DAMP
+    v2x, v2y = ux * 1 * da * C.C_DAMP, uy * 1 * da * C.C_DAMP
+    v3x, v3y = ux * 1 * db * C.C_DAMP, uy * 1 * db * C.C_DAMP
+    tx, ty = -uy, ux
+    proj = tx * vt[p, 0] + ty * vt[p, 1]
+    fmag = jnp.sqrt(fnx * fnx + fny * fny)
+    flip = proj < 0
+    proj = jnp.where(flip, proj * -1, proj)
+    tx, ty = jnp.where(flip, tx * -1, tx), jnp.where(flip, ty * -1, ty)
+    arg = proj / jnp.where(active, C.MU_D * fmag, 1.0)
+    th = libm_tanh(arg, active) if exact else jnp.tanh(arg)
+    ffx = C.K_FRICTION * tx * (-1) * C.MU_D * fmag * th
+    ffy = C.K_FRICTION * ty * (-1) * C.MU_D * fmag * th
+    vec = lambda u, v: jnp.stack([u, v], axis=-1)
+    tp1 = vec(fnx + v1x, fny + v1y)
+    ta1 = -vec(fnx / 2 + v2x / 2, fny / 2 + v2y / 2)
+    tb1 = -vec(fnx / 2 + v3x / 2, fny / 2 + v3y / 2)
+    tp2 = vec(ffx, ffy)
+    ta2 = -vec(ffx / 2, ffy / 2)
+    tb2 = ta2
+    return active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2)
+
+
+def node_areas(model: Model, boxes: jax.Array) -> jax.Array:
+    """(M,) area of every tree node's box, built bottom-up from the cell boxes."""
+    leaf = model.node_child[:, 0] < 0
+    nb = jnp.where(leaf[:, None], boxes[jnp.maximum(model.node_cell, 0)], 0.0)
+    for _ in range(model.tree_depth):
+        ca, cb = nb[jnp.maximum(model.node_child[:, 0], 0)], nb[jnp.maximum(model.node_child[:, 1], 0)]
+        union = jnp.concatenate([jnp.minimum(ca[:, :2], cb[:, :2]),
+                                 jnp.maximum(ca[:, 2:], cb[:, 2:])], axis=-1)
+        nb = jnp.where(leaf[:, None], nb, union)
+    return (nb[:, 2] - nb[:, 0]) * (nb[:, 3] - nb[:, 1])
+
+
+def traversal_keys(model: Model, area: jax.Array, x, y) -> jax.Array:
+    """Position of the leaf pair (x, y) in evogym's depth-first traversal, as left-aligned
+    child-choice bits (a lexicographic key): at a node pair, a leaf is never split, otherwise
+    the node with the smaller area is kept and the other one split (spec §4.1)."""
+    px, py = model.cell_path[x], model.cell_path[y]
+    bx, by = model.cell_bits[x], model.cell_bits[y]
+    lx, ly = model.cell_depth[x], model.cell_depth[y]
+    D = model.cell_bits.shape[1]
+    rows = jnp.arange(x.shape[0])
+
+    def body(_, carry):
+        ix, iy, key = carry
+        X, Y = px[rows, ix], py[rows, iy]
+        leaf_x, leaf_y = ix == lx, iy == ly
+        done = leaf_x & leaf_y
+        split_y = leaf_x | (~leaf_y & (area[X] < area[Y]))
+        bit = jnp.where(split_y, by[rows, jnp.minimum(iy, D - 1)], bx[rows, jnp.minimum(ix, D - 1)])
+        key = jnp.where(done, key, key * 2 + bit.astype(jnp.int64))
+        ix = jnp.where(done | split_y, ix, ix + 1)
+        iy = jnp.where(done | ~split_y, iy, iy + 1)
+        return ix, iy, key
+
+    zero = jnp.zeros(x.shape, jnp.int32)
+    _, _, key = lax.fori_loop(0, model.path_length, body, (zero, zero, jnp.zeros(x.shape, jnp.int64)))
+    return key << (model.path_length - (lx + ly)).astype(jnp.int64)
+
+
+def contact_forces(model: Model, pos, vel_true, exact: bool):
+    """Contact forces (N, 2), the robot self-overlap count and an overflow flag."""
+    boxes = cell_boxes(model, pos)
+    x, y, rank, valid, overflow = candidate_pairs(model, boxes)
+    hit = valid & overlap(boxes[x], boxes[y])
+    q = model.pair_x.shape[0]
+    self_count = jnp.sum(hit[:q] & model.robot_self)
+    K = model.active_capacity
+    overflow |= jnp.sum(hit) > K
+    (idx,) = jnp.nonzero(hit, size=K, fill_value=0)
+    ok = jnp.arange(K) < jnp.sum(hit)
+    x, y, rank = x[idx], y[idx], rank[idx]
+    active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = narrow_phase(
+        model, pos, vel_true, x, y, ok, exact)
+    N = pos.shape[0]
+    if not exact:
+        m = active[..., None]
+        idx_all = jnp.concatenate([p.reshape(-1), a.reshape(-1), b.reshape(-1)])
+        val = jnp.concatenate([jnp.where(m, tp1 + tp2, 0.0).reshape(-1, 2),
+                               jnp.where(m, ta1 + ta2, 0.0).reshape(-1, 2),
+                               jnp.where(m, tb1 + tb2, 0.0).reshape(-1, 2)])
+        return jnp.zeros((N, 2)).at[idx_all].add(val), self_count, overflow
+
+    key = traversal_keys(model, node_areas(model, boxes), x, y)
+    S = active.size
+    minor = jnp.broadcast_to(jnp.arange(8, dtype=jnp.int32).reshape(1, 2, 4), active.shape)
+    big = lambda v: jnp.broadcast_to(v[:, None, None], active.shape).reshape(-1)
+    order = jnp.lexsort((minor.reshape(-1), big(key), big(rank), ~active.reshape(-1)))
+    flat = lambda v: v.reshape(-1, *v.shape[3:])[order]
+    p, a, b = flat(p), flat(a), flat(b)
+    tp1, tp2, ta1, ta2, tb1, tb2 = map(flat, (tp1, tp2, ta1, ta2, tb1, tb2))
+    n = jnp.sum(active)
+
+    def body(i, CF):
+        CF = CF.at[p[i]].set((CF[p[i]] + tp1[i]) + tp2[i])
+        CF = CF.at[a[i]].set((CF[a[i]] + ta1[i]) + ta2[i])
+        return CF.at[b[i]].set((CF[b[i]] + tb1[i]) + tb2[i])
+
+    CF = lax.fori_loop(0, n, body, jnp.zeros((N, 2)))
+    del S
+    return CF, self_count, overflow

@@ -1,0 +1,70 @@
+"""Whole rollouts in evogym's units and point order, for tests, benchmarks and users."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import constants as C
+from .build import build
+from .step import EXACT_COMPILER_OPTIONS, MODES, init, step
+from .types import Model
+
+
+@dataclasses.dataclass(frozen=True)
+class Rollout:
+    positions: np.ndarray    # (T+1, 2, n_points) float64 voxel units, evogym point order
+    velocities: np.ndarray   # (T+1, 2, n_points) float64 voxel units per second
+    unstable: np.ndarray     # (T,) bool; the rollout stops after the first unstable step
+    overflow: bool           # a contact capacity was exceeded (results then not faithful)
+
+
+def _scan(model: Model, actions, mode):
+    def body(carry, a):
+        state, dead = carry
+        new, bad = step(model, state, a, mode)
+        new = jax.tree.map(lambda x, y: jnp.where(dead, x, y), state, new)
+        return (new, dead | bad), (new.snap_pos, new.snap_vel, bad & ~dead)
+
+    s0 = init(model)
+    (last, _), (P, V, bad) = lax.scan(body, (s0, jnp.bool_(False)), actions)
+    return (jnp.concatenate([s0.snap_pos[None], P]), jnp.concatenate([s0.snap_vel[None], V]),
+            bad, last.overflow)
+
+
+_fast = jax.jit(functools.partial(_scan, mode="fast"))
+_exact = jax.jit(functools.partial(_scan, mode="exact"), compiler_options=EXACT_COMPILER_OPTIONS)
+
+
+def pad_actions(model: Model, actions) -> np.ndarray:
+    """(T, n_actuators) actions in evogym order -> (T, action_capacity), checked."""
+    a = np.asarray(actions, dtype=np.float64)
+    n = int(model.n_actuators)
+    if a.ndim != 2 or a.shape[1] != n:
+        raise ValueError(f"actions must have shape (T, {n}) for this body, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("actions contain NaN or inf")
+    out = np.full((a.shape[0], model.action_capacity), 1.0)
+    out[:, :n] = a
+    return out
+
+
+def rollout(world, body, robot_pos, actions, mode: str = "fast", connections=None) -> Rollout:
+    """Simulate `body` at `robot_pos` in `world` under `actions` (T, n_actuators)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    model = build(world, body, robot_pos, connections)
+    acts = pad_actions(model, actions)
+    run = _exact if mode == "exact" else _fast
+    P, V, bad, overflow = jax.device_get(run(model, jnp.asarray(acts)))
+    keep = np.asarray(model.point_mask)
+    T = len(bad)
+    if bad.any():
+        T = int(np.argmax(bad)) + 1
+    P = np.transpose(P[: T + 1][:, keep], (0, 2, 1)) / C.CELL
+    V = np.transpose(V[: T + 1][:, keep], (0, 2, 1)) / C.CELL
+    return Rollout(positions=P, velocities=V, unstable=np.asarray(bad[:T]), overflow=bool(overflow))

@@ -1,0 +1,182 @@
+"""One environment step of evogym: 30 substeps of contacts, RK4, projection (spec §3).
+
+Pure functions of (model, state[, action]); callers jit at the top. `mode="exact"` reproduces
+evogym's bits on an x86-64 CPU when compiled with `EXACT_COMPILER_OPTIONS` (no FMA contraction).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import constants as C
+from .contacts import contact_forces
+from .exactmath import libm_tanh
+from .types import Model, State
+
+# XLA's CPU backend contracts a*b+c into FMAs; evogym's build does not (spec §8.3)
+EXACT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+MODES = ("fast", "exact")
+
+
+def init(model: Model) -> State:
+    """The state right after loading (evogym's history[0])."""
+    p = model.pos0
+    z = jnp.zeros_like(p)
+    return State(pos=p, vel=z, pos_last=p, vel_true=z, snap_pos=p, snap_vel=z,
+                 time=jnp.zeros((), jnp.int32), overflow=jnp.zeros((), bool))
+
+
+def actuator_goals(model: Model, action: jax.Array) -> jax.Array:
+    """(E,) target rest lengths: mean of the owning actuators' actions times L0 (spec §3.3)."""
+    a = jnp.clip(action, C.ACTION_LOW, C.ACTION_HIGH)
+    a = jnp.where(jnp.abs(a) < 1e-8, 0.0, a)
+    first = a[jnp.maximum(model.act_slot[:, 0], 0)]
+    second = a[jnp.maximum(model.act_slot[:, 1], 0)]
+    total = jnp.where(model.act_count >= 2, first + second, first)
+    cnt = jnp.where(model.act_count > 0, model.act_count, 1.0)
+    return jnp.where(model.act_count > 0, total * (model.rest / cnt), model.rest)
+
+
+def _edge_vectors(model: Model, P):
+    qx = P[model.edge_a, 0] - P[model.edge_b, 0]
+    qy = P[model.edge_a, 1] - P[model.edge_b, 1]
+    return qx, qy, jnp.sqrt(qx * qx + qy * qy)
+
+
+def _ordered_point_sum(model: Model, start, fx, fy):
+    """start[p] + sum_j sign_j * f[inc_j] in the C++ per-point order (a-sides, then b-sides)."""
+    acc = start
+    for j in range(model.inc_edge.shape[1]):
+        e, s = model.inc_edge[:, j], model.inc_sign[:, j]
+        upd = jnp.stack([acc[:, 0] + s * fx[e], acc[:, 1] + s * fy[e]], axis=-1)
+        acc = jnp.where((s != 0)[:, None], upd, acc)
+    return acc
+
+
+def _slope(model: Model, P, V, rest_eq, CF, exact):
+    qx, qy, d = _edge_vectors(model, P)
+    safe = jnp.where(model.edge_mask, d, 1.0)
+    s = ((d - rest_eq) * model.stiff) / safe
+    force = _ordered_point_sum(model, jnp.zeros_like(P), qx * s, qy * s)
+    force = force + V * (-C.DRAG)
+    fy = force[:, 1] + (-C.GRAVITY)
+    fx = force[:, 0]
+    fx, fy = fx + CF[:, 0], fy + CF[:, 1]
+    below = P[:, 1] < 0
+    Ng = jnp.where(below, P[:, 1], 0.0) * (-C.K_GROUND)
+    fy = fy + Ng
+    arg = (V[:, 0] * Ng) * C.MU_D
+    ft = libm_tanh(arg, below) if exact else jnp.tanh(arg)
+    fx = fx + (-10 * C.MU_D) * (Ng * jnp.where(below, ft, 0.0))
+    return jnp.stack([fx, fy], axis=-1)
+
+
+def _rk4(model: Model, pos, vel, rest_eq, CF, exact):
+    h = C.DT
+    f = lambda P, V: _slope(model, P, V, rest_eq, CF, exact)
+    k1p, k1v = vel * h, f(pos, vel) * h
+    k2p, k2v = (vel + k1v * 0.5) * h, f(pos + k1p * 0.5, vel + k1v * 0.5) * h
+    k3p, k3v = (vel + k2v * 0.5) * h, f(pos + k2p * 0.5, vel + k2v * 0.5) * h
+    k4p, k4v = (vel + k3v) * h, f(pos + k3p, vel + k3v) * h
+    Tp = (((k1p + 2 * k2p) + 2 * k3p) + k4p) / model.six
+    Tv = (((k1v + 2 * k2v) + 2 * k3v) + k4v) / model.six
+    m = model.movable[:, None]
+    return jnp.where(m, pos + Tp, pos), jnp.where(m, vel + Tv, vel)
+
+
+def _project_edges(model: Model, pos):
+    """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (spec §3.6a)."""
+    qx, qy, d = _edge_vectors(model, pos)
+    L0 = model.rest
+    safe = jnp.where(model.edge_mask, d, 1.0)
+    r = d / L0
+    over = (d - L0 * C.EDGE_HI) / (safe * 2)
+    under = (d - L0 * C.EDGE_LO) / (safe * 2)
+    is_over, is_under = model.edge_mask & (r > C.EDGE_HI), model.edge_mask & (r < C.EDGE_LO)
+    cx = (jnp.where(is_over, qx * over, 0.0) + jnp.where(is_under, qx * under, 0.0)) * C.EDGE_GAIN
+    cy = (jnp.where(is_over, qy * over, 0.0) + jnp.where(is_under, qy * under, 0.0)) * C.EDGE_GAIN
+    new = _ordered_point_sum(model, pos, cx, cy)
+    return jnp.where(model.movable[:, None], new, pos)
+
+
+def _rigid_terms(model: Model, pos):
+    e = model.gs_edge
+    a, b = model.edge_a[e], model.edge_b[e]
+    qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
+    d = jnp.sqrt(qx * qx + qy * qy)
+    L = model.rest[e]
+    r = d / L
+    safe = jnp.where(model.gs_mask, d, 1.0)
+    over = (d - L * C.RIGID_HI) / (safe * 2)
+    under = (d - L * C.RIGID_LO) / (safe * 2)
+    use_o, use_u = ~(r < C.RIGID_HI), ~(r > C.RIGID_LO)
+    cx = (jnp.where(use_o, qx * over, 0.0) + jnp.where(use_u, qx * under, 0.0)) * C.RIGID_GAIN
+    cy = (jnp.where(use_o, qy * over, 0.0) + jnp.where(use_u, qy * under, 0.0)) * C.RIGID_GAIN
+    return model.gs_mask & (use_o | use_u), a, b, cx, cy
+
+
+def _project_rigid(model: Model, pos):
+    """Gauss-Seidel pass over RIGID side edges (spec §3.6b). Edges inside +-3 % change nothing,
+    so the loop jumps from one violated edge to the next, in sequence order."""
+    G = model.gs_edge.shape[0]
+    idx = jnp.arange(G)
+
+    def cond(carry):
+        return carry[0] < G
+
+    def body(carry):
+        t, pos = carry
+        act, a, b, cx, cy = _rigid_terms(model, pos)
+        act = act & (idx >= t)
+        j = jnp.argmax(act)
+        any_ = act[j]
+        c = jnp.stack([cx[j], cy[j]])
+        pos = jnp.where(any_, pos.at[a[j]].add(-c).at[b[j]].add(c), pos)
+        return jnp.where(any_, j + 1, G), pos
+
+    if G == 0:
+        return pos
+    return lax.while_loop(cond, body, (jnp.zeros((), idx.dtype), pos))[1]
+
+
+def substep(model: Model, state: State, goals: jax.Array, exact: bool):
+    """One substep of dt = 1e-4 s. Returns the new state and evogym's instability flag."""
+    CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true, exact)
+    _, _, d = _edge_vectors(model, state.pos)
+    rest_eq = d + (goals - d) * C.ACT_RATE
+    pos, vel = _rk4(model, state.pos, state.vel, rest_eq, CF, exact)
+    pos = _project_edges(model, pos)
+    pos = _project_rigid(model, pos)
+    vel_true = (pos - state.pos_last) / model.dt
+    unstable = self_count > model.n_robot_surface
+    new = state.replace(pos=pos, vel=vel, pos_last=pos, vel_true=vel_true,
+                        overflow=state.overflow | overflow)
+    return new, unstable
+
+
+def step(model: Model, state: State, action: jax.Array, mode: str = "fast"):
+    """One env step (30 substeps) -> (state, unstable).
+
+    `action` has length `model.action_capacity`: evogym's action order first, padding ignored;
+    values are clipped to [0.6, 1.6]. If a substep reports the self-collision instability the
+    remaining substeps are skipped and the visible snapshot (`snap_pos`, `snap_vel`, `time`)
+    keeps the previous step, as evogym does.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    exact = mode == "exact"
+    goals = actuator_goals(model, action)
+
+    def one(carry, _):
+        st, bad = carry
+        new, now_bad = lax.cond(bad, lambda s: (s, jnp.bool_(False)),
+                                lambda s: substep(model, s, goals, exact), st)
+        return (new, bad | now_bad), None
+
+    (state, unstable), _ = lax.scan(one, (state, jnp.bool_(False)), None, length=C.SUBSTEPS)
+    state = state.replace(
+        snap_pos=jnp.where(unstable, state.snap_pos, state.pos),
+        snap_vel=jnp.where(unstable, state.snap_vel, state.vel),
+        time=jnp.where(unstable, state.time, state.time + 1))
+    return state, unstable

@@ -1,0 +1,93 @@
+"""The simulator's pytrees. Shapes are fixed per world (capacities), never per body.
+
+N = point capacity (robot block padded to `robot_point_capacity`, then every other object's
+points in evogym load order), E = edge capacity (same layout), C = surface-cell capacity
+(robot block: one slot per grid cell of the robot bounding size, then terrain surface cells in
+tree-list order), Q = static candidate cell pairs, M = tree nodes, D = longest root-to-leaf path.
+"""
+from __future__ import annotations
+
+import jax
+from flax import struct
+
+
+@struct.dataclass
+class Window:
+    """Candidate pairs between a small object (driver) and a large anchored one (field)."""
+    field_cells: jax.Array     # (F,) int32 field surface cells sorted by initial min x
+    field_minx: jax.Array      # (F,) float64 initial min x of those cells, metres
+    driver_lo: int = struct.field(pytree_node=False)   # driver cells are [driver_lo, driver_hi)
+    driver_hi: int = struct.field(pytree_node=False)
+    size: int = struct.field(pytree_node=False)        # window length (cells)
+    driver_first: bool = struct.field(pytree_node=False)  # driver's object precedes the field's
+    rank: int = struct.field(pytree_node=False)        # object-pair rank i * n_obj + j
+    margin: float = struct.field(pytree_node=False)    # metres
+
+
+@struct.dataclass
+class Model:
+    # points
+    pos0: jax.Array            # (N, 2) float64 initial positions, metres
+    movable: jax.Array         # (N,) bool   real and not pinned
+    point_mask: jax.Array      # (N,) bool   real point
+    # springs
+    edge_a: jax.Array          # (E,) int32
+    edge_b: jax.Array          # (E,) int32
+    rest: jax.Array            # (E,) float64 L0
+    stiff: jax.Array           # (E,) float64 k
+    edge_mask: jax.Array       # (E,) bool
+    on_surface: jax.Array      # (E,) bool
+    act_slot: jax.Array        # (E, 2) int32 action indices owning the edge, -1 = none
+    act_count: jax.Array       # (E,) float64 number of owning actuators (0 = passive)
+    inc_edge: jax.Array        # (N, 8) int32 incident edges: a-sides ascending, then b-sides
+    inc_sign: jax.Array        # (N, 8) float64 -1 (a-side), +1 (b-side), 0 (padding)
+    gs_edge: jax.Array         # (G,) int32 RIGID side edges in Gauss-Seidel order
+    gs_mask: jax.Array         # (G,) bool
+    # surface cells
+    cell_pts: jax.Array        # (C, 4) int32 corner points TL, TR, BR, BL
+    cell_edges: jax.Array      # (C, 4) int32 side edges top, right, bottom, left
+    cell_mask: jax.Array       # (C,) bool
+    cell_gxy: jax.Array        # (C, 2) int32 (x, y) in the object's local top-first grid
+    # trees (contact order of exact mode)
+    node_child: jax.Array      # (M, 2) int32, -1 for leaves
+    node_cell: jax.Array       # (M,) int32 surface cell of a leaf, -1 otherwise
+    cell_path: jax.Array       # (C, D + 1) int32 nodes from the object's root to the cell's leaf
+    cell_bits: jax.Array       # (C, D) int32 child taken at each level (0 = child a)
+    cell_depth: jax.Array      # (C,) int32
+    # candidate pairs
+    pair_x: jax.Array          # (Q,) int32 cell of the earlier object (tree order)
+    pair_y: jax.Array          # (Q,) int32
+    pair_rank: jax.Array       # (Q,) int32 object-pair rank i * n_obj + j
+    pair_mask: jax.Array       # (Q,) bool
+    robot_self: jax.Array      # (Q,) bool robot pair that counts for the instability test
+    windows: tuple             # of Window
+    # per-body counts
+    n_robot_points: jax.Array  # () int32
+    n_robot_edges: jax.Array   # () int32
+    n_actuators: jax.Array     # () int32
+    n_robot_surface: jax.Array  # () int32
+    # runtime divisors: XLA turns division by a literal into a reciprocal multiply (spec §8)
+    six: jax.Array             # (N, 2) float64 of 6.0
+    dt: jax.Array              # (N, 2) float64 of 1e-4
+    # static
+    action_capacity: int = struct.field(pytree_node=False)
+    robot_point_capacity: int = struct.field(pytree_node=False)
+    robot_edge_capacity: int = struct.field(pytree_node=False)
+    robot_size: tuple = struct.field(pytree_node=False)         # (h, w) capacity
+    objects: tuple = struct.field(pytree_node=False)            # ((name, start, count), ...) non-robot
+    active_capacity: int = struct.field(pytree_node=False)      # overlapping cell pairs kept
+    contact_capacity: int = struct.field(pytree_node=False)     # contacts summed in exact order
+    path_length: int = struct.field(pytree_node=False)          # longest pair path (bits)
+    tree_depth: int = struct.field(pytree_node=False)           # D
+
+
+@struct.dataclass
+class State:
+    pos: jax.Array             # (N, 2) float64 metres (RK4 state)
+    vel: jax.Array             # (N, 2) float64 m/s (RK4 state)
+    pos_last: jax.Array        # (N, 2) float64 position at the end of the previous substep
+    vel_true: jax.Array        # (N, 2) float64 (pos - pos_last) / dt of the previous substep
+    snap_pos: jax.Array        # (N, 2) float64 the visible snapshot (evogym's history[sim_time])
+    snap_vel: jax.Array        # (N, 2) float64
+    time: jax.Array            # () int32 evogym's sim_time
+    overflow: jax.Array        # () bool a contact capacity was exceeded at some substep
