@@ -292,6 +292,8 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
         n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
         six=jnp.full((N, 2), 6.0), dt=jnp.full((N, 2), C.DT),
+        k_friction=jnp.asarray(C.K_FRICTION), mu_d=jnp.asarray(C.MU_D),
+        k_ground=jnp.asarray(C.K_GROUND),
         action_capacity=rc_cap, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
         robot_size=(rh, rw),
         objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),

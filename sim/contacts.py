@@ -149,13 +149,14 @@ def narrow_phase(model: Model, pos, vel_true, x, y, ok, exact: bool):
     tx, ty = -uy, ux
     proj = tx * vt[p, 0] + ty * vt[p, 1]
     fmag = jnp.sqrt(fnx * fnx + fny * fny)
+    kf, mu = model.k_friction, model.mu_d
     flip = proj < 0
     proj = jnp.where(flip, proj * -1, proj)
     tx, ty = jnp.where(flip, tx * -1, tx), jnp.where(flip, ty * -1, ty)
-    arg = proj / jnp.where(active, C.MU_D * fmag, 1.0)
+    arg = proj / jnp.where(active, mu * fmag, 1.0)
     th = libm_tanh(arg, active) if exact else jnp.tanh(arg)
-    ffx = C.K_FRICTION * tx * (-1) * C.MU_D * fmag * th
-    ffy = C.K_FRICTION * ty * (-1) * C.MU_D * fmag * th
+    ffx = kf * tx * (-1) * mu * fmag * th
+    ffy = kf * ty * (-1) * mu * fmag * th
     vec = lambda u, v: jnp.stack([u, v], axis=-1)
     tp1 = vec(fnx + v1x, fny + v1y)
     ta1 = -vec(fnx / 2 + v2x / 2, fny / 2 + v2y / 2)

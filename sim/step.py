@@ -64,9 +64,9 @@ def _slope(model: Model, P, V, rest_eq, CF, exact):
     fx = force[:, 0]
     fx, fy = fx + CF[:, 0], fy + CF[:, 1]
     below = P[:, 1] < 0
-    Ng = jnp.where(below, P[:, 1], 0.0) * (-C.K_GROUND)
+    Ng = jnp.where(below, P[:, 1], 0.0) * -model.k_ground
     fy = fy + Ng
-    arg = (V[:, 0] * Ng) * C.MU_D
+    arg = (V[:, 0] * Ng) * model.mu_d
     ft = libm_tanh(arg, below) if exact else jnp.tanh(arg)
     fx = fx + (-10 * C.MU_D) * (Ng * jnp.where(below, ft, 0.0))
     return jnp.stack([fx, fy], axis=-1)

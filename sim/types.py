@@ -69,6 +69,10 @@ class Model:
     # runtime divisors: XLA turns division by a literal into a reciprocal multiply (spec §8)
     six: jax.Array             # (N, 2) float64 of 6.0
     dt: jax.Array              # (N, 2) float64 of 1e-4
+    # runtime constants: XLA folds chains of literal multiplications (1200*x*-1*0.2 -> x*-240)
+    k_friction: jax.Array      # () float64 1200.0
+    mu_d: jax.Array            # () float64 0.2
+    k_ground: jax.Array        # () float64 1.4e7
     # static
     action_capacity: int = struct.field(pytree_node=False)
     robot_point_capacity: int = struct.field(pytree_node=False)
