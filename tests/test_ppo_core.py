@@ -49,15 +49,18 @@ class NpRunningMeanStd:
         self.count = tot
 
 
-def np_welford(samples):
-    """Classic one-sample-at-a-time Welford over rows: (mean, population var)."""
+def np_welford(samples, prior_count=1e-4):
+    """One-sample-at-a-time Welford over rows, starting from RunningMeanStd's prior
+    (mean 0, var 1, weight `prior_count`): returns (mean, population var)."""
     mean = np.zeros(samples.shape[1:])
-    m2 = np.zeros(samples.shape[1:])
-    for k, x in enumerate(samples, start=1):
+    m2 = np.ones(samples.shape[1:]) * prior_count
+    k = prior_count
+    for x in samples:
+        k += 1.0
         d = x - mean
         mean = mean + d / k
         m2 = m2 + d * (x - mean)
-    return mean, m2 / len(samples)
+    return mean, m2 / k
 
 
 def np_gae(rewards, values, dones, last_value, gamma, lam):
@@ -103,10 +106,10 @@ def test_stats_update_matches_numpy_running_mean_std(dtype):
         np.testing.assert_allclose(np.asarray(stats.mean), ref.mean, **_tol(dtype))
         np.testing.assert_allclose(np.asarray(stats.var), ref.var, **_tol(dtype))
         np.testing.assert_allclose(float(stats.count), ref.count, rtol=1e-7)
-    # And against a sample-by-sample Welford over all data (differs only by the 1e-4 prior).
+    # And against a sample-by-sample Welford over all data with the same prior.
     w_mean, w_var = np_welford(np.concatenate(batches))
-    np.testing.assert_allclose(np.asarray(stats.mean), w_mean, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(stats.var), w_var, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(stats.mean), w_mean, **_tol(dtype))
+    np.testing.assert_allclose(np.asarray(stats.var), w_var, rtol=1e-5 if dtype == jnp.float32 else 1e-10)
 
 
 def test_stats_update_mask_leaves_padded_slots_untouched():
@@ -170,7 +173,8 @@ def test_reward_norm_matches_numpy_vecnormalize(dtype):
     rng = np.random.default_rng(3)
     T, n = 60, 4
     rewards = rng.normal(loc=0.3, scale=2.0, size=(T, n))
-    rewards[5, 1] = 500.0  # a spike so that the +-10 clip is exercised
+    rewards[0] = 1.0 + 1e-3 * rng.normal(size=n)  # tiny return spread at t=0 -> clipped at 10
+    rewards[5, 1] = 500.0  # a spike
     dones = rng.random((T, n)) < 0.1
     ref_out, ref_ret, ref_rms = np_vecnormalize_rewards(rewards, dones, 0.99)
 
@@ -304,11 +308,10 @@ def test_value_clip_changes_loss_and_gradient_is_pessimistic():
     # One sample: old 0, new 1, target 2. Clipped value = 0.1 -> (0.1-2)^2 = 3.61 > (1-2)^2 = 1.
     args = dict(new_logp=jnp.zeros(1), old_logp=jnp.zeros(1), adv=jnp.ones(1), old_value=jnp.zeros(1),
                 returns=jnp.full(1, 2.0), entropy=jnp.zeros(1), clip_eps=0.1)
-    clipped = pc.ppo_loss_terms(new_value=jnp.ones(1), vf_clip=0.1, **args)
-    unclipped = pc.ppo_loss_terms(new_value=jnp.ones(1), vf_clip=None, **args)
-    assert float(clipped.value_loss) == pytest.approx(0.5 * 3.61, rel=1e-12)
-    assert float(unclipped.value_loss) == pytest.approx(0.5, rel=1e-12)
-    g = jax.grad(lambda v: pc.ppo_loss_terms(new_value=v, vf_clip=0.1, **args).value_loss)(jnp.ones(1))
+    vloss = lambda v, vf_clip: pc.ppo_loss_terms(new_value=v, vf_clip=vf_clip, **args).value_loss
+    assert float(vloss(jnp.ones(1), 0.1)) == pytest.approx(0.5 * 3.61, rel=1e-12)
+    assert float(vloss(jnp.ones(1), None)) == pytest.approx(0.5, rel=1e-12)
+    g = jax.jit(jax.grad(lambda v: vloss(v, 0.1)))(jnp.ones(1))
     assert float(g[0]) == 0.0  # the clipped branch wins and is flat in v
 
 
@@ -316,7 +319,7 @@ def test_policy_loss_gradient_zero_outside_clip():
     # ratio e^0.5 > 1.1 with positive advantage: clipped branch, zero gradient.
     f = lambda nl: pc.ppo_loss_terms(nl, jnp.zeros(2), jnp.array([1.0, 1.0]), jnp.zeros(2), jnp.zeros(2),
                                      jnp.zeros(2), jnp.zeros(2), 0.1, 0.1).policy_loss
-    g = jax.grad(f)(jnp.array([0.5, 0.0]))
+    g = jax.jit(jax.grad(f))(jnp.array([0.5, 0.0]))
     assert float(g[0]) == 0.0
     assert float(g[1]) == pytest.approx(-0.5, rel=1e-12)  # d/dnl of -mean(exp(nl)*1) at 0
 
@@ -328,7 +331,9 @@ def test_normalize_advantages(dtype):
     out = pc.normalize_advantages(jnp.asarray(adv, dtype), eps=1e-5)
     expected = (adv - adv.mean()) / (adv.std(ddof=1) + 1e-5)  # torch .std() is unbiased
     assert out.dtype == dtype
-    np.testing.assert_allclose(np.asarray(out), expected, rtol=1e-5 if dtype == jnp.float32 else 1e-12)
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == jnp.float32 else dict(rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(out), expected, **tol)
+    np.testing.assert_allclose(float(jnp.std(out, ddof=1)), 1.0, rtol=1e-4)
     out0 = pc.normalize_advantages(jnp.asarray(adv), ddof=0)
     np.testing.assert_allclose(np.asarray(out0), (adv - adv.mean()) / (adv.std() + 1e-8), rtol=1e-12)
 
@@ -385,16 +390,15 @@ def test_masked_gaussian_gradients_exactly_zero_on_masked_slots():
     def loss(mean, log_std):
         return jnp.sum(pc.masked_gaussian_logp(jnp.asarray(x), mean, log_std, mask)) + 0.01 * pc.masked_gaussian_entropy(log_std, mask)
 
-    g_mean, g_log_std = jax.grad(loss, argnums=(0, 1))(jnp.asarray(mean), jnp.asarray(log_std))
+    g_mean, g_log_std = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(mean), jnp.asarray(log_std))
     g_mean, g_log_std = np.asarray(g_mean), np.asarray(g_log_std)
     m = np.asarray(mask)
     assert np.all(g_mean[:, ~m] == 0.0) and np.all(g_log_std[~m] == 0.0)
     assert np.all(np.isfinite(g_mean)) and np.all(np.isfinite(g_log_std))
-    # active gradients equal the analytic ones of the plain Gaussian
-    std = np.exp(log_std)
-    np.testing.assert_allclose(g_mean[:, m], ((x - mean) / std**2)[:, m], rtol=1e-12)
-    exp_gls = np.sum(((x - mean) / std) ** 2 - 1.0, axis=0) + 0.01
-    np.testing.assert_allclose(g_log_std[m], exp_gls[m], rtol=1e-12)
+    # active gradients equal the analytic ones of the plain Gaussian on the active dims
+    xa, ma, sa = x[:, m], mean[:, m], np.exp(log_std[m])
+    np.testing.assert_allclose(g_mean[:, m], (xa - ma) / sa**2, rtol=1e-12)
+    np.testing.assert_allclose(g_log_std[m], np.sum(((xa - ma) / sa) ** 2 - 1.0, axis=0) + 0.01, rtol=1e-12)
 
 
 def test_masked_gaussian_sample_masked_slots_zero_and_logp_consistent():
@@ -435,20 +439,25 @@ def test_vmapped_equals_looped():
     loss_in = [jnp.asarray(a) for a in zip(*[_loss_inputs(rng, 16) for _ in range(B)])]
     loss_v = jax.jit(jax.vmap(lambda *a: pc.ppo_loss_terms(*a, 0.1, 0.1)))(*loss_in)
 
+    # the per-body reference: the same functions, one body at a time (jitted once each)
+    stats_update, gae, logp, entropy, reward_norm_update, loss_terms = (
+        jax.jit(f) for f in (pc.stats_update, pc.gae, pc.masked_gaussian_logp, pc.masked_gaussian_entropy,
+                             pc.reward_norm_update, lambda *a: pc.ppo_loss_terms(*a, 0.1, 0.1)))
+    normalize_obs = jax.jit(lambda s, o, m: pc.normalize_obs(s, o, mask=m))
     for b in range(B):
-        s_b = pc.stats_update(pc.stats_init((D,), jnp.float64), batches[b], obs_masks[b])
+        s_b = stats_update(pc.stats_init((D,), jnp.float64), batches[b], obs_masks[b])
         np.testing.assert_allclose(s_v.mean[b], s_b.mean, rtol=1e-13)
         np.testing.assert_allclose(s_v.var[b], s_b.var, rtol=1e-13)
-        np.testing.assert_allclose(o_v[b], pc.normalize_obs(s_b, batches[b], mask=obs_masks[b]), rtol=1e-13)
-        a_b, r_b = pc.gae(rew[b], val[b], don[b], last[b], 0.99, 0.95)
+        np.testing.assert_allclose(o_v[b], normalize_obs(s_b, batches[b], obs_masks[b]), rtol=1e-13)
+        a_b, r_b = gae(rew[b], val[b], don[b], last[b], 0.99, 0.95)
         np.testing.assert_allclose(adv_v[b], a_b, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(ret_v[b], r_b, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(lp_v[b], pc.masked_gaussian_logp(x[b], mu[b], ls[b], act_masks[b]), rtol=1e-13)
-        np.testing.assert_allclose(en_v[b], pc.masked_gaussian_entropy(ls[b], act_masks[b]), rtol=1e-13)
-        rn_b, nr_b = pc.reward_norm_update(pc.reward_norm_init(n, jnp.float64), rew[b, 0], don[b, 0], 0.99)
+        np.testing.assert_allclose(lp_v[b], logp(x[b], mu[b], ls[b], act_masks[b]), rtol=1e-13)
+        np.testing.assert_allclose(en_v[b], entropy(ls[b], act_masks[b]), rtol=1e-13)
+        rn_b, nr_b = reward_norm_update(pc.reward_norm_init(n, jnp.float64), rew[b, 0], don[b, 0], 0.99)
         np.testing.assert_allclose(nr_v[b], nr_b, rtol=1e-13)
         np.testing.assert_allclose(rn_v.ret[b], rn_b.ret, rtol=1e-13)
-        l_b = pc.ppo_loss_terms(*(a[b] for a in loss_in), 0.1, 0.1)
+        l_b = loss_terms(*(a[b] for a in loss_in))
         for f in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac"):
             np.testing.assert_allclose(getattr(loss_v, f)[b], getattr(l_b, f), rtol=1e-12, atol=1e-15)
     # bodies really differ (otherwise the comparison is vacuous)
