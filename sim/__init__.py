@@ -12,8 +12,8 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from .build import build, robot_capacities  # noqa: E402
-from .rollout import Rollout, pad_actions, rollout  # noqa: E402
-from .step import EXACT_COMPILER_OPTIONS, MODES, actuator_goals, init, step, substep  # noqa: E402
+from .trajectory import Rollout, pad_actions, rollout  # noqa: E402
+from .dynamics import EXACT_COMPILER_OPTIONS, MODES, actuator_goals, init, step, substep  # noqa: E402
 from .types import Model, State  # noqa: E402
 from .world import World, WorldObject, full_connectivity, load_world, world_names  # noqa: E402
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from . import constants as C
 from .bbtree import build_tree, leaf_paths
+from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
 from .types import Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
@@ -109,14 +110,43 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         edge_mask[eo:eo + ne] = True
         on_surface[eo:eo + ne] = m.on_surface
 
-    # per-point incidence in the C++ accumulation order: a-sides ascending, then b-sides
-    inc = [[] for _ in range(N)]
-    for e in np.flatnonzero(edge_mask):
-        inc[edge_a[e]].append((e, -1.0))
-    for e in np.flatnonzero(edge_mask):
-        inc[edge_b[e]].append((e, 1.0))
-    inc_edge = np.zeros((N, MAX_INCIDENCE), np.int64)
-    inc_sign = np.zeros((N, MAX_INCIDENCE))
+    # Pinned terrain is not integrated: RK4 state covers the movable points (the robot block and
+    # any free terrain points) plus "ring" points: pinned points sharing a spring with a movable
+    # one. evogym zeroes only the final RK4 update of a pinned point, so inside a substep its
+    # stage positions move (stage 3 and 4) and pull on its movable neighbours; a ring point's
+    # stage 1-2 forces need its other pinned neighbours only at rest, hence they stay static.
+    # Local point index: [0, Nm) integrated points, then [Nm, Nm + Np) static spring ends.
+    robot_block = np.arange(rp_cap)
+    free = point_mask & ~fixed
+    live = edge_mask & (free[edge_a] | free[edge_b])
+    ring = np.zeros(N, dtype=bool)
+    ring[edge_a[live]] = True
+    ring[edge_b[live]] = True
+    ring &= point_mask & fixed
+    others = np.flatnonzero(free | ring)
+    mov_idx = np.concatenate([robot_block, others[others >= rp_cap]])
+    integrated = np.zeros(N, dtype=bool)
+    integrated[mov_idx] = True
+    live = edge_mask & (integrated[edge_a] | integrated[edge_b])
+    spring_idx = np.concatenate([np.arange(re_cap), np.flatnonzero(live)[np.flatnonzero(live) >= re_cap]])
+    local = {int(p): i for i, p in enumerate(mov_idx)}
+    pins = sorted({int(p) for e in spring_idx if edge_mask[e] for p in (edge_a[e], edge_b[e])
+                   if int(p) not in local})
+    for j, p in enumerate(pins):
+        local[p] = len(mov_idx) + j
+    sa = np.array([local.get(int(edge_a[e]), 0) if edge_mask[e] else 0 for e in spring_idx], np.int64)
+    sb = np.array([local.get(int(edge_b[e]), 1) if edge_mask[e] else 1 for e in spring_idx], np.int64)
+    spring_of_edge = {int(e): i for i, e in enumerate(spring_idx)}
+    Nm = len(mov_idx)
+    inc = [[] for _ in range(Nm)]
+    for i, e in enumerate(spring_idx):
+        if edge_mask[e] and sa[i] < Nm:
+            inc[sa[i]].append((i, -1.0))
+    for i, e in enumerate(spring_idx):
+        if edge_mask[e] and sb[i] < Nm:
+            inc[sb[i]].append((i, 1.0))
+    inc_edge = np.zeros((Nm, MAX_INCIDENCE), np.int64)
+    inc_sign = np.zeros((Nm, MAX_INCIDENCE))
     for p, lst in enumerate(inc):
         if len(lst) > MAX_INCIDENCE:
             raise ValueError(f"point {p} has {len(lst)} springs (at most {MAX_INCIDENCE} expected)")
@@ -125,22 +155,25 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
 
     # actuators: robot cells in scan order, keep H/V actuators; edges owned by each
     robot_mesh = meshes[0]
-    act_slot = np.full((E, 2), -1, np.int64)
-    act_count = np.zeros(E)
+    S = len(spring_idx)
+    act_slot = np.full((S, 2), -1, np.int64)
+    act_count = np.zeros(S)
     n_act = 0
     for c in robot_mesh.cells:
         if c.kind in (C.H_ACT, C.V_ACT):
             for e in ((c.et, c.eb) if c.kind == C.H_ACT else (c.el, c.er)):
+                e = spring_of_edge[e]
                 act_slot[e, int(act_count[e])] = n_act
                 act_count[e] += 1
             n_act += 1
 
-    # RIGID Gauss-Seidel sequence: objects in load order, cells in scan order, top right bottom left
+    # RIGID Gauss-Seidel sequence: objects in load order, cells in scan order, top right bottom
+    # left. (evogym applies it without a pinned test; no task has RIGID voxels touching FIXED.)
     gs = []
     for m, eo in zip(meshes, e_off):
         for c in m.cells:
             if c.kind == C.RIGID:
-                gs += [c.et + eo, c.er + eo, c.eb + eo, c.el + eo]
+                gs += [spring_of_edge[e + eo] for e in (c.et, c.er, c.eb, c.el)]
     G = 4 * rc_cap + sum(4 * sum(c.kind == C.RIGID for c in m.cells) for m in meshes[1:])
     gs_edge = np.zeros(G, np.int64)
     gs_mask = np.zeros(G, dtype=bool)
@@ -267,18 +300,20 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     # how many overlapping pairs / contacts to keep per substep
     static_nonrobot = int(np.sum(pair_mask & ~pair_is_robot))
     active_cap = int(min(len(pair_x) + sum(rc_cap * w.size for w in windows),
-                         8 * rc_cap + static_nonrobot + 16 * rc_cap * len(windows) + 64))
-    contact_cap = 256
+                         8 * rc_cap + static_nonrobot + 4 * rc_cap * len(windows) + 64))
+    contact_cap = 4 * rc_cap + 64
     path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
     if path_length > 62:
         raise ValueError("bounding-box trees too deep for the exact contact order")
 
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     return Model(
-        pos0=jnp.asarray(pos0), movable=jnp.asarray(point_mask & ~fixed),
-        point_mask=jnp.asarray(point_mask),
-        edge_a=i32(edge_a), edge_b=i32(edge_b), rest=jnp.asarray(rest), stiff=jnp.asarray(stiff),
-        edge_mask=jnp.asarray(edge_mask), on_surface=jnp.asarray(on_surface),
+        pos0=jnp.asarray(pos0), point_mask=jnp.asarray(point_mask),
+        mov_idx=i32(mov_idx), mov_mask=jnp.asarray(point_mask[mov_idx] & ~fixed[mov_idx]),
+        pin_pos=jnp.asarray(pos0[np.asarray(pins, np.int64)].reshape(-1, 2)),
+        edge_a=i32(edge_a), edge_b=i32(edge_b), on_surface=jnp.asarray(on_surface),
+        spring_a=i32(sa), spring_b=i32(sb), rest=jnp.asarray(rest[spring_idx]),
+        stiff=jnp.asarray(stiff[spring_idx]), spring_mask=jnp.asarray(edge_mask[spring_idx]),
         act_slot=i32(act_slot), act_count=jnp.asarray(act_count),
         inc_edge=i32(inc_edge), inc_sign=jnp.asarray(inc_sign),
         gs_edge=i32(gs_edge), gs_mask=jnp.asarray(gs_mask),
@@ -291,9 +326,9 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         windows=tuple(windows),
         n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
         n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
-        six=jnp.full((N, 2), 6.0), dt=jnp.full((N, 2), C.DT),
+        six=jnp.full((Nm, 2), 6.0), dt=jnp.full((N, 2), C.DT),
         k_friction=jnp.asarray(C.K_FRICTION), mu_d=jnp.asarray(C.MU_D),
-        k_ground=jnp.asarray(C.K_GROUND),
+        k_ground=jnp.asarray(C.K_GROUND), exact_consts=jnp.asarray(CONSTANT_VALUES),
         action_capacity=rc_cap, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
         robot_size=(rh, rw),
         objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import constants as C
-from .exactmath import libm_tanh
+from .exactmath import glibc_tanh
 from .types import Model
 
 # the two side edges (top, right, bottom, left = 0..3) of a cell that meet at each corner,
@@ -106,33 +106,44 @@ def _normalized(x, y):
     return jnp.where(ok, x / safe, x), jnp.where(ok, y / safe, y)
 
 
-def narrow_phase(model: Model, pos, vel_true, x, y, ok, exact: bool):
-    """Contacts of pairs (x, y): main/ref in both directions, 4 main corners each.
+def inside_slots(model: Model, pos, x, y, ok):
+    """Slots (pair, direction, corner) whose main corner lies inside the ref cell.
 
-    Returns per slot (K, 2, 4): active flag, the three points (p, a, b) and the two force terms
-    each receives ((2,) vectors), in C++ order: p += tp1, tp2; a += ta1, ta2; b += tb1, tb2.
+    Returns flat (8K,) arrays: inside flag, main cell, ref cell, corner, pair index, direction.
     """
-    P = pos
-    main = jnp.stack([x, y], axis=1)                         # (K, 2)
-    ref = jnp.stack([y, x], axis=1)
-    main = jnp.broadcast_to(main[:, :, None], main.shape + (4,))   # (K, 2, 4)
-    ref = jnp.broadcast_to(ref[:, :, None], ref.shape + (4,))
-    corner = jnp.broadcast_to(jnp.arange(4, dtype=jnp.int32), main.shape)
-    p = model.cell_pts[main, corner]                         # (K, 2, 4)
+    K = x.shape[0]
+    d = jnp.broadcast_to(jnp.arange(2, dtype=jnp.int32)[None, :, None], (K, 2, 4))
+    corner = jnp.broadcast_to(jnp.arange(4, dtype=jnp.int32)[None, None, :], (K, 2, 4))
+    pair = jnp.broadcast_to(jnp.arange(K, dtype=jnp.int32)[:, None, None], (K, 2, 4))
+    main = jnp.where(d == 0, x[pair], y[pair])
+    ref = jnp.where(d == 0, y[pair], x[pair])
+    p = model.cell_pts[main, corner]
     rpts = model.cell_pts[ref]                               # (K, 2, 4, 4)
     shared = jnp.any(rpts == p[..., None], axis=-1)
-    inside = _inside(P, p, rpts)
-    me = jnp.take_along_axis(model.cell_edges[main], _MAIN_EDGES[corner], axis=-1)  # (K,2,4,2)
-    re = model.cell_edges[ref]                               # (K, 2, 4, 4) top right bottom left
+    inside = ok[pair] & ~shared & _inside(pos, p, rpts)
+    f = lambda v: v.reshape(-1)
+    return f(inside), f(main), f(ref), f(corner), f(pair), f(d)
+
+
+def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bool):
+    """evogym's resolve_point for each slot (main cell, ref cell, corner) (spec §4.4).
+
+    Returns: active flag, the three points (p, a, b) and the two force terms each receives,
+    in C++ order: p += tp1 then tp2; a += ta1 then ta2; b += tb1 then tb2.
+    """
+    P = pos
+    p = model.cell_pts[main, corner]
+    me = model.cell_edges[main][jnp.arange(main.shape[0])[:, None], _MAIN_EDGES[corner]]  # (S, 2)
+    re = model.cell_edges[ref]                                # (S, 4) top right bottom left
     ea, eb = model.edge_a, model.edge_b
-    hit = _intersect(P, ea[me][..., :, None], eb[me][..., :, None],
-                     ea[re][..., None, :], eb[re][..., None, :])   # (K,2,4,2,4)
-    cand = model.on_surface[re] & jnp.any(hit, axis=-2)      # (K, 2, 4, 4)
-    dist = _point_edge_distance(P, p[..., None], ea[re], eb[re])
+    hit = _intersect(P, ea[me][:, :, None], eb[me][:, :, None],
+                     ea[re][:, None, :], eb[re][:, None, :])  # (S, 2, 4)
+    cand = model.on_surface[re] & jnp.any(hit, axis=1)        # (S, 4)
+    dist = _point_edge_distance(P, p[:, None], ea[re], eb[re])
     best = jnp.argmin(jnp.where(cand, dist, jnp.inf), axis=-1)     # first minimum wins
-    active = ok[:, None, None] & ~shared & inside & jnp.any(cand, axis=-1)
-    e = jnp.take_along_axis(re, best[..., None], axis=-1)[..., 0]
-    md = jnp.take_along_axis(dist, best[..., None], axis=-1)[..., 0]
+    active = ok & jnp.any(cand, axis=-1)
+    rows = jnp.arange(main.shape[0])
+    e, md = re[rows, best], dist[rows, best]
     a, b = ea[e], eb[e]
 
     nx, ny = _normalized(-(P[b, 1] - P[a, 1]), P[b, 0] - P[a, 0])
@@ -154,7 +165,7 @@ def narrow_phase(model: Model, pos, vel_true, x, y, ok, exact: bool):
     proj = jnp.where(flip, proj * -1, proj)
     tx, ty = jnp.where(flip, tx * -1, tx), jnp.where(flip, ty * -1, ty)
     arg = proj / jnp.where(active, mu * fmag, 1.0)
-    th = libm_tanh(arg, active) if exact else jnp.tanh(arg)
+    th = glibc_tanh(arg, model.exact_consts) if exact else jnp.tanh(arg)
     ffx = kf * tx * (-1) * mu * fmag * th
     ffy = kf * ty * (-1) * mu * fmag * th
     vec = lambda u, v: jnp.stack([u, v], axis=-1)
@@ -163,8 +174,7 @@ def narrow_phase(model: Model, pos, vel_true, x, y, ok, exact: bool):
     tb1 = -vec(fnx / 2 + v3x / 2, fny / 2 + v3y / 2)
     tp2 = vec(ffx, ffy)
     ta2 = -vec(ffx / 2, ffy / 2)
-    tb2 = ta2
-    return active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2)
+    return active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, ta2)
 
 
 def node_areas(model: Model, boxes: jax.Array) -> jax.Array:
@@ -214,36 +224,35 @@ def contact_forces(model: Model, pos, vel_true, exact: bool):
     q = model.pair_x.shape[0]
     self_count = jnp.sum(hit[:q] & model.robot_self)
     K = model.active_capacity
-    overflow |= jnp.sum(hit) > K
+    n_hit = jnp.sum(hit)
     (idx,) = jnp.nonzero(hit, size=K, fill_value=0)
-    ok = jnp.arange(K) < jnp.sum(hit)
     x, y, rank = x[idx], y[idx], rank[idx]
-    active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = narrow_phase(
-        model, pos, vel_true, x, y, ok, exact)
+    inside, main, ref, corner, pair, d = inside_slots(model, pos, x, y, jnp.arange(K) < n_hit)
+    Kc = model.contact_capacity
+    n_in = jnp.sum(inside)
+    overflow |= (n_hit > K) | (n_in > Kc)
+    (sl,) = jnp.nonzero(inside, size=Kc, fill_value=0)
+    ok = jnp.arange(Kc) < n_in
+    main, ref, corner, pair, d = main[sl], ref[sl], corner[sl], pair[sl], d[sl]
+    active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = resolve_points(
+        model, pos, vel_true, main, ref, corner, ok, exact)
     N = pos.shape[0]
     if not exact:
-        m = active[..., None]
-        idx_all = jnp.concatenate([p.reshape(-1), a.reshape(-1), b.reshape(-1)])
-        val = jnp.concatenate([jnp.where(m, tp1 + tp2, 0.0).reshape(-1, 2),
-                               jnp.where(m, ta1 + ta2, 0.0).reshape(-1, 2),
-                               jnp.where(m, tb1 + tb2, 0.0).reshape(-1, 2)])
+        m = active[:, None]
+        idx_all = jnp.concatenate([p, a, b])
+        val = jnp.concatenate([jnp.where(m, tp1 + tp2, 0.0), jnp.where(m, ta1 + ta2, 0.0),
+                               jnp.where(m, tb1 + tb2, 0.0)])
         return jnp.zeros((N, 2)).at[idx_all].add(val), self_count, overflow
 
-    key = traversal_keys(model, node_areas(model, boxes), x, y)
-    S = active.size
-    minor = jnp.broadcast_to(jnp.arange(8, dtype=jnp.int32).reshape(1, 2, 4), active.shape)
-    big = lambda v: jnp.broadcast_to(v[:, None, None], active.shape).reshape(-1)
-    order = jnp.lexsort((minor.reshape(-1), big(key), big(rank), ~active.reshape(-1)))
-    flat = lambda v: v.reshape(-1, *v.shape[3:])[order]
-    p, a, b = flat(p), flat(a), flat(b)
-    tp1, tp2, ta1, ta2, tb1, tb2 = map(flat, (tp1, tp2, ta1, ta2, tb1, tb2))
-    n = jnp.sum(active)
+    # exact: sum per point in the C++ traversal order of (object pair, leaf pair, direction, corner)
+    key = traversal_keys(model, node_areas(model, boxes), x[pair], y[pair])
+    order = jnp.lexsort((d * 4 + corner, key, rank[pair], ~active))
+    p, a, b = p[order], a[order], b[order]
+    tp1, tp2, ta1, ta2, tb1, tb2 = (t[order] for t in (tp1, tp2, ta1, ta2, tb1, tb2))
 
     def body(i, CF):
         CF = CF.at[p[i]].set((CF[p[i]] + tp1[i]) + tp2[i])
         CF = CF.at[a[i]].set((CF[a[i]] + ta1[i]) + ta2[i])
         return CF.at[b[i]].set((CF[b[i]] + tb1[i]) + tb2[i])
 
-    CF = lax.fori_loop(0, n, body, jnp.zeros((N, 2)))
-    del S
-    return CF, self_count, overflow
+    return lax.fori_loop(0, jnp.sum(active), body, jnp.zeros((N, 2))), self_count, overflow

@@ -1,30 +1,130 @@
-"""glibc-identical double tanh for exact mode (spec §8.4).
+"""glibc-identical double tanh for exact mode (spec §8.4), in plain jnp.
 
 XLA's tanh differs from glibc's in the last bits for about half of all inputs, and contact
-friction evaluates tanh constantly. Exact mode therefore asks the host's libm (through Python's
-`math.tanh`) for the few elements that matter, selected by a mask.
+friction evaluates tanh constantly. glibc 2.36 on x86-64 computes tanh through fdlibm's
+algorithm with an expm1 compiled with FMA contraction (its polynomial evaluations are fused
+multiply-adds: checked here against `math.tanh`). This module evaluates the same algorithm with
+an exactly rounded FMA emulated from error-free transformations (Dekker's product, Knuth's sum
+and Boldo-Melquiond's round-to-odd), which is only correct without FMA contraction by XLA, i.e.
+under `EXACT_COMPILER_OPTIONS`. The constants are the fdlibm ones (public domain algorithm).
 """
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
-import numpy as np
+from jax import lax
 
 
-def _host_tanh(x, mask):
-    x = np.asarray(x)
-    out = np.zeros(x.shape, dtype=np.float64)
-    m = np.asarray(mask, dtype=bool)
-    flat, fm = out.reshape(-1), m.reshape(-1)
-    xs = x.reshape(-1)
-    for i in np.flatnonzero(fm):
-        flat[i] = math.tanh(float(xs[i]))
-    return out
+def _hi(x):
+    return (lax.bitcast_convert_type(x, jnp.uint64) >> 32).astype(jnp.uint32)
 
 
-def libm_tanh(x: jax.Array, mask: jax.Array) -> jax.Array:
-    """tanh(x) exactly as glibc computes it where `mask`, 0 elsewhere."""
-    shape = jax.ShapeDtypeStruct(x.shape, jnp.float64)
-    return jax.pure_callback(_host_tanh, shape, x, mask, vmap_method="expand_dims")
+def _with_hi(x, hi):
+    bits = lax.bitcast_convert_type(x, jnp.uint64) & jnp.uint64(0xFFFFFFFF)
+    return lax.bitcast_convert_type(bits | (hi.astype(jnp.uint64) << 32), jnp.float64)
+
+
+def _two_sum(a, b):
+    s = a + b
+    bb = s - a
+    return s, (a - (s - bb)) + (b - bb)
+
+
+def _two_prod(a, b, splitter):
+    p = a * b
+    ca, cb = splitter * a, splitter * b
+    ah = ca - (ca - a)
+    bh = cb - (cb - b)
+    al, bl = a - ah, b - bh
+    return p, (((ah * bh - p) + ah * bl) + al * bh) + al * bl
+
+
+def _add_round_to_odd(x, y):
+    s, err = _two_sum(x, y)
+    bits = lax.bitcast_convert_type(s, jnp.int64)
+    even = (bits & 1) == 0
+    away = (err > 0) == (s > 0)
+    bumped = lax.bitcast_convert_type(bits + jnp.where(away, 1, -1), jnp.float64)
+    return jnp.where((err != 0) & even, bumped, s)
+
+
+def fma(a, b, c, splitter):
+    """a*b + c with a single rounding (no overflow/underflow assumed)."""
+    uh, ul = _two_prod(a, b, splitter)
+    th, tl = _two_sum(c, uh)
+    return th + _add_round_to_odd(tl, ul)
+
+
+# every constant reaches XLA as a runtime value: literals let its simplifier rewrite the
+# error-free transformations (checked: a literal multiplicand breaks the emulated FMA)
+CONSTANT_NAMES = ("ln2_hi", "ln2_lo", "invln2", "q1", "q2", "q3", "q4", "q5",
+                  "half", "one", "two", "three", "six", "quarter", "splitter")
+CONSTANT_VALUES = (6.93147180369123816490e-01, 1.90821492927058770002e-10,
+                   1.44269504088896338700e+00, -3.33333333333331316428e-02,
+                   1.58730158725481460165e-03, -7.93650757867487942473e-05,
+                   4.00821782732936239552e-06, -2.01099218183624371326e-07,
+                   0.5, 1.0, 2.0, 3.0, 6.0, 0.25, 134217729.0)
+
+
+def _expm1(x, K):
+    """fdlibm expm1 for the arguments tanh passes (|x| < 44), FMAs where glibc has them."""
+    f = lambda a, b, c: fma(a, b, c, K["splitter"])
+    hx = _hi(x) & jnp.uint32(0x7FFFFFFF)
+    neg = x < 0
+    reduce_ = hx > jnp.uint32(0x3FD62E42)                     # |x| > 0.5 ln2
+    near = hx < jnp.uint32(0x3FF0A2B2)                        # |x| < 1.5 ln2
+    kk = (K["invln2"] * x + jnp.where(neg, -K["half"], K["half"])).astype(jnp.int32)  # C cast
+    k = jnp.where(reduce_, jnp.where(near, jnp.where(neg, -1, 1), kk), 0)
+    t = k.astype(jnp.float64)
+    hi = jnp.where(near, jnp.where(neg, x + K["ln2_hi"], x - K["ln2_hi"]), x - t * K["ln2_hi"])
+    lo = jnp.where(near, jnp.where(neg, -K["ln2_lo"], K["ln2_lo"]), t * K["ln2_lo"])
+    xr = jnp.where(reduce_, hi - lo, x)
+    c = jnp.where(reduce_, (hi - xr) - lo, 0.0)
+    x = xr
+    hfx = K["half"] * x
+    hxs = x * hfx
+    R1 = f(hxs, K["q1"], K["one"])
+    h2 = hxs * hxs
+    R2 = f(hxs, K["q3"], K["q2"])
+    h4 = h2 * h2
+    R3 = f(hxs, K["q5"], K["q4"])
+    r1 = f(h4, R3, f(h2, R2, R1))
+    t = f(-r1, hfx, K["three"])
+    e = hxs * ((r1 - t) / f(-x, t, K["six"]))
+    out_k0 = x - f(x, e, -hxs)
+    e = f(x, e - c, -c) - hxs
+    out_km1 = K["half"] * (x - e) - K["half"]
+    out_k1 = jnp.where(x < -K["quarter"], -K["two"] * (e - (x + K["half"])),
+                       K["one"] + K["two"] * (x - e))
+    ku = k.astype(jnp.uint32)
+    one = jnp.broadcast_to(K["one"], x.shape)
+    y = K["one"] - (e - x)
+    out_far = _with_hi(y, _hi(y) + (ku << 20)) - K["one"]
+    t1 = _with_hi(one, jnp.uint32(0x3FF00000) - (jnp.uint32(0x200000) >> jnp.clip(k, 0, 31).astype(jnp.uint32)))
+    y1 = t1 - (e - x)
+    out_mid = _with_hi(y1, _hi(y1) + (ku << 20))
+    t2 = _with_hi(one * 0.0, (jnp.uint32(0x3FF) - jnp.clip(k, 0, 1023).astype(jnp.uint32)) << 20)
+    y2 = (x - (e + t2)) + K["one"]
+    out_high = _with_hi(y2, _hi(y2) + (ku << 20))
+    out = jnp.where(k < 20, out_mid, out_high)
+    out = jnp.where((k <= -2) | (k > 56), out_far, out)
+    out = jnp.where(k == 1, out_k1, out)
+    out = jnp.where(k == -1, out_km1, out)
+    return jnp.where(k == 0, out_k0, out)
+
+
+def glibc_tanh(x: jax.Array, consts: jax.Array) -> jax.Array:
+    """tanh(x) bit-identical to glibc's on x86-64 (exact mode only). `consts` is the runtime
+    vector `CONSTANT_VALUES` (e.g. `Model.exact_consts`)."""
+    K = {n: consts[i] for i, n in enumerate(CONSTANT_NAMES)}
+    ix = _hi(x) & jnp.uint32(0x7FFFFFFF)
+    ax = jnp.abs(x)
+    ge1 = ix >= jnp.uint32(0x3FF00000)
+    arg = jnp.where(ge1, K["two"] * ax, -K["two"] * ax)
+    arg = jnp.where(ix >= jnp.uint32(0x40360000), 0.0, arg)  # keep the unused lanes tame
+    t = _expm1(arg, K)
+    z = jnp.where(ge1, K["one"] - K["two"] / (t + K["two"]), -t / (t + K["two"]))
+    z = jnp.where(ix < jnp.uint32(0x3C800000), ax * (K["one"] + ax), z)
+    z = jnp.where(ix >= jnp.uint32(0x40360000), K["one"], z)
+    z = jnp.where(ax == 0, ax, z)
+    return jnp.where(jnp.isnan(x), x, jnp.where(x < 0, -z, z))

@@ -26,22 +26,27 @@ class Window:
 
 @struct.dataclass
 class Model:
-    # points
+    # points (contacts and the visible state use all N)
     pos0: jax.Array            # (N, 2) float64 initial positions, metres
-    movable: jax.Array         # (N,) bool   real and not pinned
     point_mask: jax.Array      # (N,) bool   real point
-    # springs
-    edge_a: jax.Array          # (E,) int32
+    mov_idx: jax.Array         # (Nm,) int32 points carrying RK4 state: robot block, free terrain
+    mov_mask: jax.Array        # (Nm,) bool  real and not pinned
+    pin_pos: jax.Array         # (Np, 2) float64 pinned spring ends (local indices Nm + j)
+    # geometry of every edge (contacts)
+    edge_a: jax.Array          # (E,) int32 global point index, after surface orientation
     edge_b: jax.Array          # (E,) int32
-    rest: jax.Array            # (E,) float64 L0
-    stiff: jax.Array           # (E,) float64 k
-    edge_mask: jax.Array       # (E,) bool
     on_surface: jax.Array      # (E,) bool
-    act_slot: jax.Array        # (E, 2) int32 action indices owning the edge, -1 = none
-    act_count: jax.Array       # (E,) float64 number of owning actuators (0 = passive)
-    inc_edge: jax.Array        # (N, 8) int32 incident edges: a-sides ascending, then b-sides
-    inc_sign: jax.Array        # (N, 8) float64 -1 (a-side), +1 (b-side), 0 (padding)
-    gs_edge: jax.Array         # (G,) int32 RIGID side edges in Gauss-Seidel order
+    # springs that touch a movable point, in evogym edge order; ends in local indices
+    spring_a: jax.Array        # (S,) int32
+    spring_b: jax.Array        # (S,) int32
+    rest: jax.Array            # (S,) float64 L0
+    stiff: jax.Array           # (S,) float64 k
+    spring_mask: jax.Array     # (S,) bool
+    act_slot: jax.Array        # (S, 2) int32 action indices owning the spring, -1 = none
+    act_count: jax.Array       # (S,) float64 number of owning actuators (0 = passive)
+    inc_edge: jax.Array        # (Nm, 8) int32 incident springs: a-sides ascending, then b-sides
+    inc_sign: jax.Array        # (Nm, 8) float64 -1 (a-side), +1 (b-side), 0 (padding)
+    gs_edge: jax.Array         # (G,) int32 springs of RIGID side edges in Gauss-Seidel order
     gs_mask: jax.Array         # (G,) bool
     # surface cells
     cell_pts: jax.Array        # (C, 4) int32 corner points TL, TR, BR, BL
@@ -67,12 +72,13 @@ class Model:
     n_actuators: jax.Array     # () int32
     n_robot_surface: jax.Array  # () int32
     # runtime divisors: XLA turns division by a literal into a reciprocal multiply (spec §8)
-    six: jax.Array             # (N, 2) float64 of 6.0
+    six: jax.Array             # (Nm, 2) float64 of 6.0
     dt: jax.Array              # (N, 2) float64 of 1e-4
     # runtime constants: XLA folds chains of literal multiplications (1200*x*-1*0.2 -> x*-240)
     k_friction: jax.Array      # () float64 1200.0
     mu_d: jax.Array            # () float64 0.2
     k_ground: jax.Array        # () float64 1.4e7
+    exact_consts: jax.Array    # (15,) float64 constants of exact mode's tanh (exactmath)
     # static
     action_capacity: int = struct.field(pytree_node=False)
     robot_point_capacity: int = struct.field(pytree_node=False)

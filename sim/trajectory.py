@@ -11,7 +11,7 @@ from jax import lax
 
 from . import constants as C
 from .build import build
-from .step import EXACT_COMPILER_OPTIONS, MODES, init, step
+from .dynamics import EXACT_COMPILER_OPTIONS, MODES, init, step
 from .types import Model
 
 

@@ -11,11 +11,13 @@ from jax import lax
 
 from . import constants as C
 from .contacts import contact_forces
-from .exactmath import libm_tanh
+from .exactmath import glibc_tanh
 from .types import Model, State
 
-# XLA's CPU backend contracts a*b+c into FMAs; evogym's build does not (spec §8.3)
-EXACT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+# XLA contracts a*b+c into FMAs (LLVM), reassociates literal products (algsimp) and changes
+# last bits inside fused kernels (measured; fusion);
+# evogym does neither (spec §8.3)
+EXACT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_disable_hlo_passes": "algsimp,fusion"}
 MODES = ("fast", "exact")
 
 
@@ -28,7 +30,7 @@ def init(model: Model) -> State:
 
 
 def actuator_goals(model: Model, action: jax.Array) -> jax.Array:
-    """(E,) target rest lengths: mean of the owning actuators' actions times L0 (spec §3.3)."""
+    """(S,) target rest lengths: mean of the owning actuators' actions times L0 (spec §3.3)."""
     a = jnp.clip(action, C.ACTION_LOW, C.ACTION_HIGH)
     a = jnp.where(jnp.abs(a) < 1e-8, 0.0, a)
     first = a[jnp.maximum(model.act_slot[:, 0], 0)]
@@ -38,10 +40,15 @@ def actuator_goals(model: Model, action: jax.Array) -> jax.Array:
     return jnp.where(model.act_count > 0, total * (model.rest / cnt), model.rest)
 
 
-def _edge_vectors(model: Model, P):
-    qx = P[model.edge_a, 0] - P[model.edge_b, 0]
-    qy = P[model.edge_a, 1] - P[model.edge_b, 1]
+def _edge_vectors(model: Model, L):
+    """Spring vectors a - b and lengths from local positions L = [movable; pinned ends]."""
+    qx = L[model.spring_a, 0] - L[model.spring_b, 0]
+    qy = L[model.spring_a, 1] - L[model.spring_b, 1]
     return qx, qy, jnp.sqrt(qx * qx + qy * qy)
+
+
+def _local(model: Model, Pm):
+    return jnp.concatenate([Pm, model.pin_pos], axis=0)
 
 
 def _ordered_point_sum(model: Model, start, fx, fy):
@@ -54,9 +61,15 @@ def _ordered_point_sum(model: Model, start, fx, fy):
     return acc
 
 
+def _ground_tanh(model: Model, arg, below):
+    # no task's terrain reaches y < 0: skip the exact tanh unless a point is below the plane
+    return lax.cond(jnp.any(below), lambda v: glibc_tanh(v, model.exact_consts),
+                    jnp.zeros_like, arg)
+
+
 def _slope(model: Model, P, V, rest_eq, CF, exact):
-    qx, qy, d = _edge_vectors(model, P)
-    safe = jnp.where(model.edge_mask, d, 1.0)
+    qx, qy, d = _edge_vectors(model, _local(model, P))
+    safe = jnp.where(model.spring_mask, d, 1.0)
     s = ((d - rest_eq) * model.stiff) / safe
     force = _ordered_point_sum(model, jnp.zeros_like(P), qx * s, qy * s)
     force = force + V * (-C.DRAG)
@@ -67,7 +80,7 @@ def _slope(model: Model, P, V, rest_eq, CF, exact):
     Ng = jnp.where(below, P[:, 1], 0.0) * -model.k_ground
     fy = fy + Ng
     arg = (V[:, 0] * Ng) * model.mu_d
-    ft = libm_tanh(arg, below) if exact else jnp.tanh(arg)
+    ft = _ground_tanh(model, arg, below) if exact else jnp.tanh(arg)
     fx = fx + (-10 * C.MU_D) * (Ng * jnp.where(below, ft, 0.0))
     return jnp.stack([fx, fy], axis=-1)
 
@@ -81,28 +94,28 @@ def _rk4(model: Model, pos, vel, rest_eq, CF, exact):
     k4p, k4v = (vel + k3v) * h, f(pos + k3p, vel + k3v) * h
     Tp = (((k1p + 2 * k2p) + 2 * k3p) + k4p) / model.six
     Tv = (((k1v + 2 * k2v) + 2 * k3v) + k4v) / model.six
-    m = model.movable[:, None]
+    m = model.mov_mask[:, None]
     return jnp.where(m, pos + Tp, pos), jnp.where(m, vel + Tv, vel)
 
 
 def _project_edges(model: Model, pos):
     """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (spec §3.6a)."""
-    qx, qy, d = _edge_vectors(model, pos)
+    qx, qy, d = _edge_vectors(model, _local(model, pos))
     L0 = model.rest
-    safe = jnp.where(model.edge_mask, d, 1.0)
+    safe = jnp.where(model.spring_mask, d, 1.0)
     r = d / L0
     over = (d - L0 * C.EDGE_HI) / (safe * 2)
     under = (d - L0 * C.EDGE_LO) / (safe * 2)
-    is_over, is_under = model.edge_mask & (r > C.EDGE_HI), model.edge_mask & (r < C.EDGE_LO)
+    is_over, is_under = model.spring_mask & (r > C.EDGE_HI), model.spring_mask & (r < C.EDGE_LO)
     cx = (jnp.where(is_over, qx * over, 0.0) + jnp.where(is_under, qx * under, 0.0)) * C.EDGE_GAIN
     cy = (jnp.where(is_over, qy * over, 0.0) + jnp.where(is_under, qy * under, 0.0)) * C.EDGE_GAIN
     new = _ordered_point_sum(model, pos, cx, cy)
-    return jnp.where(model.movable[:, None], new, pos)
+    return jnp.where(model.mov_mask[:, None], new, pos)
 
 
 def _rigid_terms(model: Model, pos):
     e = model.gs_edge
-    a, b = model.edge_a[e], model.edge_b[e]
+    a, b = model.spring_a[e], model.spring_b[e]
     qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
     d = jnp.sqrt(qx * qx + qy * qy)
     L = model.rest[e]
@@ -135,19 +148,22 @@ def _project_rigid(model: Model, pos):
         pos = jnp.where(any_, pos.at[a[j]].add(-c).at[b[j]].add(c), pos)
         return jnp.where(any_, j + 1, G), pos
 
-    if G == 0:
-        return pos
-    return lax.while_loop(cond, body, (jnp.zeros((), idx.dtype), pos))[1]
+    L = _local(model, pos)
+    L = lax.while_loop(cond, body, (jnp.zeros((), idx.dtype), L))[1]
+    return jnp.where(model.mov_mask[:, None], L[: pos.shape[0]], pos)
 
 
 def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     """One substep of dt = 1e-4 s. Returns the new state and evogym's instability flag."""
     CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true, exact)
-    _, _, d = _edge_vectors(model, state.pos)
+    mi = model.mov_idx
+    Pm, Vm = state.pos[mi], state.vel[mi]
+    _, _, d = _edge_vectors(model, _local(model, Pm))
     rest_eq = d + (goals - d) * C.ACT_RATE
-    pos, vel = _rk4(model, state.pos, state.vel, rest_eq, CF, exact)
-    pos = _project_edges(model, pos)
-    pos = _project_rigid(model, pos)
+    Pm, Vm = _rk4(model, Pm, Vm, rest_eq, CF[mi], exact)
+    Pm = _project_edges(model, Pm)
+    Pm = _project_rigid(model, Pm)
+    pos, vel = state.pos.at[mi].set(Pm), state.vel.at[mi].set(Vm)
     vel_true = (pos - state.pos_last) / model.dt
     unstable = self_count > model.n_robot_surface
     new = state.replace(pos=pos, vel=vel, pos_last=pos, vel_true=vel_true,
