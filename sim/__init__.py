@@ -12,11 +12,11 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from .build import build, robot_capacities  # noqa: E402
-from .trajectory import Rollout, pad_actions, rollout  # noqa: E402
+from .trajectory import Rollout, pad_actions, rollout, rollout_many  # noqa: E402
 from .dynamics import EXACT_COMPILER_OPTIONS, MODES, actuator_goals, init, step, substep  # noqa: E402
 from .types import Model, State  # noqa: E402
 from .world import World, WorldObject, full_connectivity, load_world, world_names  # noqa: E402
 
-__all__ = ["build", "robot_capacities", "Rollout", "rollout", "pad_actions", "init", "step",
+__all__ = ["build", "robot_capacities", "Rollout", "rollout", "rollout_many", "pad_actions", "init", "step",
            "substep", "actuator_goals", "EXACT_COMPILER_OPTIONS", "MODES", "Model", "State",
            "World", "WorldObject", "load_world", "world_names", "full_connectivity"]

@@ -297,10 +297,12 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     neighbours = (np.abs(gx[:, 0] - gy[:, 0]) < 1.001) & (np.abs(gx[:, 1] - gy[:, 1]) < 1.001)
     robot_self = pair_is_robot & pair_mask & ~neighbours
 
-    # how many overlapping pairs / contacts to keep per substep
-    static_nonrobot = int(np.sum(pair_mask & ~pair_is_robot))
+    # how many overlapping pairs / contacts to keep per substep (never from the body: static)
+    robot_cell = cell_obj == 0
+    terrain_pairs = int(np.sum(pair_mask & ~robot_cell[pair_x] & ~robot_cell[pair_y]))
+    robot_groups = len(windows) + sum(1 for k in range(1, n_obj) if not anchored[k])
     active_cap = int(min(len(pair_x) + sum(rc_cap * w.size for w in windows),
-                         8 * rc_cap + static_nonrobot + 4 * rc_cap * len(windows) + 64))
+                         8 * rc_cap + terrain_pairs + 4 * rc_cap * robot_groups + 64))
     contact_cap = 4 * rc_cap + 64
     path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
     if path_length > 62:

@@ -38,6 +38,9 @@ def _scan(model: Model, actions, mode):
 
 _fast = jax.jit(functools.partial(_scan, mode="fast"))
 _exact = jax.jit(functools.partial(_scan, mode="exact"), compiler_options=EXACT_COMPILER_OPTIONS)
+_fast_many = jax.jit(jax.vmap(functools.partial(_scan, mode="fast")))
+_exact_many = jax.jit(jax.vmap(functools.partial(_scan, mode="exact")),
+                      compiler_options=EXACT_COMPILER_OPTIONS)
 
 
 def pad_actions(model: Model, actions) -> np.ndarray:
@@ -53,6 +56,17 @@ def pad_actions(model: Model, actions) -> np.ndarray:
     return out
 
 
+def _unpad(model: Model, P, V, bad, overflow) -> Rollout:
+    keep = np.asarray(model.point_mask)
+    T = len(bad)
+    if bad.any():
+        T = int(np.argmax(bad)) + 1
+    # evogym's EvoSim reports voxel units: metres / 0.1 (a true division, as here)
+    P = np.transpose(P[: T + 1][:, keep], (0, 2, 1)) / C.CELL
+    V = np.transpose(V[: T + 1][:, keep], (0, 2, 1)) / C.CELL
+    return Rollout(positions=P, velocities=V, unstable=np.asarray(bad[:T]), overflow=bool(overflow))
+
+
 def rollout(world, body, robot_pos, actions, mode: str = "fast", connections=None) -> Rollout:
     """Simulate `body` at `robot_pos` in `world` under `actions` (T, n_actuators)."""
     if mode not in MODES:
@@ -60,11 +74,23 @@ def rollout(world, body, robot_pos, actions, mode: str = "fast", connections=Non
     model = build(world, body, robot_pos, connections)
     acts = pad_actions(model, actions)
     run = _exact if mode == "exact" else _fast
-    P, V, bad, overflow = jax.device_get(run(model, jnp.asarray(acts)))
-    keep = np.asarray(model.point_mask)
-    T = len(bad)
-    if bad.any():
-        T = int(np.argmax(bad)) + 1
-    P = np.transpose(P[: T + 1][:, keep], (0, 2, 1)) / C.CELL
-    V = np.transpose(V[: T + 1][:, keep], (0, 2, 1)) / C.CELL
-    return Rollout(positions=P, velocities=V, unstable=np.asarray(bad[:T]), overflow=bool(overflow))
+    return _unpad(model, *jax.device_get(run(model, jnp.asarray(acts))))
+
+
+def rollout_many(world, bodies, robot_pos, actions, mode: str = "fast") -> list[Rollout]:
+    """Many bodies of one world in one batched (vmapped) call; same results as `rollout`.
+
+    `actions[i]` is (T, n_actuators of body i), the same T for every body.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if len(bodies) != len(actions):
+        raise ValueError(f"got {len(bodies)} bodies but {len(actions)} action sequences")
+    models = [build(world, b, robot_pos) for b in bodies]
+    acts = [pad_actions(m, a) for m, a in zip(models, actions)]
+    if len({a.shape[0] for a in acts}) > 1:
+        raise ValueError("every body needs the same number of steps")
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
+    run = _exact_many if mode == "exact" else _fast_many
+    out = jax.device_get(run(batch, jnp.asarray(np.stack(acts))))
+    return [_unpad(m, *(o[i] for o in out)) for i, m in enumerate(models)]

@@ -183,6 +183,11 @@ def _build(venv: Path) -> None:
         if ok:  # e.g. a venv made by hand or by an older version of this module
             (venv / MARKER_NAME).write_text(MARKER_CONTENT)
             return
+        if any(venv.iterdir()) and not (venv / "pyvenv.cfg").exists():
+            raise RuntimeError(
+                f"{venv} exists but is not a virtual environment (no pyvenv.cfg); refusing to "
+                "delete it. Remove it or set JAXVOX_EVOGYM_VENV to another path."
+            )
         print(f"[jaxvox] removing incomplete evogym venv {venv}", file=sys.stderr, flush=True)
         shutil.rmtree(venv)
     base = find_python310()

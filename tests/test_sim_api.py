@@ -1,0 +1,121 @@
+"""sim's public API: padding, batching without retracing, bad input, mesh sizes vs evogym."""
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sim
+from tests.reference import cases as C
+
+WALKER = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]])
+SMALL = np.array([[0, 4, 0], [1, 3, 2]])
+
+
+def test_world_files_and_names():
+    names = sim.world_names()
+    for task in C.PAPER_TASKS:
+        assert task in names
+    # evogym's 32 tasks use 27 task-named files plus ShapeChange (shared by 4 shape tasks)
+    assert len([n for n in names if n[-3:-1] == "-v"]) == 27 and "ShapeChange" in names
+    w = sim.load_world("Carrier-v0")
+    assert sorted(o.name for o in w.objects) == ["ground", "package"]
+
+
+def test_models_of_different_bodies_have_identical_shapes():
+    a = sim.build("Pusher-v0", WALKER, (1, 1))
+    b = sim.build("Pusher-v0", SMALL, (1, 1))
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    assert ta == tb                                     # same static fields
+    assert [(x.shape, x.dtype) for x in la] == [(x.shape, x.dtype) for x in lb]
+    assert int(a.n_actuators) == 22 and int(b.n_actuators) == 2
+    assert a.action_capacity == 25
+
+
+def test_mesh_sizes_match_evogym(evogym):
+    bodies = [WALKER, SMALL, C.CORNER_TOUCH, C.ONE_ROW]
+    recs = evogym.record([{"task": "Pusher-v0", "body": b, "actions": np.ones((1, C.n_actuators(b))),
+                           "task_level": False} for b in bodies])
+    for body, rec in zip(bodies, recs):
+        m = sim.build("Pusher-v0", body, rec["robot_pos"])
+        assert int(m.n_robot_points) == rec["n_robot_points"]
+        assert int(np.asarray(m.point_mask).sum()) == rec["n_points"]
+        assert [(n, c) for n, _, c in m.objects] == [tuple(o) for o in rec["objects"][1:]]
+        # initial positions, evogym order, voxel units
+        p0 = np.asarray(m.pos0)[np.asarray(m.point_mask)].T / 0.1
+        assert np.array_equal(p0, rec["pos"][0])
+
+
+def test_batched_step_equals_unbatched_and_never_retraces():
+    bodies = [WALKER, SMALL, C.CORNER_TOUCH, C.U_SHAPE]
+    models = [sim.build("Walker-v0", b, (1, 1)) for b in bodies]
+    rng = np.random.default_rng(0)
+    acts = [jnp.asarray(rng.uniform(0.6, 1.6, m.action_capacity)) for m in models]
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(m, s, a):
+        return sim.step(m, s, a)
+
+    singles = []
+    for m, a in zip(models, acts):             # a new body: no new trace
+        s, bad = step(m, sim.init(m), a)
+        singles.append(s)
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
+    bs, bad = jax.jit(jax.vmap(sim.step))(batch, jax.vmap(sim.init)(batch), jnp.stack(acts))
+    for i, s in enumerate(singles):
+        np.testing.assert_allclose(np.asarray(bs.snap_pos[i]), np.asarray(s.snap_pos), rtol=0, atol=1e-12)
+    assert not np.asarray(bad).any()
+
+
+def test_rollout_many_equals_rollout():
+    bodies = [WALKER, SMALL]
+    acts = [C.random_actions(C.n_actuators(b), 5, i) for i, b in enumerate(bodies)]
+    many = sim.rollout_many("Walker-v0", bodies, (1, 1), acts)
+    for b, a, r in zip(bodies, acts, many):
+        one = sim.rollout("Walker-v0", b, (1, 1), a)
+        assert r.positions.shape == one.positions.shape == (6, 2, one.positions.shape[2])
+        np.testing.assert_allclose(r.positions, one.positions, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("body, pos, message", [
+    (np.ones((5,)), (1, 1), "2-D"),
+    (np.full((6, 5), 3), (1, 1), "capacity"),
+    (np.array([[3, 7]]), (1, 1), "outside 0..4"),
+    (np.array([[3, 0, 3]]), (1, 1), "not connected"),
+    (np.array([[3, 0], [0, 3]]), (1, 1), "not connected"),
+    (np.array([[1, 2]]), (1, 1), "no actuator"),
+    (np.zeros((2, 2)), (1, 1), "no voxel"),
+    (WALKER, (1, 0), "overlaps terrain"),
+    (WALKER, (-1, 1), "outside the world"),
+    (WALKER, (97, 1), "outside the world"),
+])
+def test_bad_bodies_raise_clear_errors(body, pos, message):
+    with pytest.raises(ValueError, match=message):
+        sim.build("Walker-v0", body, pos)
+
+
+def test_bad_world_mode_and_actions_raise():
+    with pytest.raises(ValueError, match="unknown world"):
+        sim.build("Walker-v9", WALKER, (1, 1))
+    with pytest.raises(ValueError, match="mode"):
+        sim.rollout("Walker-v0", SMALL, (1, 1), np.ones((3, 2)), mode="precise")
+    with pytest.raises(ValueError, match=r"shape \(T, 2\)"):
+        sim.rollout("Walker-v0", SMALL, (1, 1), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        sim.rollout("Walker-v0", SMALL, (1, 1), np.array([[1.0, np.nan]]))
+    with pytest.raises(ValueError, match="empty voxel"):
+        sim.build("Walker-v0", SMALL, (1, 1), connections=np.array([[0, 5]]))
+    with pytest.raises(ValueError, match="4-neighbours"):
+        sim.build("Walker-v0", SMALL, (1, 1), connections=np.array([[1, 3], [1, 4], [3, 5]]))
+    with pytest.raises(ValueError, match="not connected"):   # explicit connections split it
+        sim.build("Walker-v0", SMALL, (1, 1), connections=np.array([[1, 4], [3, 4]]))
+
+
+def test_actions_are_clipped_like_evogym():
+    lo = sim.rollout("Walker-v0", SMALL, (1, 1), np.full((3, 2), 0.6))
+    below = sim.rollout("Walker-v0", SMALL, (1, 1), np.full((3, 2), -5.0))
+    assert np.array_equal(lo.positions, below.positions)
