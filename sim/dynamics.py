@@ -11,13 +11,16 @@ from jax import lax
 
 from . import constants as C
 from .contacts import contact_forces
-from .exactmath import glibc_tanh
+from .exactmath import glibc_tanh, no_contraction, runtime_zero
 from .types import Model, State
 
-# XLA contracts a*b+c into FMAs (LLVM), reassociates literal products (algsimp) and changes
-# last bits inside fused kernels (measured; fusion);
-# evogym does neither (spec §8.3)
-EXACT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_disable_hlo_passes": "algsimp,fusion"}
+# XLA reassociates literal products and rewrites divisions (algsimp), and LLVM contracts
+# a*b+c into FMAs, also inside fused kernels at optimisation level 0 (that was the "fusion"
+# bit change); evogym does neither (spec §8.3). Exact mode therefore keeps algsimp off and
+# makes every product opaque to contraction itself (`exactmath.no_contraction`, applied by
+# `step`), so fusion and the default optimisation level stay on. Code outside `step` that
+# must be exact under these options (e.g. observations) needs `no_contraction` too.
+EXACT_COMPILER_OPTIONS = {"xla_disable_hlo_passes": "algsimp"}
 MODES = ("fast", "exact")
 
 
@@ -181,7 +184,17 @@ def step(model: Model, state: State, action: jax.Array, mode: str = "fast"):
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    exact = mode == "exact"
+    if mode == "exact":
+        return no_contraction(_step_exact, lambda m, s, a: runtime_zero(m.exact_consts))(
+            model, state, action)
+    return _step(model, state, action, False)
+
+
+def _step_exact(model, state, action):
+    return _step(model, state, action, True)
+
+
+def _step(model: Model, state: State, action: jax.Array, exact: bool):
     goals = actuator_goals(model, action)
 
     def one(carry, _):

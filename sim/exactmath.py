@@ -13,6 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.extend import core as jcore
 
 
 def _hi(x):
@@ -128,3 +129,115 @@ def glibc_tanh(x: jax.Array, consts: jax.Array) -> jax.Array:
     z = jnp.where(ix >= jnp.uint32(0x40360000), K["one"], z)
     z = jnp.where(ax == 0, ax, z)
     return jnp.where(jnp.isnan(x), x, jnp.where(x < 0, -z, z))
+
+
+# ------------------------------------------------------------------------------------------
+# No FMA contraction without `xla_backend_optimization_level=0`.
+#
+# LLVM (XLA CPU always sets AllowFPOpFusion=Fast) contracts a product whose only use is an add
+# or subtract into an FMA, and XLA's fusion emitters do so even at optimisation level 0: that
+# was the last-bit change seen with "fusion" enabled (checked: with FMA removed from the ISA,
+# `xla_cpu_max_isa=AVX`, every option set is bit-exact). `no_contraction` re-traces a function
+# with every floating-point product passed through an opaque identity (bitcast to integer,
+# xor with a zero that is only known at run time, bitcast back), so no add ever sees a
+# multiply and the default optimisation level with fusion stays IEEE-exact.
+
+_OPAQUE_INT = {jnp.dtype(jnp.float64): jnp.int64, jnp.dtype(jnp.float32): jnp.int32}
+
+
+def runtime_zero(consts: jax.Array) -> jax.Array:
+    """() int64 zero computed from the runtime vector `CONSTANT_VALUES` (its `one`), so that
+    neither XLA nor LLVM can fold it, as long as `consts` is a traced argument."""
+    one = lax.bitcast_convert_type(consts[CONSTANT_NAMES.index("one")], jnp.int64)
+    return one ^ jnp.int64(0x3FF0000000000000)
+
+
+def _opaque(x, zero):
+    it = _OPAQUE_INT.get(jnp.dtype(x.dtype))
+    if it is None:
+        return x
+    z = zero.astype(it)
+    return lax.bitcast_convert_type(lax.bitcast_convert_type(x, it) ^ z, x.dtype)
+
+
+_PRODUCTS = ("mul", "square", "integer_pow", "dot_general")
+_INLINE = ("jit", "pjit", "closed_call", "core_call", "remat", "checkpoint",
+           "custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr")
+
+
+def _SAFE_SCATTER(name):
+    # scatters carry their combiner as a jaxpr; only a product combiner would matter
+    return name.startswith("scatter") and "mul" not in name
+
+
+def _inline_jaxpr(params):
+    for k in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
+        j = params.get(k)
+        if j is not None:
+            return (j.jaxpr, j.consts) if hasattr(j, "consts") else (j, ())
+    raise NotImplementedError(f"no sub-jaxpr in {sorted(params)}")
+
+
+def _eval(jaxpr, consts, args, zero):
+    env = {}
+
+    def read(v):
+        return v.val if isinstance(v, jcore.Literal) else env[v]
+
+    for v, x in zip(jaxpr.constvars, consts):
+        env[v] = x
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = x
+    for e in jaxpr.eqns:
+        ins = [read(v) for v in e.invars]
+        name, p = e.primitive.name, e.params
+        if name in _INLINE:
+            j, c = _inline_jaxpr(p)
+            outs = _eval(j, c, ins, zero)
+        elif name == "scan":
+            nc, nk, body = p["num_consts"], p["num_carry"], p["jaxpr"]
+            cs, init, xs = ins[:nc], ins[nc:nc + nk], ins[nc + nk:]
+
+            def f(carry, x, body=body, cs=cs, nk=nk):
+                o = _eval(body.jaxpr, body.consts, [*cs, *carry, *x], zero)
+                return o[:nk], o[nk:]
+
+            carry, ys = lax.scan(f, init, xs, length=p["length"], reverse=p["reverse"],
+                                 unroll=p["unroll"])
+            outs = [*carry, *ys]
+        elif name == "while":
+            cn, bn = p["cond_nconsts"], p["body_nconsts"]
+            cj, bj = p["cond_jaxpr"], p["body_jaxpr"]
+            cc, bc, init = ins[:cn], ins[cn:cn + bn], ins[cn + bn:]
+            outs = lax.while_loop(
+                lambda c, cj=cj, cc=cc: _eval(cj.jaxpr, cj.consts, [*cc, *c], zero)[0],
+                lambda c, bj=bj, bc=bc: _eval(bj.jaxpr, bj.consts, [*bc, *c], zero), init)
+        elif name == "cond":
+            fns = [lambda *o, br=br: _eval(br.jaxpr, br.consts, list(o), zero)
+                   for br in p["branches"]]
+            outs = lax.switch(ins[0], fns, *ins[1:])
+        else:
+            if (name not in _PRODUCTS and not _SAFE_SCATTER(name)
+                    and list(jcore.jaxprs_in_params(p))):
+                raise NotImplementedError(f"no_contraction: primitive {name} with sub-jaxprs")
+            outs = e.primitive.bind(*ins, **p)
+            if not e.primitive.multiple_results:
+                outs = [outs]
+            if name in _PRODUCTS:
+                outs = [_opaque(o, zero) for o in outs]
+        for v, x in zip(e.outvars, outs):
+            if not isinstance(v, jcore.DropVar):
+                env[v] = x
+    return [read(v) for v in jaxpr.outvars]
+
+
+def no_contraction(fn, zero_of):
+    """`fn` with every floating-point product made opaque to FMA contraction (see above).
+
+    `zero_of(*args)` gives the runtime zero (e.g. `runtime_zero(model.exact_consts)`)."""
+    def wrapped(*args):
+        closed, shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+        leaves = jax.tree.leaves(args)
+        outs = _eval(closed.jaxpr, closed.consts, leaves, zero_of(*args))
+        return jax.tree.unflatten(jax.tree.structure(shape), outs)
+    return wrapped
