@@ -1,0 +1,41 @@
+"""`python -m sim`: simulate one robot on Walker-v0 and print what happened.
+
+    python -m sim [--world Walker-v0] [--steps 200] [--mode fast|exact] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import sim
+
+BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]])
+START = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "BidirectionalWalker-v0": (33, 1),
+         "ObstacleTraverser-v1": (2, 4), "Carrier-v0": (1, 1), "Carrier-v1": (1, 4), "Pusher-v0": (1, 1)}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--world", default="Walker-v0", choices=sorted(START))
+    ap.add_argument("--steps", type=int, default=200, help="env steps of 30 substeps each")
+    ap.add_argument("--mode", default="fast", choices=sim.MODES)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the sinusoidal gait's phases")
+    args = ap.parse_args(argv)
+    n = int(np.isin(BODY, (3, 4)).sum())
+    phase = np.random.default_rng(args.seed).uniform(0, 2 * np.pi, n)
+    t = np.arange(args.steps)[:, None]
+    actions = 1.1 + 0.5 * np.sin(2 * np.pi * t / 20 + phase)
+    t0 = time.perf_counter()
+    r = sim.rollout(args.world, BODY, START[args.world], actions, mode=args.mode)
+    wall = time.perf_counter() - t0
+    k = 36                                           # this body's points come first
+    dx = r.positions[-1, 0, :k].mean() - r.positions[0, 0, :k].mean()
+    print(f"{args.world}, {args.mode} mode: {len(r.unstable)} steps in {wall:.1f} s "
+          f"(compile included); the robot's centre moved {dx:+.2f} voxels in x"
+          + ("; evogym's self-collision instability ended the rollout" if r.unstable.any() else ""))
+
+
+if __name__ == "__main__":
+    main()
