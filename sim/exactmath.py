@@ -152,7 +152,10 @@ def runtime_zero(consts: jax.Array) -> jax.Array:
     return one ^ jnp.int64(0x3FF0000000000000)
 
 
-def _opaque(x, zero):
+def opaque(x, zero):
+    """`x` unchanged but opaque to the compiler: its bits XOR a runtime zero (None: no-op)."""
+    if zero is None:
+        return x
     it = _OPAQUE_INT.get(jnp.dtype(x.dtype))
     if it is None:
         return x
@@ -224,7 +227,7 @@ def _eval(jaxpr, consts, args, zero):
             if not e.primitive.multiple_results:
                 outs = [outs]
             if name in _PRODUCTS:
-                outs = [_opaque(o, zero) for o in outs]
+                outs = [opaque(o, zero) for o in outs]
         for v, x in zip(e.outvars, outs):
             if not isinstance(v, jcore.DropVar):
                 env[v] = x

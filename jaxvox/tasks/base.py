@@ -1,0 +1,126 @@
+"""The task interface: what a task adds on top of the simulator (spec §6).
+
+A task is a frozen (hashable, static) description plus three pure functions over padded
+arrays:
+
+* `init_state(key, tparams) -> tstate` at reset (task-specific episode data, e.g. goals);
+* `observe(ctx, pos, vel, tstate) -> obs` from the post-step snapshot, padded to
+  `obs_size(R)`: `head` values, then the robot's relative positions (R x's, R y's), then `tail`
+  values, so that dropping the padded points gives evogym's vector in evogym's order;
+* `reward(ctx, pre, post, unstable, tstate) -> (reward, terminated, tstate)` from the snapshots
+  before and after the step (after an unstable step they are equal: evogym's repeated
+  snapshot), including the -3 and termination on instability and the success bonus.
+
+`ctx` (`Ctx`) bundles what the functions need of the env params: the model, the runtime
+constants and the task's own parameters.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import sim
+
+from . import common as cm
+
+
+@struct.dataclass
+class Ctx:
+    model: sim.Model
+    consts: cm.Consts
+    task: Any                  # the task's own params pytree (None for most tasks)
+    zero: Any = None           # () int64 runtime zero for `common.mul` (None: plain products)
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    name: str                          # gym id, also the shipped world's name
+    robot_pos: tuple                   # (x, y) grid cell of the robot's bottom-left corner
+    max_episode_steps: int
+    head: int                          # values before the relative positions
+    tail: int                          # values after them
+
+    # --- sizes ----------------------------------------------------------------------------
+    def obs_size(self, robot_points: int) -> int:
+        return self.head + 2 * robot_points + self.tail
+
+    def obs_mask(self, robot_points: int, n: int) -> np.ndarray:
+        """(obs_size,) bool: True at the entries evogym's observation has."""
+        pts = np.arange(robot_points) < n
+        return np.concatenate([np.ones(self.head, bool), pts, pts, np.ones(self.tail, bool)])
+
+    def evogym_obs_dim(self, n: int) -> int:
+        return self.head + 2 * n + self.tail
+
+    # --- per-body and per-episode data ------------------------------------------------------
+    def task_params(self, goals=None):
+        if goals is not None:
+            raise ValueError(f"{self.name} has no goals")
+        return None
+
+    def init_state(self, key: jax.Array, tparams):
+        return None
+
+    # --- evogym's quantities -----------------------------------------------------------------
+    @staticmethod
+    def robot(ctx: Ctx, x: jax.Array) -> jax.Array:
+        return x[: ctx.model.robot_point_capacity]
+
+    @staticmethod
+    def object_slice(ctx: Ctx, name: str):
+        for k, (o, start, count) in enumerate(ctx.model.objects):
+            if o == name:
+                return k, start, count
+        raise KeyError(name)
+
+    def robot_com(self, ctx: Ctx, pos: jax.Array) -> jax.Array:
+        """`np.mean(object_pos_at_time(t, 'robot'), 1)`: mean of the (p/0.1)*0.1 points."""
+        q = cm.round_trip(self.robot(ctx, pos), self.robot(ctx, ctx.consts.tenth), ctx.zero)
+        return cm.seq_mean(q, ctx.consts.n_robot, ctx.model.n_robot_points)
+
+    def object_com(self, ctx: Ctx, x: jax.Array, name: str) -> jax.Array:
+        """`np.mean(object_{pos,vel}_at_time(t, name), 1)` of a non-robot object."""
+        k, s, c = self.object_slice(ctx, name)
+        q = cm.round_trip(x[s:s + c], ctx.consts.tenth[s:s + c], ctx.zero)
+        return cm.seq_mean(q, ctx.consts.n_objects[k])
+
+    def robot_vox(self, ctx: Ctx, x: jax.Array) -> jax.Array:
+        return cm.to_voxels(self.robot(ctx, x), self.robot(ctx, ctx.consts.tenth))
+
+    def vel_com_obs(self, ctx: Ctx, vel: jax.Array) -> jax.Array:
+        return cm.vel_com(self.robot_vox(ctx, vel), ctx.consts.n_robot, ctx.model.n_robot_points)
+
+    def rel_pos_obs(self, ctx: Ctx, pos: jax.Array) -> jax.Array:
+        return cm.relative_pos(self.robot_vox(ctx, pos), ctx.consts.n_robot,
+                               ctx.model.n_robot_points)
+
+    def ort_obs(self, ctx: Ctx, pos: jax.Array) -> jax.Array:
+        return cm.orientation(self.robot(ctx, pos), self.robot(ctx, ctx.model.pos0),
+                              ctx.consts.n_robot, ctx.model.n_robot_points, ctx.zero)[None]
+
+    # --- to be provided by each task ----------------------------------------------------------
+    def observe(self, ctx: Ctx, pos, vel, tstate) -> jax.Array:
+        raise NotImplementedError
+
+    def reward(self, ctx: Ctx, pre, post, unstable, tstate):
+        raise NotImplementedError
+
+
+def mul(ctx: Ctx, a, b):
+    """A product that feeds a sum (never contracted into an FMA)."""
+    return cm.mul(a, b, ctx.zero)
+
+
+def unstable_penalty(reward, unstable):
+    """`if done: reward -= 3.0` (spec §6)."""
+    return jnp.where(unstable, reward - 3.0, reward)
+
+
+def bonus(reward, cond, value):
+    """`if cond: done = True; reward += value`."""
+    return jnp.where(cond, reward + value, reward)

@@ -1,0 +1,35 @@
+"""Walker-v0 (`walk.WalkingFlat`) and BridgeWalker-v0 (`walk.SoftBridge`), spec §7.1-§7.2."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from .base import Task, bonus, unstable_penalty
+from .common import VOXEL
+
+
+@dataclasses.dataclass(frozen=True)
+class WalkerTask(Task):
+    """obs `[vel_com(2), (ort(1)), rel_pos(2n)]`; reward `com_x(post) - com_x(pre)`; -3 and
+    terminated when unstable; terminated and `+1` once `com_x(post) > goal_x * 0.1`."""
+    goal_x: int = 99
+    with_ort: bool = False
+
+    def observe(self, ctx, pos, vel, tstate):
+        parts = [self.vel_com_obs(ctx, vel)]
+        if self.with_ort:
+            parts.append(self.ort_obs(ctx, pos))
+        parts.append(self.rel_pos_obs(ctx, pos))
+        return jnp.concatenate(parts)
+
+    def reward(self, ctx, pre, post, unstable, tstate):
+        c1, c2 = self.robot_com(ctx, pre), self.robot_com(ctx, post)
+        r = unstable_penalty(c2[0] - c1[0], unstable)
+        win = c2[0] > self.goal_x * VOXEL
+        return bonus(r, win, 1.0), unstable | win, tstate
+
+
+WALKER = WalkerTask("Walker-v0", (1, 1), 500, head=2, tail=0, goal_x=99)
+BRIDGE_WALKER = WalkerTask("BridgeWalker-v0", (2, 5), 500, head=3, tail=0, goal_x=60,
+                           with_ort=True)
