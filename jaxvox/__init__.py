@@ -19,3 +19,8 @@ from .wrappers import AutoReset, TimeLimit  # noqa: E402
 
 __all__ = ["make", "Env", "EnvParams", "EnvState", "stack_params", "rollout", "rollouts",
            "Rollout", "TASK_NAMES", "tasks", "TimeLimit", "AutoReset"]
+
+# gymnasium ids "jaxvox/<Task>" (jaxvox.gym_env; rendering imports nothing until used)
+from .gym_env import register_envs as _register_envs  # noqa: E402
+
+_register_envs()
