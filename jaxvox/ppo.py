@@ -1,0 +1,393 @@
+"""PPO of the paper's code (spec §4) for a batch of different bodies of one task, one program.
+
+    cfg = ppo.PPOConfig(task="Walker-v0")                 # frozen; paper defaults
+    bodies = ppo.make_bodies(cfg, [body_a, body_b])       # host side: env params + slot layouts
+    train = jax.jit(ppo.make_train(cfg))                  # pure; jit at the top
+    res = train(jax.random.key(1), bodies)                # TrainResult, leading axis = body
+    res.fitness                                           # (B,) best evaluation return
+
+As purejaxrl's `make_train`, but with the pieces (`rollout`, `update`, `evaluate`) as
+functions of one body that the trainer `vmap`s over bodies and `lax.scan`s over updates.
+Per body: `num_envs` auto-resetting envs x `num_steps` per update, `update_epochs` x
+`num_minibatches` clipped-PPO steps (value loss clipped too), advantages normalised over the
+update's batch (std + 1e-5, torch's ddof 1), Adam with ikostrikov's linear decay towards
+`lr_horizon` updates, global-norm clipping, SB3 VecNormalize observation and reward
+normalisation (`ppo_core`, their own state). Time-limit ends count as terminal unless
+`timeout_terminal=False` (then the value of the final observation is bootstrapped).
+
+Evaluation (spec §4.2-§4.4): after update j when j % eval_interval == 0 or j is the last update,
+provided at least `eval_min_episodes` training episodes have finished: one deterministic
+episode (Gaussian mean) in a fresh env, observation statistics frozen, raw env return. The
+fitness is the best evaluation return; `TrainResult.best_params` / `best_obs_stats` keep the
+network and observation statistics of that evaluation (what children inherit).
+
+`key` is one key (body i then uses `fold_in(key, i)`) or a (B,) batch of keys, one per body;
+with per-body keys, training a body in a batch gives the same result as training it alone.
+`init_params` (optional, batched like `TrainResult.best_params`) replaces the fresh network,
+e.g. an inherited one; the normalisers, Adam and the schedule always start fresh (spec §3.3).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from . import ppo_core as core
+from . import policy as pol
+from .env import EnvParams, make, stack_params
+from .wrappers import AutoReset, TimeLimit
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    task: str = "Walker-v0"
+    mode: str = "fast"                     # env mode ("fast" or "exact")
+    max_episode_steps: int | None = None   # None: the task's (500 / 1000)
+    # rollout
+    num_envs: int = 4
+    num_steps: int = 128
+    num_updates: int = 1001                # updates j = 0 .. 1000 (spec §4.1)
+    # PPO
+    update_epochs: int = 4
+    num_minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.1
+    vf_clip: float | None = 0.1            # None: unclipped value loss
+    vf_coef: float = 0.5
+    ent_coef: float = 0.01
+    max_grad_norm: float = 0.5
+    lr: float = 2.5e-4
+    adam_eps: float = 1e-5
+    anneal_lr: bool = True
+    lr_horizon: int = int(1e7) // 128 // 4  # 19531 updates: the paper's schedule denominator
+    adv_eps: float = 1e-5
+    adv_ddof: int = 1
+    timeout_terminal: bool = True          # use_proper_time_limits=False
+    # normalisation (SB3 VecNormalize)
+    norm_obs: bool = True
+    norm_reward: bool = True
+    norm_clip: float = 10.0
+    norm_eps: float = 1e-8
+    # network
+    hidden: int = 64
+    hidden_gain: float = math.sqrt(2.0)
+    mean_gain: float = 1.0
+    value_gain: float = math.sqrt(2.0)     # ikostrikov MLPBase critic_linear uses init_ (sqrt 2)
+    # evaluation
+    eval_interval: int = 50
+    eval_min_episodes: int = 2
+    # progress: called on the host at every evaluation point with
+    # (update, eval_returns (B,), fitness (B,)); None: silent
+    progress: Callable | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    def eval_updates(self) -> np.ndarray:
+        """Update indices after which an evaluation runs (if enough episodes finished)."""
+        j = set(range(0, self.num_updates, self.eval_interval)) | {self.num_updates - 1}
+        return np.array(sorted(j), np.int32)
+
+
+@struct.dataclass
+class Bodies:
+    """A batch of bodies of one task (leading axis = body)."""
+    env: EnvParams
+    layout: pol.Layout
+
+
+def make_bodies(cfg: PPOConfig, bodies) -> Bodies:
+    """Host side: padded env params and policy slot layouts of `bodies`, stacked."""
+    env = make(cfg.task, cfg.mode)
+    return Bodies(env=stack_params([env.params(b) for b in bodies]),
+                  layout=pol.stack_layouts([pol.body_layout(env, b) for b in bodies]))
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array        # (E, I) float32 normalised policy input slots
+    action: jax.Array     # (E, A) float32 sampled (unclipped) action slots
+    logp: jax.Array       # (E,) float32
+    value: jax.Array      # (E,) float32
+    reward: jax.Array     # (E,) float32 normalised (+ bootstrap at truncation if asked)
+    done: jax.Array       # (E,) bool episode ended with this transition (for GAE)
+
+
+@struct.dataclass
+class BodyState:
+    """Training state of one body (fields gain a leading body axis under vmap)."""
+    params: Any                   # flax variables of pol.ActorCritic
+    opt_state: Any
+    obs_stats: core.RunningStats  # (I,) float64
+    rew_state: core.RewardNormState
+    env_state: Any                # (E,) env states
+    nobs: jax.Array               # (E, I) float32 current normalised observation
+    ep_ret: jax.Array             # (E,) float64 raw return of the running episodes
+    episodes: jax.Array           # () int32 finished training episodes
+    last_ep_ret: jax.Array        # () float64 mean raw return of the last finished episodes
+    key: jax.Array
+    # best evaluation so far
+    best_return: jax.Array        # () float64, -inf before the first evaluation
+    best_update: jax.Array        # () int32, -1 before the first evaluation
+    best_params: Any
+    best_obs_stats: core.RunningStats
+
+
+@struct.dataclass
+class UpdateMetrics:
+    policy_loss: jax.Array
+    value_loss: jax.Array
+    entropy: jax.Array
+    approx_kl: jax.Array
+    clip_frac: jax.Array
+    episodes: jax.Array           # finished training episodes so far
+    last_ep_ret: jax.Array        # mean raw return of the last finished training episodes
+
+
+@struct.dataclass
+class TrainResult:
+    fitness: jax.Array            # (B,) best evaluation return (-inf: never evaluated)
+    best_update: jax.Array        # (B,) update of that evaluation (-1: none)
+    best_params: Any              # network variables at the best evaluation
+    best_obs_stats: core.RunningStats
+    eval_returns: jax.Array       # (B, n_evals) returns (nan where the evaluation was skipped)
+    eval_updates: jax.Array       # (n_evals,) update index of each evaluation point
+    final_params: Any             # network after the last update
+    final_obs_stats: core.RunningStats
+    metrics: UpdateMetrics        # fields (B, num_updates)
+
+
+def network(cfg: PPOConfig) -> pol.ActorCritic:
+    return pol.ActorCritic(hidden=cfg.hidden, hidden_gain=cfg.hidden_gain,
+                           mean_gain=cfg.mean_gain, value_gain=cfg.value_gain)
+
+
+def optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    steps = cfg.update_epochs * cfg.num_minibatches
+    lr = (core.linear_decay(cfg.lr, cfg.lr_horizon, steps_per_update=steps)
+          if cfg.anneal_lr else cfg.lr)
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                       optax.adam(lr, eps=cfg.adam_eps))
+
+
+def make_train(cfg: PPOConfig):
+    """`train(key, bodies: Bodies, init_params=None) -> TrainResult` (pure; jit at the top)."""
+    if cfg.batch_size % cfg.num_minibatches:
+        raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
+    base = TimeLimit(make(cfg.task, cfg.mode), cfg.max_episode_steps)
+    env = AutoReset(base)
+    T_eval = base.max_episode_steps
+    net = network(cfg)
+    tx = optimizer(cfg)
+    E = cfg.num_envs
+
+    def apply(params, x, layout):
+        return net.apply(params, x, layout)
+
+    def normalise(stats, slots, layout):
+        if not cfg.norm_obs:
+            return jnp.where(layout.in_mask, slots, 0.0).astype(jnp.float32)
+        return core.normalize_obs(stats, slots, cfg.norm_clip, cfg.norm_eps,
+                                  mask=layout.in_mask).astype(jnp.float32)
+
+    # --- one body ---------------------------------------------------------------------------
+    def init_body(key, ep: EnvParams, layout, params=None) -> BodyState:
+        k_net, k_env, key = jax.random.split(key, 3)
+        if params is None:
+            params = pol.init_params(net, k_net, layout)
+        obs, env_state = jax.vmap(env.reset, (0, None))(jax.random.split(k_env, E), ep)
+        slots = pol.obs_to_slots(obs, layout)
+        stats = core.stats_init(slots.shape[-1], slots.dtype)
+        if cfg.norm_obs:                           # VecNormalize.reset updates the statistics
+            stats = core.stats_update(stats, slots, mask=layout.in_mask)
+        return BodyState(
+            params=params, opt_state=tx.init(params), obs_stats=stats,
+            rew_state=core.reward_norm_init(E, obs.dtype), env_state=env_state,
+            nobs=normalise(stats, slots, layout), ep_ret=jnp.zeros(E, obs.dtype),
+            episodes=jnp.zeros((), jnp.int32), last_ep_ret=jnp.zeros((), obs.dtype), key=key,
+            best_return=jnp.asarray(-jnp.inf, obs.dtype), best_update=jnp.asarray(-1, jnp.int32),
+            best_params=params, best_obs_stats=stats)
+
+    def rollout(s: BodyState, ep: EnvParams, layout):
+        mask = layout.out_mask
+
+        def step(s: BodyState, _):
+            key, k_act, k_env = jax.random.split(s.key, 3)
+            obs_t = s.nobs                                                   # acting observation
+            mean, log_std, value = apply(s.params, obs_t, layout)          # (E, A), (A,), (E,)
+            action = core.masked_gaussian_sample(k_act, mean, log_std, mask)
+            logp = core.masked_gaussian_logp(action, mean, log_std, mask)
+            env_action = pol.slots_to_action(action, layout).astype(s.ep_ret.dtype)
+            obs, env_state, reward, term, trunc, info = jax.vmap(
+                env.step, (0, 0, 0, None))(jax.random.split(k_env, E), s.env_state,
+                                           env_action, ep)
+            done = term | trunc
+            slots = pol.obs_to_slots(obs, layout)
+            stats = s.obs_stats
+            if cfg.norm_obs:
+                stats = core.stats_update(stats, slots, mask=layout.in_mask)
+            nobs = normalise(stats, slots, layout)
+            rew_state, r = s.rew_state, reward
+            if cfg.norm_reward:
+                rew_state, r = core.reward_norm_update(rew_state, reward, done, cfg.gamma,
+                                                       cfg.norm_clip, cfg.norm_eps)
+            r = r.astype(jnp.float32)
+            if not cfg.timeout_terminal:           # bootstrap V(final obs) through time limits
+                fin = normalise(stats, pol.obs_to_slots(info["final_obs"], layout), layout)
+                _, _, v_fin = apply(s.params, fin, layout)
+                r = r + jnp.where(trunc & ~term, cfg.gamma * v_fin, 0.0).astype(jnp.float32)
+            ep_ret = s.ep_ret + reward
+            n_done = jnp.sum(done)
+            fin_mean = jnp.sum(jnp.where(done, ep_ret, 0.0)) / jnp.maximum(n_done, 1)
+            s = s.replace(
+                env_state=env_state, nobs=nobs, obs_stats=stats, rew_state=rew_state,
+                ep_ret=jnp.where(done, 0.0, ep_ret), episodes=s.episodes + n_done.astype(jnp.int32),
+                last_ep_ret=jnp.where(n_done > 0, fin_mean, s.last_ep_ret), key=key)
+            return s, Transition(obs=obs_t, action=action, logp=logp, value=value,
+                                 reward=r, done=done)
+
+        s, traj = jax.lax.scan(step, s, None, length=cfg.num_steps)
+        return s, traj
+
+    def loss_fn(params, layout, mb):
+        mean, log_std, value = apply(params, mb["obs"], layout)
+        logp = core.masked_gaussian_logp(mb["action"], mean, log_std, layout.out_mask)
+        ent = core.masked_gaussian_entropy(log_std, layout.out_mask)
+        terms = core.ppo_loss_terms(logp, mb["logp"], mb["adv"], value, mb["value"], mb["ret"],
+                                    jnp.broadcast_to(ent, logp.shape), cfg.clip_eps, cfg.vf_clip)
+        loss = terms.policy_loss + cfg.vf_coef * terms.value_loss - cfg.ent_coef * terms.entropy
+        return loss, terms
+
+    grad_fn = jax.grad(loss_fn, has_aux=True)
+
+    def update(s: BodyState, ep: EnvParams, layout):
+        """One PPO update: rollout, GAE, `update_epochs` x `num_minibatches` steps."""
+        s, traj = rollout(s, ep, layout)
+        _, _, last_v = apply(s.params, s.nobs, layout)
+        adv, ret = core.gae(traj.reward, traj.value, traj.done, last_v, cfg.gamma,
+                            cfg.gae_lambda)
+        adv = core.normalize_advantages(adv, cfg.adv_eps, cfg.adv_ddof)
+        flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])
+        data = {"obs": flat(traj.obs), "action": flat(traj.action), "logp": flat(traj.logp),
+                "value": flat(traj.value), "ret": flat(ret.astype(jnp.float32)),
+                "adv": flat(adv.astype(jnp.float32))}
+
+        def epoch(carry, _):
+            params, opt_state, key = carry
+            key, k = jax.random.split(key)
+            perm = jax.random.permutation(k, cfg.batch_size)
+            mbs = jax.tree.map(
+                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size)
+                                          + x.shape[1:]), data)
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                grads, terms = grad_fn(params, layout, mb)
+                upd, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, upd), opt_state), terms
+
+            (params, opt_state), terms = jax.lax.scan(minibatch, (params, opt_state), mbs)
+            return (params, opt_state, key), terms
+
+        (params, opt_state, key), terms = jax.lax.scan(
+            epoch, (s.params, s.opt_state, s.key), None, length=cfg.update_epochs)
+        s = s.replace(params=params, opt_state=opt_state, key=key)
+        m = jax.tree.map(jnp.mean, terms)
+        return s, UpdateMetrics(policy_loss=m.policy_loss, value_loss=m.value_loss,
+                                entropy=m.entropy, approx_kl=m.approx_kl, clip_frac=m.clip_frac,
+                                episodes=s.episodes, last_ep_ret=s.last_ep_ret)
+
+    def evaluate(params, stats, ep: EnvParams, layout, key):
+        """Raw return of one deterministic episode (mean action), statistics frozen."""
+        obs, st = base.reset(key, ep)
+
+        def cond(c):
+            return ~c[3] & (c[4] < T_eval)
+
+        def body(c):
+            obs, st, ret, _, t = c
+            x = normalise(stats, pol.obs_to_slots(obs, layout), layout)
+            mean, _, _ = apply(params, x, layout)
+            a = pol.slots_to_action(mean, layout).astype(ret.dtype)
+            obs, st, r, term, trunc, _ = base.step(key, st, a, ep)
+            return obs, st, ret + r, term | trunc, t + 1
+
+        c = (obs, st, jnp.zeros((), obs.dtype), jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+        return jax.lax.while_loop(cond, body, c)[2]
+
+    def eval_point(s: BodyState, ep, layout, j):
+        key, k = jax.random.split(s.key)
+        ret = evaluate(s.params, s.obs_stats, ep, layout, k)
+        ok = s.episodes >= cfg.eval_min_episodes
+        better = ok & (ret > s.best_return)
+        pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)
+        s = s.replace(key=key, best_return=jnp.where(better, ret, s.best_return),
+                      best_update=jnp.where(better, j, s.best_update),
+                      best_params=pick(s.params, s.best_params),
+                      best_obs_stats=pick(s.obs_stats, s.best_obs_stats))
+        return s, jnp.where(ok, ret, jnp.nan)
+
+    # --- the batch ----------------------------------------------------------------------------
+    v_update = jax.vmap(update)
+    v_eval = jax.vmap(eval_point, (0, 0, 0, None))
+    evals = cfg.eval_updates()
+    is_eval = np.zeros(cfg.num_updates, bool)
+    is_eval[evals] = True
+
+    def train(key, bodies: Bodies, init_params=None) -> TrainResult:
+        B = bodies.layout.n_act.shape[0]
+        typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+        keys = key if key.ndim == (1 if typed else 2) else None
+        if keys is None:
+            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
+        if init_params is None:
+            s = jax.vmap(init_body)(keys, bodies.env, bodies.layout)
+        else:
+            s = jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params)
+        nan = jnp.full((B,), jnp.nan, s.best_return.dtype)
+
+        # one scan over updates, vmapped over bodies inside: the update index is not batched,
+        # so the evaluation is a real conditional (it only runs at evaluation points)
+        def one(s, xs):
+            j, ev = xs
+            s, m = v_update(s, bodies.env, bodies.layout)
+
+            def do_eval(s):
+                s, r = v_eval(s, bodies.env, bodies.layout, j)
+                if cfg.progress is not None:
+                    jax.debug.callback(cfg.progress, j, r, s.best_return, ordered=True)
+                return s, r
+
+            s, r = jax.lax.cond(ev, do_eval, lambda s: (s, nan), s)
+            return s, (m, r)
+
+        s, (metrics, rets) = jax.lax.scan(
+            one, s, (jnp.arange(cfg.num_updates, dtype=jnp.int32), jnp.asarray(is_eval)))
+        return TrainResult(
+            fitness=s.best_return, best_update=s.best_update, best_params=s.best_params,
+            best_obs_stats=s.best_obs_stats, eval_returns=rets[evals].T,
+            eval_updates=jnp.asarray(evals), final_params=s.params, final_obs_stats=s.obs_stats,
+            metrics=jax.tree.map(lambda x: x.T, metrics))
+
+    return train
+
+
+def policy_actions(cfg: PPOConfig, params, obs_stats, env_params: EnvParams, layout, obs):
+    """Deterministic env action (evogym order first) of one body for env observation `obs`."""
+    net = network(cfg)
+    slots = pol.obs_to_slots(obs, layout)
+    x = core.normalize_obs(obs_stats, slots, cfg.norm_clip, cfg.norm_eps, mask=layout.in_mask)
+    mean, _, _ = net.apply(params, x.astype(jnp.float32), layout)
+    return pol.slots_to_action(mean, layout)
