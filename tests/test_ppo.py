@@ -14,7 +14,7 @@ import pytest
 
 import jaxvox
 from jaxvox import policy as pol
-from jaxvox import ppo, ppo_core
+from jaxvox import ppo
 
 WALKER_BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
                         [3, 3, 0, 3, 3]])
