@@ -76,16 +76,22 @@ def _counted(name, task, mode, fn):
     return wrapped
 
 
+def _keyed_reset(env):
+    """reset(key, params) -> (next key, obs, state): the env's reset on a split of `key`."""
+    def reset(key, params):
+        key, sub = jax.random.split(key)
+        obs, st = env.reset(sub, params)
+        return key, obs, st
+    return reset
+
+
 def _single_fns(task: str, mode: str):
     """jitted (reset, step) of one env, cached per (task, mode)."""
     k = (task, mode, "single")
     if k not in _CACHE:
         env = make(task, mode)
 
-        def reset(key, params):
-            key, sub = jax.random.split(key)
-            obs, st = env.reset(sub, params)
-            return key, obs, st
+        reset = _keyed_reset(env)
 
         def step(state, action, params):
             obs, st, r, term, _, info = env.step(jax.random.PRNGKey(0), state, action, params)
@@ -102,10 +108,7 @@ def _vector_fns(task: str, mode: str, autoreset: AutoresetMode):
     if k not in _CACHE:
         env = make(task, mode)
 
-        def reset_one(key, params):
-            key, sub = jax.random.split(key)
-            obs, st = env.reset(sub, params)
-            return key, obs, st
+        reset_one = _keyed_reset(env)
 
         def step_one(key, state, steps, action, params, needs_reset, max_steps):
             obs_s, st_s, r, term, _, info = env.step(jax.random.PRNGKey(0), state, action,
