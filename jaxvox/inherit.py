@@ -316,6 +316,7 @@ def apply(tables: Tables, parent_params, fresh_params):
     children's fresh params (leading axis B): one gather + select per leaf, vmapped over
     the children. Jit it; the tables of every generation of a task share one trace."""
     _check(tables, parent_params, fresh_params)
+    parent_params = jax.tree.map(jnp.asarray, parent_params)
 
     def one(t, fresh):
         ia = jnp.maximum(t.parent_idx[0], 0)
@@ -354,6 +355,7 @@ def apply_obs_stats(tables: Tables, parent_stats, fresh_stats):
         raise ValueError(f"statistics of {parent_stats.mean.shape[-1]} / "
                          f"{fresh_stats.mean.shape[-1]} slots, the tables (task "
                          f"{tables.task!r}) need {I}")
+    parent_stats = jax.tree.map(jnp.asarray, parent_stats)
 
     def one(t, fresh):
         ia = jnp.maximum(t.parent_idx[0], 0)
