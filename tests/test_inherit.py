@@ -273,6 +273,22 @@ def test_mutation_matches_unpadded_reference_and_heads_tails(task):
     if t.head == 6:                                   # the box inputs, by hand
         np.testing.assert_array_equal(P(cp)["actor_0"]["kernel"][2:6],
                                       P(pp)["actor_0"]["kernel"][2:6])
+    # crossover child: every head and tail row is its own index of one of the two parents
+    while True:
+        a, b = structure.sample_body(rng), structure.sample_body(rng)
+        axis, mid = int(rng.integers(2)), int(rng.integers(1, 5))
+        child = structure.crossover_at(a, b, axis, mid)
+        if structure.is_valid(child):
+            break
+    pps = [trained_like(50 + j, task, x) for j, x in enumerate((a, b))]
+    tab = inherit.build_tables(task, child[None], np.stack([a, b]), [[0, 1]], [[axis, mid]],
+                               rng)
+    cp = at(apply_jit(tab, stack(pps), stack([trained_like(60, task, child)])), 0)
+    for name in ("actor_0", "critic_0"):
+        for j in ends:
+            hit = [np.array_equal(P(cp)[name]["kernel"][j], P(q)[name]["kernel"][j])
+                   for q in pps]
+            assert sum(hit) == 1, (name, j)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -312,7 +328,7 @@ def crossover_case():
 def test_crossover_every_slot_from_the_expected_parent(crossover_case):
     kids, parents, pidx, cuts, pps, out, _ = crossover_case
     head = env_of(WALK).task.head
-    seen = {"only": 0, "tie": [0, 0], "fallback": 0, "tower_split": 0}
+    seen = {"only": 0, "tie": [0, 0], "fallback": 0, "tower_split": 0, "head": [0, 0]}
     for b, child in enumerate(kids):
         (i1, i2), (axis, mid) = pidx[b], cuts[b]
         par = (P(pps[i1]), P(pps[i2]))
@@ -345,10 +361,11 @@ def test_crossover_every_slot_from_the_expected_parent(crossover_case):
                         seen["only"] += 1
                     srcs.append(s)
                 seen["tower_split"] += srcs[0] != srcs[1]
-        for j in range(head):                        # head: either parent, same index
+        for j in range(head):                        # head: a random parent, same index
             for name in ("actor_0", "critic_0"):
-                assert any(np.array_equal(cp[name]["kernel"][j], p[name]["kernel"][j])
-                           for p in par)
+                hit = [np.array_equal(cp[name]["kernel"][j], p[name]["kernel"][j]) for p in par]
+                assert sum(hit) == 1
+                seen["head"][hit.index(True)] += 1
         for (r, c) in pol.actuator_cells(child):      # actuators: the voxel's side
             s = 0 if (r, c)[axis] < mid else 1
             a = r * 5 + c
@@ -358,6 +375,7 @@ def test_crossover_every_slot_from_the_expected_parent(crossover_case):
             assert cp["log_std"][a] == par[s]["log_std"][a]
     # the case mix this generation exercises
     assert seen["only"] > 0 and min(seen["tie"]) > 0 and seen["tower_split"] > 0
+    assert min(seen["head"]) > 0
     assert seen["fallback"] > 0
 
 
