@@ -86,6 +86,8 @@ class PPOConfig:
     # progress: called on the host at every evaluation point with
     # (update, eval_returns (B,), fitness (B,)); None: silent
     progress: Callable | None = None
+    # called on the host after every update with the update index; None: silent
+    on_update: Callable | None = None
 
     @property
     def batch_size(self) -> int:
@@ -333,6 +335,9 @@ def make_train(cfg: PPOConfig):
         ok = s.episodes >= cfg.eval_min_episodes
         better = ok & (ret > s.best_return)
         pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)
+        # the key moves on only where the evaluation counts, so a body's result does not
+        # depend on whether other bodies of its batch made this evaluation point run
+        key = jax.tree.map(lambda a, b: jnp.where(ok, a, b), key, s.key)
         s = s.replace(key=key, best_return=jnp.where(better, ret, s.best_return),
                       best_update=jnp.where(better, j, s.best_update),
                       best_params=pick(s.params, s.best_params),
@@ -363,6 +368,8 @@ def make_train(cfg: PPOConfig):
         def one(s, xs):
             j, ev = xs
             s, m = v_update(s, bodies.env, bodies.layout)
+            if cfg.on_update is not None:
+                jax.debug.callback(cfg.on_update, j, ordered=True)
 
             def do_eval(s):
                 s, r = v_eval(s, bodies.env, bodies.layout, j)
@@ -370,7 +377,9 @@ def make_train(cfg: PPOConfig):
                     jax.debug.callback(cfg.progress, j, r, s.best_return, ordered=True)
                 return s, r
 
-            s, r = jax.lax.cond(ev, do_eval, lambda s: (s, nan), s)
+            # skip the episode entirely where no body may be evaluated yet (e.g. update 0)
+            ready = ev & jnp.any(s.episodes >= cfg.eval_min_episodes)
+            s, r = jax.lax.cond(ready, do_eval, lambda s: (s, nan), s)
             return s, (m, r)
 
         s, (metrics, rets) = jax.lax.scan(

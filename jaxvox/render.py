@@ -137,4 +137,42 @@ def render_frame(lay: Layout, pos, width: int = 512, height: int = 256,
     return img
 
 
-__all__ = ["Layout", "layout", "render_frame", "COLORS", "BACKGROUND"]
+def main(argv=None) -> int:
+    """`python -m jaxvox.render RUN [--robot GEN/ID] [--out FILE.gif]`."""
+    import argparse
+    import sys
+    from pathlib import Path
+
+    from . import replay
+    from .runfolder import RunFolderError
+    p = argparse.ArgumentParser(prog="python -m jaxvox.render",
+                                description="Render a trained robot of a run folder as a GIF "
+                                            "(one deterministic episode, no OpenGL).")
+    p.add_argument("run", help="run folder of python -m jaxvox.evolve")
+    p.add_argument("--robot", default=None, metavar="GEN/ID",
+                   help="e.g. 3/12 for gen_03/id_12 (default: the fittest robot)")
+    p.add_argument("--out", default=None, help="GIF path (default RUN/gen_GG-id_II.gif)")
+    p.add_argument("--every", type=int, default=4, help="draw every N-th env step")
+    ns = p.parse_args(argv)
+    run = Path(ns.run)
+    try:
+        if ns.robot is None:
+            gen, slot = replay.best_robot(run)
+        else:
+            try:
+                gen, slot = (int(x) for x in ns.robot.split("/"))
+            except ValueError:
+                p.error(f"--robot must be GEN/ID, e.g. 3/12, got {ns.robot!r}")
+        out = Path(ns.out) if ns.out else run / f"gen_{gen:02d}-id_{slot:02d}.gif"
+        ret = replay.robot_gif(run, gen, slot, out, every=ns.every)
+    except RunFolderError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} (robot gen {gen} id {slot}, episode return {ret:.4f})")
+    return 0
+
+
+__all__ = ["Layout", "layout", "render_frame", "COLORS", "BACKGROUND", "main"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())
