@@ -80,13 +80,15 @@ class Env:
         return ROBOT_SIZE[0] * ROBOT_SIZE[1]
 
     # --- per body ---------------------------------------------------------------------------
-    def params(self, body, connections=None, goals=None) -> EnvParams:
+    def params(self, body, connections=None, goals=None, **episode) -> EnvParams:
         """Padded params of `body` ((h, w) ints, row 0 = top, h, w <= 5).
 
         `goals` (BidirectionalWalker-v0 only): goal x's (grid cells) that every reset then uses
         instead of drawing new ones, e.g. the list evogym drew, to replay an evogym episode.
+        `episode`: other randomised episode data to replay instead of drawing it at reset
+        (Catcher-v0: `offset=(dx, dy)`, evogym's package and peg offset).
         """
-        model = sim.build(self.task.name, body, self.task.robot_pos, connections, ROBOT_SIZE)
+        model = sim.build(self.task.world, body, self.task.robot_pos, connections, ROBOT_SIZE)
         R = model.robot_point_capacity
         assert R == self.robot_point_capacity and model.action_capacity == self.action_size
         n = int(model.n_robot_points)
@@ -100,7 +102,7 @@ class Env:
             model=model, consts=consts,
             obs_mask=jnp.asarray(self.task.obs_mask(R, n)),
             action_mask=jnp.arange(self.action_size) < int(model.n_actuators),
-            task=self.task.task_params(goals))
+            task=self.task.task_params(goals, **episode))
 
     def unpad_obs(self, obs, params: EnvParams) -> np.ndarray:
         """evogym's observation vector (evogym order, length obs_dim of the body) from `obs`.
@@ -121,24 +123,28 @@ class Env:
         return out
 
     # --- the functional API ----------------------------------------------------------------
-    def _ctx(self, params: EnvParams) -> Ctx:
+    def _ctx(self, params: EnvParams, tstate=None) -> Ctx:
         # the task layer is cheap: keep its products unfused in both modes, so that only the
         # physics differs between fast and exact (the orientation at rest, for one, jumps by
         # ~1e-4 when a rounding pushes a cosine past 1)
-        return Ctx(model=params.model, consts=params.consts, task=params.task,
-                   zero=params.consts.zero)
+        return Ctx(model=self.model(params, tstate), consts=params.consts, task=params.task,
+                   zero=params.consts.zero, exact=self.mode == "exact")
+
+    def model(self, params: EnvParams, tstate=None) -> sim.Model:
+        """The simulator model of an episode (objects some tasks place at reset, e.g. Catcher-v0)."""
+        return self.task.episode_model(params.model, tstate)
 
     def reset(self, key: jax.Array, params: EnvParams):
         """(obs, state) at t = 0 (evogym's `reset()`); the key draws the episode's goals."""
-        st = sim.init(params.model)
         ts = self.task.init_state(key, params.task)
-        obs = self.task.observe(self._ctx(params), st.snap_pos, st.snap_vel, ts)
+        st = sim.init(self.model(params, ts))
+        obs = self.task.observe(self._ctx(params, ts), st.snap_pos, st.snap_vel, ts)
         return obs, EnvState(sim=st, task=ts)
 
     def transition(self, params: EnvParams, tstate, pre_pos, post_pos, post_vel, unstable):
         """The task layer alone: (obs, reward, terminated, tstate) from the snapshots before and
         after one step (evogym's `step` after `EvoGymBase.step` returned `unstable`)."""
-        ctx = self._ctx(params)
+        ctx = self._ctx(params, tstate)
         obs = self.task.observe(ctx, post_pos, post_vel, tstate)
         reward, terminated, tstate = self.task.reward(ctx, pre_pos, post_pos, unstable, tstate)
         return obs, reward, terminated, tstate
@@ -151,7 +157,7 @@ class Env:
         """
         del key                       # the step is deterministic
         pre = state.sim.snap_pos
-        st, unstable = sim.step(params.model, state.sim, action, self.mode)
+        st, unstable = sim.step(self.model(params, state.task), state.sim, action, self.mode)
         obs, reward, terminated, ts = self.transition(params, state.task, pre, st.snap_pos,
                                                       st.snap_vel, unstable)
         info = {"unstable": unstable, "overflow": st.overflow}

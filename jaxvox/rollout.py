@@ -67,8 +67,8 @@ def _finish(env: Env, params: EnvParams, out) -> Rollout:
                    terminated=term[:T], unstable=bad[:T], goals=goals, overflow=bool(overflow))
 
 
-def _inputs(env: Env, body, actions, goals, connections):
-    params = env.params(body, connections, goals)
+def _inputs(env: Env, body, actions, goals, connections, episode=None):
+    params = env.params(body, connections, goals, **(episode or {}))
     acts = np.asarray(actions, dtype=np.float64)
     if acts.ndim != 2 or not np.all(np.isfinite(acts)):
         raise ValueError(f"actions must be a finite (T, n_actuators) array, got {acts.shape}")
@@ -76,31 +76,35 @@ def _inputs(env: Env, body, actions, goals, connections):
 
 
 def rollout(task: str, body, actions, mode: str = "fast", goals=None, key=None,
-            connections=None) -> Rollout:
+            connections=None, episode=None) -> Rollout:
     """One episode of `task` for `body` under `actions` (T, n_actuators), evogym order.
 
     `goals` (BidirectionalWalker-v0): replay these goal x's, else they are drawn from `key`
-    (default PRNGKey(0)). Exact mode is bit-identical to evogym on an x86-64 CPU (slow).
+    (default PRNGKey(0)). `episode`: other episode data to replay (`Env.params` keywords, e.g.
+    Catcher-v0's `{"offset": (dx, dy)}`). Exact mode is bit-identical to evogym on an x86-64
+    CPU (slow).
     """
     env = make(task, mode)
-    params, acts = _inputs(env, body, actions, goals, connections)
+    params, acts = _inputs(env, body, actions, goals, connections, episode)
     key = jax.random.PRNGKey(0) if key is None else key
     out = jax.device_get(_compiled(env, False)(params, key, jnp.asarray(acts)))
     return _finish(env, params, out)
 
 
 def rollouts(task: str, bodies, actions, mode: str = "fast", goals=None, keys=None,
-             connections=None) -> list[Rollout]:
+             connections=None, episodes=None) -> list[Rollout]:
     """`rollout` for several bodies of one task at once (one vmapped, jitted program).
 
-    `actions`: one (T, n_actuators_i) array per body, the same T for all. `goals`, `keys` and
-    `connections`: None or one entry per body.
+    `actions`: one (T, n_actuators_i) array per body, the same T for all. `goals`, `keys`,
+    `connections` and `episodes`: None or one entry per body.
     """
     env = make(task, mode)
     B = len(bodies)
     goals = [None] * B if goals is None else list(goals)
     connections = [None] * B if connections is None else list(connections)
-    ins = [_inputs(env, b, a, g, c) for b, a, g, c in zip(bodies, actions, goals, connections)]
+    episodes = [None] * B if episodes is None else list(episodes)
+    ins = [_inputs(env, b, a, g, c, e)
+           for b, a, g, c, e in zip(bodies, actions, goals, connections, episodes)]
     if len({a.shape[0] for _, a in ins}) != 1:
         raise ValueError("all bodies need the same number of steps")
     plist = [p for p, _ in ins]

@@ -42,16 +42,77 @@ class World:
     objects: tuple[WorldObject, ...]   # terrain objects, JSON order
 
 
-def world_names() -> list[str]:
+def _file_names() -> list[str]:
     files = resources.files("sim").joinpath("worlds")
     return sorted(f.name[:-5] for f in files.iterdir() if f.name.endswith(".json"))
 
 
+def world_names() -> list[str]:
+    """Shipped world files, plus the worlds evogym's tasks compose from them (`COMPOSED`)."""
+    return sorted(set(_file_names()) | set(COMPOSED))
+
+
+# Traverser-v0 (evogym `traverse.BlockSoup`): loose RIGID blocks (x, y, size) named block_i,
+# each a copy of the shipped rigid_{size}x{size} object placed at grid cell (x, y)
+TRAVERSER_BLOCKS = (
+    [(20, 1, 3), (24, 1, 3), (27, 1, 2), (31, 1, 3), (34, 1, 3), (38, 1, 2), (41, 1, 3),
+     (45, 1, 3), (21, 4, 3), (24, 4, 2), (26, 4, 1), (29, 4, 2), (31, 4, 3), (34, 4, 2),
+     (36, 4, 2), (40, 4, 3), (43, 4, 2), (46, 4, 3)]
+    + [(x, 7, 2) for x in range(20, 45, 3)])
+
+# Catcher-v0 (evogym `manipulate.CatchSmallRect`): the Walker-v0 ground plus a soft package
+# and two fixed pegs, all shifted by a random (dx, dy), dx in -6..4, dy in 0..5, each episode
+CATCHER_OFFSETS = tuple((dx, dy) for dx in range(-6, 5) for dy in range(0, 6))
+CATCHER_PARTS = (("package", "package", (21, 41)), ("peg1", "peg", (17, 39)),
+                 ("peg2", "peg", (19, 25)))
+
+
+def placed(name: str, obj: WorldObject, pos) -> WorldObject:
+    """evogym's `WorldObject.from_json(...)`, `set_pos(x, y)`, `rename(name)`."""
+    return dataclasses.replace(obj, name=name, pos=(int(pos[0]), int(pos[1])))
+
+
+def _single(file: str) -> WorldObject:
+    objs = load_world(file).objects
+    assert len(objs) == 1, file
+    return objs[0]
+
+
+@functools.lru_cache(maxsize=None)
+def catcher_world(offset=(0, 0)) -> World:
+    """Catcher-v0's world for the episode offset (dx, dy) (one of `CATCHER_OFFSETS`)."""
+    dx, dy = (int(v) for v in offset)
+    if (dx, dy) not in CATCHER_OFFSETS:
+        raise ValueError(f"Catcher-v0 offset {offset!r} outside evogym's -6..4 x 0..5")
+    base = load_world("Walker-v0")
+    parts = tuple(placed(n, _single(f), (x + dx, y + dy)) for n, f, (x, y) in CATCHER_PARTS)
+    return World("Catcher-v0", base.width, base.height, base.objects + parts)
+
+
+def _traverser_world() -> World:
+    base = _load_file("Traverser-v0")
+    blocks = tuple(placed(f"block_{i}", _single(f"rigid_{s}x{s}"), (x, y))
+                   for i, (x, y, s) in enumerate(TRAVERSER_BLOCKS))
+    return World("Traverser-v0", base.width, base.height, base.objects + blocks)
+
+
+COMPOSED = {"Traverser-v0": _traverser_world, "Catcher-v0": lambda: catcher_world((0, 0))}
+
+
 @functools.lru_cache(maxsize=None)
 def load_world(name: str) -> World:
-    """Load a shipped evogym world file by name (e.g. "Walker-v0")."""
+    """The world of evogym's task `name` (e.g. "Walker-v0"): its shipped file, plus the objects
+    evogym's task class adds to it (`COMPOSED`: Traverser-v0's blocks, Catcher-v0's package
+    and pegs at offset (0, 0)); other names load a shipped file as it is (e.g. "peg")."""
     if not isinstance(name, str) or name not in world_names():
         raise ValueError(f"unknown world {name!r}; shipped worlds: {', '.join(world_names())}")
+    if name in COMPOSED:
+        return COMPOSED[name]()
+    return _load_file(name)
+
+
+@functools.lru_cache(maxsize=None)
+def _load_file(name: str) -> World:
     text = resources.files("sim").joinpath("worlds").joinpath(name + ".json").read_text()
     data = json.loads(text)
     W, H = int(data["grid_width"]), int(data["grid_height"])
@@ -185,5 +246,12 @@ def load_order(robot: WorldObject | None, world: World) -> list[WorldObject]:
     return sorted(objs, key=lambda o: (0 if o.has_actuator else 1, o.name))
 
 
-__all__ = ["WorldObject", "World", "world_names", "load_world", "full_connectivity",
+__all__ = ["WorldObject", "World", "world_names", "load_world", "catcher_world",
+           "CATCHER_OFFSETS", "TRAVERSER_BLOCKS", "full_connectivity",
            "check_robot", "place_robot", "load_order", "FIXED"]
+
+
+def object_points(obj: WorldObject) -> np.ndarray:
+    """(n, 2) initial point positions (metres) of `obj` in the simulator's point order."""
+    from .mesh import build_mesh
+    return np.asarray(build_mesh(obj.structure, obj.connections, obj.pos, 0, 0).points)

@@ -35,6 +35,7 @@ class Ctx:
     consts: cm.Consts
     task: Any                  # the task's own params pytree (None for most tasks)
     zero: Any = None           # () int64 runtime zero for `common.mul` (None: plain products)
+    exact: bool = struct.field(pytree_node=False, default=False)   # glibc's acos (exact mode)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +50,11 @@ class Task:
     def obs_size(self, robot_points: int) -> int:
         return self.head + 2 * robot_points + self.tail
 
+    @property
+    def world(self):
+        """What `sim.build` builds: the shipped world of this task's name."""
+        return self.name
+
     def obs_mask(self, robot_points: int, n: int) -> np.ndarray:
         """(obs_size,) bool: True at the entries evogym's observation has."""
         pts = np.arange(robot_points) < n
@@ -58,9 +64,11 @@ class Task:
         return self.head + 2 * n + self.tail
 
     # --- per-body and per-episode data ------------------------------------------------------
-    def task_params(self, goals=None):
+    def task_params(self, goals=None, **episode):
         if goals is not None:
             raise ValueError(f"{self.name} has no goals")
+        if episode:
+            raise ValueError(f"{self.name} takes no episode parameters, got {sorted(episode)}")
         return None
 
     def init_state(self, key: jax.Array, tparams):
@@ -101,7 +109,45 @@ class Task:
 
     def ort_obs(self, ctx: Ctx, pos: jax.Array) -> jax.Array:
         return cm.orientation(self.robot(ctx, pos), self.robot(ctx, ctx.model.pos0),
-                              ctx.consts.n_robot, ctx.model.n_robot_points, ctx.zero)[None]
+                              ctx.consts.n_robot, ctx.model.n_robot_points, ctx.zero,
+                              acos=cm.glibc_acos if ctx.exact else jnp.arccos)[None]
+
+    # --- other objects (packages, beams, terrain) ------------------------------------------------
+    def object_vox(self, ctx: Ctx, x: jax.Array, name: str) -> jax.Array:
+        """`EvoSim.object_{pos,vel}_at_time(t, name)`: the object's points in voxel units."""
+        _, s, c = self.object_slice(ctx, name)
+        return cm.to_voxels(x[s:s + c], ctx.consts.tenth[s:s + c])
+
+    def object_vel_com_obs(self, ctx: Ctx, vel: jax.Array, name: str) -> jax.Array:
+        """`get_vel_com_obs(name)` of a non-robot object: `mean(v / 0.1) * 0.1`, (2,)."""
+        k, _, _ = self.object_slice(ctx, name)
+        return cm.vel_com(self.object_vox(ctx, vel, name), ctx.consts.n_objects[k])
+
+    def object_ort_obs(self, ctx: Ctx, pos: jax.Array, name: str) -> jax.Array:
+        """`get_ort_obs(name)` of a non-robot object, (1,)."""
+        k, s, c = self.object_slice(ctx, name)
+        return cm.orientation(pos[s:s + c], ctx.model.pos0[s:s + c], ctx.consts.n_objects[k],
+                              c, ctx.zero, acos=cm.glibc_acos if ctx.exact else jnp.arccos)[None]
+
+    def terrain_vox(self, ctx: Ctx, pos: jax.Array, names) -> jax.Array:
+        """The points of the objects `names`, voxel units, concatenated in list order."""
+        return jnp.concatenate([self.object_vox(ctx, pos, n) for n in names])
+
+    def floor_obs(self, ctx: Ctx, pos: jax.Array, names, sight_dist: int) -> jax.Array:
+        """`get_floor_obs('robot', names, sight_dist)`, (2 sd + 1,)."""
+        return cm.floor_obs(self.robot_vox(ctx, pos), ctx.consts.n_robot,
+                            ctx.model.n_robot_points, self.terrain_vox(ctx, pos, names),
+                            sight_dist)
+
+    def ceil_obs(self, ctx: Ctx, pos: jax.Array, names, sight_dist: int) -> jax.Array:
+        """`get_ceil_obs('robot', names, sight_dist)`, (2 sd + 1,)."""
+        return cm.ceil_obs(self.robot_vox(ctx, pos), ctx.consts.n_robot,
+                           ctx.model.n_robot_points, self.terrain_vox(ctx, pos, names),
+                           sight_dist)
+
+    def episode_model(self, model: sim.Model, tstate) -> sim.Model:
+        """The simulator model of this episode (tasks that move objects at reset override it)."""
+        return model
 
     # --- to be provided by each task ----------------------------------------------------------
     def observe(self, ctx: Ctx, pos, vel, tstate) -> jax.Array:

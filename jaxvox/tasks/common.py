@@ -13,16 +13,19 @@ compiled with `sim.EXACT_COMPILER_OPTIONS` the results are bit-identical to evog
   XOR hides the product from LLVM's FMA contraction (evogym never fuses); with `zero=None`
   `mul` is a plain product;
 * the orientation (C++ `object_orientation_at_time`) follows Eigen 3.3.90's SSE2 reduction
-  orders (`eigen_rowwise_sum`, `eigen_sum`) and truncates pi to 3.1415926; its `acos` is XLA's,
-  not glibc's, so the orientation alone is only ~1e-15 close.
+  orders (`eigen_rowwise_sum`, `eigen_sum`) and truncates pi to 3.1415926; its `acos` is
+  glibc's in exact mode (`glibc_acos`, a host callback) and XLA's otherwise (~1e-15 close).
 
 Positions and velocities are the simulator's snapshot arrays in metres, (N, 2); the robot's
 points are the block [0, R) with the real ones first, other objects sit at static offsets.
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from sim.exactmath import opaque
@@ -134,9 +137,22 @@ def eigen_sum(x: jax.Array, n) -> jax.Array:
     return jnp.where(n < 2, x[0], res)
 
 
-def orientation(p_now: jax.Array, p_init: jax.Array, count, n, zero=None) -> jax.Array:
+def _libm_acos(c):
+    return np.vectorize(math.acos, otypes=[np.float64])(np.asarray(c, np.float64))
+
+
+def glibc_acos(c: jax.Array) -> jax.Array:
+    """The C library's `acos` (glibc's on Linux, as evogym's C++ calls it), through a host
+    callback: exact mode's orientation. Python's `math.acos` is that function."""
+    return jax.pure_callback(_libm_acos, jax.ShapeDtypeStruct(c.shape, c.dtype), c,
+                             vmap_method="expand_dims")
+
+
+def orientation(p_now: jax.Array, p_init: jax.Array, count, n, zero=None,
+                acos=jnp.arccos) -> jax.Array:
     """C++ `object_orientation_at_time` (spec §5.1) of the first n points of (R, 2) arrays;
-    `count` is (2,) float n (a runtime divisor)."""
+    `count` is (2,) float n (a runtime divisor). `acos`: XLA's (default, ~1 ulp from glibc) or
+    `glibc_acos` (bit-identical to evogym)."""
     cn = eigen_rowwise_sum(p_now, n) / count
     co = eigen_rowwise_sum(p_init, n) / count
     dn = p_now - cn[None, :]
@@ -153,7 +169,7 @@ def orientation(p_now: jax.Array, p_init: jax.Array, count, n, zero=None) -> jax
     c = jnp.where(c < -1.0, -0.99999, c)
     real = jnp.arange(p_now.shape[0]) < n
     c = jnp.where(real, c, 0.0)            # keep padding finite
-    ang = m(jnp.arccos(c), mo)
+    ang = m(acos(c), mo)
     theta = eigen_sum(jnp.where(real, ang, 0.0), n) / eigen_sum(jnp.where(real, mo, 0.0), n)
     cross = m(un[:, 0], uo[:, 1]) - m(un[:, 1], uo[:, 0])
     X = eigen_sum(jnp.where(real, cross, 0.0), n)
@@ -174,3 +190,23 @@ def floor_obs(robot_vox: jax.Array, count, n, terrain_vox: jax.Array,
         out.append(jnp.where(jnp.any(sel), hi, default))
     e = jnp.stack(out)
     return jnp.clip(c[1] - e, 0, sight_range) * VOXEL
+
+
+def ceil_obs(robot_vox: jax.Array, count, n, terrain_vox: jax.Array,
+             sight_dist: int = 5, sight_range: float = 5) -> jax.Array:
+    """`get_ceil_obs(robot, terrain, sight_dist, sight_range)` times 0.1: (2 sd + 1,).
+
+    The mirror of `floor_obs`: terrain points above the centre, the lowest per column,
+    `clip(e - c.y, 0, sr)`; a column without any point reads `(0 + sr) + c.y`.
+    """
+    c = seq_mean(robot_vox, count, n)
+    tx, ty = terrain_vox[:, 0], terrain_vox[:, 1]
+    keep = (tx > c[0] - (sight_dist + 0.5)) & (tx < c[0] + (sight_dist + 0.5)) & (ty > c[1])
+    out = []
+    for i in range(-sight_dist, sight_dist + 1):
+        sel = keep & (tx > c[0] + (i - 0.5)) & (tx < c[0] + (i + 0.5))
+        lo = jnp.min(jnp.where(sel, ty, jnp.inf))
+        default = (0.0 + sight_range) + c[1]
+        out.append(jnp.where(jnp.any(sel), lo, default))
+    e = jnp.stack(out)
+    return jnp.clip(e - c[1], 0, sight_range) * VOXEL

@@ -33,3 +33,27 @@ class WalkerTask(Task):
 WALKER = WalkerTask("Walker-v0", (1, 1), 500, head=2, tail=0, goal_x=99)
 BRIDGE_WALKER = WalkerTask("BridgeWalker-v0", (2, 5), 500, head=3, tail=0, goal_x=60,
                            with_ort=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class CaveCrawlerTask(Task):
+    """CaveCrawler-v0 (`walk.Duck`): obs `[vel_com(2), rel_pos(2n), floor_obs(11),
+    ceil_obs(11)]` over the object 'terrain' (sight 5); reward `dcom_x`; -3 and terminated when
+    unstable; terminated and +1 once `com_x(post) > 69 * 0.1`."""
+    goal_x: int = 69
+    terrain: tuple = ("terrain",)
+    sight_dist: int = 5
+
+    def observe(self, ctx, pos, vel, tstate):
+        return jnp.concatenate([self.vel_com_obs(ctx, vel), self.rel_pos_obs(ctx, pos),
+                                self.floor_obs(ctx, pos, self.terrain, self.sight_dist),
+                                self.ceil_obs(ctx, pos, self.terrain, self.sight_dist)])
+
+    def reward(self, ctx, pre, post, unstable, tstate):
+        c1, c2 = self.robot_com(ctx, pre), self.robot_com(ctx, post)
+        r = unstable_penalty(c2[0] - c1[0], unstable)
+        win = c2[0] > self.goal_x * VOXEL
+        return bonus(r, win, 1.0), unstable | win, tstate
+
+
+CAVE_CRAWLER = CaveCrawlerTask("CaveCrawler-v0", (1, 2), 1000, head=2, tail=22)

@@ -218,3 +218,28 @@ UNSTABLE_CASE = UNSTABLE_CASES["Walker-v0"]
 def unstable_case_actions(case: dict = UNSTABLE_CASE) -> np.ndarray:
     """(case["steps"], n_act) square-wave actions of an UNSTABLE_CASES entry."""
     return square_actions(case["steps"], case["period"], case["phase"])
+
+
+# --- the other 25 tasks of evogym 2.0.0 (issue #8) -----------------------------------------------
+
+OTHER_TASKS = [
+    "CaveCrawler-v0", "Jumper-v0", "Flipper-v0", "Balancer-v0", "Balancer-v1", "UpStepper-v0",
+    "DownStepper-v0", "ObstacleTraverser-v0", "Hurdler-v0", "GapJumper-v0", "PlatformJumper-v0",
+    "Traverser-v0", "Lifter-v0", "Pusher-v1", "BeamToppler-v0", "BeamSlider-v0", "Thrower-v0",
+    "Catcher-v0", "AreaMaximizer-v0", "AreaMinimizer-v0", "WingspanMazimizer-v0",
+    "HeightMaximizer-v0", "Climber-v0", "Climber-v1", "Climber-v2",
+]
+ALL_TASKS = PAPER_TASKS + OTHER_TASKS
+
+# Robot start cells of those tasks (the `add_from_array('robot', body, x, y)` of each class)
+ROBOT_START.update({
+    "CaveCrawler-v0": (1, 2), "Jumper-v0": (32, 1), "Flipper-v0": (60, 1),
+    "Balancer-v0": (15, 3), "Balancer-v1": (10, 1), "UpStepper-v0": (1, 1),
+    "DownStepper-v0": (1, 11), "ObstacleTraverser-v0": (2, 1), "Hurdler-v0": (2, 4),
+    "GapJumper-v0": (1, 6), "PlatformJumper-v0": (1, 6), "Traverser-v0": (1, 9),
+    "Lifter-v0": (2, 3), "Pusher-v1": (13, 1), "BeamToppler-v0": (1, 1),
+    "BeamSlider-v0": (1, 1), "Thrower-v0": (1, 1), "Catcher-v0": (22, 1),
+    "AreaMaximizer-v0": (7, 1), "AreaMinimizer-v0": (7, 1), "WingspanMazimizer-v0": (7, 1),
+    "HeightMaximizer-v0": (7, 1), "Climber-v0": (1, 1), "Climber-v1": (1, 1),
+    "Climber-v2": (1, 1),
+})

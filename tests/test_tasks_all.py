@@ -1,0 +1,269 @@
+"""The 25 tasks beyond the paper's seven (issue #8), each against `gym.make(task, body=...)` of
+evogym 2.0.0.
+
+Cases per task: 5 bodies from evogym's own sampler (seeds of their own per task) and hand-made
+edge bodies, uniform random and slow sinusoidal actions (alternating), 200 steps; Catcher-v0's
+package offset is whatever evogym drew in its reset (read back from its initial snapshot and
+replayed). evogym is recorded once per task (one subprocess, cached under
+tests/reference/cache/).
+
+Default (CI) protocol, one test per task:
+* the world: evogym's point count per object, in load order, and its initial positions equal
+  ours bit for bit (robot start cell, shipped world, composed objects, Catcher's offset);
+* the task layer on evogym's own snapshots (`env.transition`): observations, rewards and
+  termination flags bit-identical at every step, except the orientation entries (robot or
+  object): evogym records voxel units, which do not determine the metres' last bit, and near
+  rest the orientation's cosines sit within ~1e-7 of 1, where acos turns that last bit into
+  ~1e-12; for an object that has barely turned the last bit decides whether a cosine passes 1
+  (evogym then uses 0.99999: a 4.5e-3 jump) and whether evogym reports theta or 2 pi - theta.
+  So on replay they are compared to 1e-10 (up to that mirror) where the angle exceeds 0.02
+  rad, and below it only as small; Flipper-v0's reward, a difference of orientations, to 1e-10.
+  (Exact rollouts below have the true metres and glibc's acos: bit-identical there too.)
+* relocation (Catcher-v0): a Model moved to another package offset equals a fresh build.
+
+Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
+budget): all 8 edge bodies, and whole rollouts with physics, exact mode bit-identical for 200
+steps (every entry, orientations and Flipper-v0's reward included) and fast mode within 1e-9
+for 100 steps, one compile per (task, mode) over the stacked bodies.
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+import jaxvox
+import sim
+import sim.relocate
+import sim.world
+from tests.reference import cases as C
+from tests.test_tasks import to_layout
+
+TASKS = C.OTHER_TASKS
+SLOW = os.environ.get("JAXVOX_SLOW_TESTS", "") == "1"
+N_SAMPLED = 5
+T_STEPS, T_FAST = 200, 100
+EDGES = tuple(C.EDGE_BODIES) if SLOW else ("corner_touch", "u_shape", "all_h_act")
+KEY = jax.random.PRNGKey(0)
+
+# evogym observation columns that hold an orientation (robot or object)
+ORT_COLS = {t: (2,) for t in ("UpStepper-v0", "DownStepper-v0", "ObstacleTraverser-v0",
+                              "Hurdler-v0", "GapJumper-v0", "PlatformJumper-v0", "Traverser-v0",
+                              "Climber-v2")}
+ORT_COLS.update({t: (0,) for t in ("Flipper-v0", "Balancer-v0", "Balancer-v1")})
+ORT_COLS.update({t: (6,) for t in ("Lifter-v0", "BeamToppler-v0", "BeamSlider-v0",
+                                   "Catcher-v0")})
+ORT_TOL = 1e-10                       # replay only (see the module docstring)
+ORT_REWARD = ("Flipper-v0",)          # the reward is a difference of orientations
+# Traverser-v0's 1x1 block has no connection; evogym then hands its C++ loader an
+# uninitialised `np.empty((2, 1))` connection, which crashes (or worse) the second env built in
+# a process: record each of its cases in a fresh process
+ONE_PER_PROCESS = ("Traverser-v0",)
+
+
+def _cases(task, sampled):
+    i = TASKS.index(task)
+    bodies = list(sampled) + [C.EDGE_BODIES[k] for k in EDGES]
+    out = []
+    for k, body in enumerate(bodies):
+        n, seed = C.n_actuators(body), 5000 + 100 * i + k
+        acts = (C.random_actions(n, T_STEPS, seed) if k % 2 == 0
+                else C.sine_actions(n, T_STEPS, 40.0 + k, seed))
+        out.append(dict(task=task, body=body, actions=acts, seed=seed))
+    return out
+
+
+_RECORDED: dict = {}
+
+
+@pytest.fixture(scope="module")
+def recorded(evogym):
+    """task -> [(case, evogym result)], recorded on first use (one evogym process per task)."""
+    def get(task):
+        if task not in _RECORDED:
+            i = TASKS.index(task)
+            sampled = evogym.sample_bodies(range(7000 + 10 * i, 7000 + 10 * i + N_SAMPLED))
+            cases = _cases(task, sampled)
+            if task in ONE_PER_PROCESS:
+                results = [evogym.record([c])[0] for c in cases]
+            else:
+                results = evogym.record(cases)
+            _RECORDED[task] = list(zip(cases, results))
+        return _RECORDED[task]
+    return get
+
+
+def _episode(task, res) -> dict:
+    """`Env.params` keywords that replay evogym's episode draw (Catcher-v0's offset)."""
+    if task != "Catcher-v0":
+        return {}
+    names = [n for n, _ in res["objects"]]
+    counts = [c for _, c in res["objects"]]
+    k = names.index("package")
+    start = sum(counts[:k])
+    pkg = res["pos"][0][:, start:start + counts[k]]          # voxel units
+    x0, y0 = int(round(pkg[0].min())), int(round(pkg[1].min()))
+    return {"offset": (x0 - 21, y0 - 41)}
+
+
+def _params(env, case, res):
+    return env.params(case["body"], goals=res["goals"], **_episode(case["task"], res))
+
+
+_REPLAY = {}
+
+
+def _replay_fn(env):
+    """jitted (params, P, V, unstable) -> (obs (T+1, O), rewards (T,), terminated (T,))."""
+    if env not in _REPLAY:
+        def f(params, P, V, bad):
+            ts = env.task.init_state(KEY, params.task)
+            obs0 = env.task.observe(env._ctx(params, ts), P[0], V[0], ts)
+
+            def body(ts, x):
+                o, r, t, ts = env.transition(params, ts, *x)
+                return ts, (o, r, t)
+            _, (o, r, t) = lax.scan(body, ts, (P[:-1], P[1:], V[1:], bad))
+            return jnp.concatenate([obs0[None], o]), r, t
+        _REPLAY[env] = jax.jit(f, compiler_options=sim.EXACT_COMPILER_OPTIONS)
+    return _REPLAY[env]
+
+
+def _check_obs(task, ours, ref, where="", replay=True):
+    assert ours.shape == ref.shape, where
+    cols = np.ones(ref.shape[1], bool)
+    for c in ORT_COLS.get(task, ()) if replay else ():
+        cols[c] = False
+        # evogym's angle is theta or 2 pi - theta by the sign of a cross sum, which is rounding
+        # noise for an object that has barely turned; and there a cosine's last bit decides
+        # whether it passes 1 and becomes 0.99999 (acos 4.5e-3): below 0.02 rad, only "small"
+        a, b = ours[:, c], ref[:, c]
+        small = lambda x: np.minimum(x, 2 * 3.1415926 - x) < 0.02
+        assert np.array_equal(small(a), small(b)), f"{where}: orientation"
+        d = np.minimum(np.abs(a - b), np.abs(a - (2 * 3.1415926 - b)))
+        d = np.where(small(b), 0.0, d)
+        assert np.max(d) <= ORT_TOL, f"{where}: orientation off by {np.max(d)}"
+    bad = np.argwhere(ours[:, cols] != ref[:, cols])
+    assert len(bad) == 0, f"{task}{where}: {len(bad)} obs entries differ, first (step, col) {bad[0]}"
+
+
+def _check_rewards(task, ours, ref, where="", replay=True):
+    if replay and task in ORT_REWARD:
+        assert np.max(np.abs(ours - ref)) <= ORT_TOL, where
+    else:
+        assert np.array_equal(ours, ref), f"{where} max |dr| {np.abs(ours - ref).max()}"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_task_matches_evogym(recorded, task):
+    """World, start cell and the task layer, bit for bit, on every recorded step."""
+    pairs = recorded(task)
+    assert len(pairs) == N_SAMPLED + len(EDGES)
+    env = jaxvox.make(task, "exact")
+    fn = _replay_fn(env)
+    moved = 0.0
+    for k, (case, res) in enumerate(pairs):
+        where = f" case {k}"
+        assert res["robot_pos"] == list(C.ROBOT_START[task]) == list(env.task.robot_pos)
+        params = _params(env, case, res)
+        n = res["n_robot_points"]
+        assert res["n_act"] == int(params.action_mask.sum())
+        assert res["obs"].shape[1] == env.task.evogym_obs_dim(n) == int(params.obs_mask.sum())
+        model = env.model(params, env.reset(KEY, params)[1].task)
+        P = to_layout(model, res["pos"], res)          # also: same objects, same point counts
+        V = to_layout(model, res["vel"], res)
+        p0 = np.asarray(model.pos0)
+        keep = np.asarray(model.point_mask)
+        assert np.array_equal(P[0][keep] / 0.1, p0[keep] / 0.1), f"{where}: initial geometry"
+        P[0] = p0
+        # pad to T steps (an early stop repeats the last snapshot; only real steps compared)
+        steps = res["steps"]
+        P = np.concatenate([P, np.repeat(P[-1:], T_STEPS - steps, 0)])
+        V = np.concatenate([V, np.repeat(V[-1:], T_STEPS - steps, 0)])
+        bad = np.zeros(T_STEPS, bool)
+        bad[:steps] = res["unstable_flags"]
+        obs, rew, term = jax.device_get(fn(params, P, V, bad))
+        obs = env.unpad_obs(obs, params)[:steps + 1]
+        _check_obs(task, obs, res["obs"], where)
+        _check_rewards(task, rew[:steps], res["rewards"], where)
+        assert np.array_equal(term[:steps], res["terminated"]), where
+        moved = max(moved, np.abs(res["rewards"]).max())
+    assert moved > 0                                   # the episodes did something
+
+
+def test_task_registry_and_layouts():
+    """32 ids in evogym's order, the alias, gymnasium ids, obs = head + 2 n + tail."""
+    assert len(jaxvox.TASK_NAMES) == 32 and set(jaxvox.TASK_NAMES) == set(C.ALL_TASKS)
+    assert jaxvox.tasks.get("WingspanMaximizer-v0") is jaxvox.tasks.get("WingspanMazimizer-v0")
+    import gymnasium
+    for name in jaxvox.TASK_NAMES:
+        assert "jaxvox/" + name in gymnasium.registry
+        t = jaxvox.tasks.get(name)
+        assert t.robot_pos == C.ROBOT_START[name]
+        assert t.obs_size(52) == t.head + 104 + t.tail
+
+
+def test_catcher_relocation_equals_fresh_build():
+    """The new sim feature: objects moved without a rebuild equal a build at that offset (the
+    bounding-box trees of the package and pegs do change with the offset), and reset draws the
+    offsets from its key."""
+    body = C.CORNER_TOUCH
+    pos = C.ROBOT_START["Catcher-v0"]
+    worlds = [sim.world.catcher_world(o) for o in sim.world.CATCHER_OFFSETS]
+    base = sim.build(sim.world.catcher_world((0, 0)), body, pos)
+    table = sim.relocate.relocation(base, worlds, ("package", "peg1", "peg2"))
+    assert table.pos.shape[0] == 66
+    trees = {tuple(np.asarray(table.node_child[v]).ravel()) for v in range(66)}
+    assert len(trees) > 1                              # the trees depend on the offset
+    for off in [(-6, 5), (4, 0), (2, 3)]:
+        v = sim.world.CATCHER_OFFSETS.index(off)
+        moved = sim.relocate.relocate(base, table, v)
+        fresh = sim.build(sim.world.catcher_world(off), body, pos)
+        assert jax.tree.structure(moved) == jax.tree.structure(fresh)
+        for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(fresh)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    env = jaxvox.make("Catcher-v0")
+    p = env.params(body)
+    offs = {tuple(np.asarray(env.reset(jax.random.PRNGKey(k), p)[1].task.offset))
+            for k in range(40)}
+    assert len(offs) > 10 and all(o in sim.world.CATCHER_OFFSETS for o in offs)
+    pr = env.params(body, offset=(-6, 5))
+    _, st = env.reset(KEY, pr)
+    ref = sim.build(sim.world.catcher_world((-6, 5)), body, pos)
+    np.testing.assert_array_equal(np.asarray(st.sim.pos), np.asarray(ref.pos0))
+    with pytest.raises(ValueError):
+        env.params(body, offset=(5, 0))
+
+
+# --- the full protocol: whole rollouts with physics -----------------------------------------------
+
+@pytest.mark.skipif(not SLOW, reason="whole rollouts of 25 tasks: set JAXVOX_SLOW_TESTS=1")
+@pytest.mark.parametrize("task", TASKS)
+def test_rollouts_match_evogym(recorded, task):
+    pairs = recorded(task)
+    bodies = [c["body"] for c, _ in pairs]
+    eps = [_episode(task, r) for _, r in pairs]
+    goals = [r["goals"] for _, r in pairs]
+    exact = jaxvox.rollouts(task, bodies, [c["actions"][:T_STEPS] for c, _ in pairs],
+                            mode="exact", goals=goals, episodes=eps)
+    fast = jaxvox.rollouts(task, bodies, [c["actions"][:T_FAST] for c, _ in pairs],
+                           goals=goals, episodes=eps)
+    worst = 0.0
+    for k, ((case, res), ex, fa) in enumerate(zip(pairs, exact, fast)):
+        where = f" case {k}"
+        assert not ex.overflow and not fa.overflow, where
+        _check_obs(task, ex.observations, res["obs"], where, replay=False)
+        _check_rewards(task, ex.rewards, res["rewards"], where, replay=False)
+        assert np.array_equal(ex.terminated, res["terminated"]), where
+        assert np.array_equal(ex.unstable, res["unstable_flags"]), where
+        n = min(T_FAST, res["steps"])
+        assert np.array_equal(fa.terminated[:n], res["terminated"][:n]), where
+        d = max(np.abs(fa.observations[:n + 1] - res["obs"][:n + 1]).max(),
+                np.abs(fa.rewards[:n] - res["rewards"][:n]).max())
+        worst = max(worst, d)
+    print(f"{task}: exact bit-identical x {T_STEPS}, fast max |d| {worst:.3g} over {T_FAST}")
+    assert worst <= 1e-9
