@@ -1,6 +1,6 @@
 """Jump-start of Lamarckian inheritance (the paper's Figure 7 effect), measured with jaxvox.
 
-    python benchmarks/jumpstart.py                          # defaults: Walker-v0, ~15 min on 2 CPUs
+    python benchmarks/jumpstart.py                          # defaults: Walker-v0, ~21 min*
     python benchmarks/jumpstart.py --parent-updates 20 --children 4     # quick smoke run
     python benchmarks/jumpstart.py --parent-cache /tmp/parent.npz       # reuse a trained parent
 
@@ -22,6 +22,10 @@
      (mean 0, var 1).
    * `pretrain_parent_stats`: the same, with the parent's statistics carried over slot by slot
      (`InheritOptions(inherit_obs_stats=True)`; both arms get the same statistics).
+
+(*) measured on the shared 2-core CPU at load average 4-6: parent 100 updates 11 min (compile
+included), the children's evaluations 10 min. 100 updates do not make a good Walker (the first
+result's parent scored 0.02); `--parent-updates 1001` is the paper's training length.
 
 Writes `benchmarks/results/jumpstart-<task>-<stamp>.json` (config, command, timings, parent
 fitness and curve, per-child bodies and returns, means and paired differences) and a `.csv`

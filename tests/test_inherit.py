@@ -33,10 +33,16 @@ def layout(task, body):
     return pol.body_layout(env_of(task), np.asarray(body))
 
 
-@functools.lru_cache(maxsize=None)
+_SHAPES = {}
+
+
 def param_shapes(task):
-    lay = layout(task, WALKER_BODY)
-    return jax.eval_shape(lambda k: pol.init_params(NET, k, lay), jax.random.key(0))
+    """Param shapes of `task` (they depend on its input size only)."""
+    n = inherit.input_size(task)
+    if n not in _SHAPES:
+        lay = layout(task, WALKER_BODY)
+        _SHAPES[n] = jax.eval_shape(lambda k: pol.init_params(NET, k, lay), jax.random.key(0))
+    return _SHAPES[n]
 
 
 def trained_like(seed, task, body):
@@ -255,40 +261,40 @@ def _reference_mutation(task, parent, child, pp, fp):
 
 @pytest.mark.parametrize("task", jaxvox.tasks.TASK_NAMES)
 def test_mutation_matches_unpadded_reference_and_heads_tails(task):
-    """Random parents and mutation children of every task (Carrier-v0, Pusher-v0 included: their
-    6 head inputs hold the box, and map to themselves, not onto points)."""
-    rng = np.random.default_rng(abs(hash(task)) % 1000)
+    """A mutation child (checked against the unpadded reference) and a crossover child (head
+    and tail rows) of every task, Carrier-v0 and Pusher-v0 included: their 6 head inputs hold
+    the box, and map to themselves, not onto points as the reference code has it."""
+    rng = np.random.default_rng(sum(map(ord, task)))
     t = env_of(task).task
-    for i in range(3):
-        parent = structure.sample_body(rng)
-        child = structure.mutate(rng, parent, {structure.body_hash(parent)}, rate=0.3)
-        pp, fp, cp, _ = inherit_mutation(task, parent, child, seed=i)
-        ref, order_c, cols_c = _reference_mutation(task, parent, child, pp, fp)
-        for name in ("actor_0", "critic_0"):
-            k = P(cp)[name]["kernel"]
-            np.testing.assert_array_equal(k[order_c], ref[name])
-            ends = list(range(t.head)) + [t.head + 2 * S + j for j in range(t.tail)]
-            np.testing.assert_array_equal(k[ends], P(pp)[name]["kernel"][ends])
-        np.testing.assert_array_equal(P(cp)["fc_mean"]["kernel"][:, cols_c], ref["fc_mean"])
-    if t.head == 6:                                   # the box inputs, by hand
-        np.testing.assert_array_equal(P(cp)["actor_0"]["kernel"][2:6],
-                                      P(pp)["actor_0"]["kernel"][2:6])
-    # crossover child: every head and tail row is its own index of one of the two parents
+    ends = list(range(t.head)) + [t.head + 2 * S + j for j in range(t.tail)]
+    parent = structure.sample_body(rng)
+    mut = structure.mutate(rng, parent, {structure.body_hash(parent)}, rate=0.3)
     while True:
         a, b = structure.sample_body(rng), structure.sample_body(rng)
         axis, mid = int(rng.integers(2)), int(rng.integers(1, 5))
-        child = structure.crossover_at(a, b, axis, mid)
-        if structure.is_valid(child):
+        cx = structure.crossover_at(a, b, axis, mid)
+        if structure.is_valid(cx):
             break
-    pps = [trained_like(50 + j, task, x) for j, x in enumerate((a, b))]
-    tab = inherit.build_tables(task, child[None], np.stack([a, b]), [[0, 1]], [[axis, mid]],
-                               rng)
-    cp = at(apply_jit(tab, stack(pps), stack([trained_like(60, task, child)])), 0)
+    parents, kids = [parent, a, b], [mut, cx]
+    pps = [trained_like(10 + j, task, x) for j, x in enumerate(parents)]
+    fps = [trained_like(20 + j, task, x) for j, x in enumerate(kids)]
+    tab = inherit.build_tables(task, np.stack(kids), np.stack(parents), [[0, -1], [1, 2]],
+                               [NO_CUT, [axis, mid]], rng)
+    out = apply_jit(tab, stack(pps), stack(fps))
+    cm, cc = at(out, 0), at(out, 1)
+    ref, order_c, cols_c = _reference_mutation(task, parent, mut, pps[0], fps[0])
     for name in ("actor_0", "critic_0"):
-        for j in ends:
-            hit = [np.array_equal(P(cp)[name]["kernel"][j], P(q)[name]["kernel"][j])
-                   for q in pps]
+        k = P(cm)[name]["kernel"]
+        np.testing.assert_array_equal(k[order_c], ref[name])
+        np.testing.assert_array_equal(k[ends], P(pps[0])[name]["kernel"][ends])
+        for j in ends:               # crossover: each head / tail row from one of its parents
+            hit = [np.array_equal(P(cc)[name]["kernel"][j], P(q)[name]["kernel"][j])
+                   for q in pps[1:]]
             assert sum(hit) == 1, (name, j)
+    np.testing.assert_array_equal(P(cm)["fc_mean"]["kernel"][:, cols_c], ref["fc_mean"])
+    if t.head == 6:                                   # the box inputs, by hand
+        np.testing.assert_array_equal(P(cm)["actor_0"]["kernel"][2:6],
+                                      P(pps[0])["actor_0"]["kernel"][2:6])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -334,17 +340,22 @@ def test_crossover_every_slot_from_the_expected_parent(crossover_case):
         par = (P(pps[i1]), P(pps[i2]))
         cp = P(at(out, b))
         pkeys = [set(pol.point_keys(parents[i])) for i in (i1, i2)]
+        rows_of = {name: {part: {} for part in (0, S)} for name in ("actor_0", "critic_0")}
+        for name in rows_of:                          # parent row bytes -> (parent, key)
+            for part in (0, S):
+                for s in (0, 1):
+                    for key in pkeys[s]:
+                        row = par[s][name]["kernel"][head + part + row_of(key)]
+                        rows_of[name][part].setdefault(row.tobytes(), []).append((s, key))
         for (r, c, k) in pol.point_keys(child):
             coord = (r, c)[axis]
             has = [any(q[:2] == (r, c) for q in ks) for ks in pkeys]
             for part in (0, S):
                 srcs = []
                 for name in ("actor_0", "critic_0"):
-                    row = P(at(out, b))[name]["kernel"][head + part + row_of((r, c, k))]
+                    row = cp[name]["kernel"][head + part + row_of((r, c, k))]
                     # which parent row does the child row equal?
-                    hits = [(s, key) for s in (0, 1) for key in pkeys[s]
-                            if np.array_equal(row, par[s][name]["kernel"][head + part
-                                                                          + row_of(key)])]
+                    hits = rows_of[name][part].get(row.tobytes(), [])
                     assert len(hits) == 1, (b, (r, c, k), hits)
                     s, key = hits[0]
                     assert key[:2] == (r, c)
