@@ -224,6 +224,7 @@ class Trainer:
         self.ppo, self.pol, self.jax = ppo, pol, jax
         self.net = ppo.network(self.pcfg)
         self.train = jax.jit(ppo.make_train(self.pcfg))
+        self._apply = self._fresh = None
 
     def env_steps_per_robot(self) -> int:
         p = self.pcfg
@@ -239,12 +240,12 @@ class Trainer:
         bodies = self.ppo.make_bodies(self.pcfg, [r.body for r in pad])
         base = jax.random.fold_in(jax.random.key(cfg.seed), gen)
         keys = jnp.stack([jax.random.fold_in(base, r.id) for r in pad])
-        init = None
+        init = stats = None
         if cfg.method == "lamarck" and parents_pop is not None:
-            init = self._inherit(pad, parents_pop, bodies, keys, rng)
+            init, stats = self._inherit(pad, parents_pop, bodies, keys, rng)
             for r in robots:
                 r.inherited = True
-        res = self.train(keys, bodies, init)
+        res = self.train(keys, bodies, init, stats)
         res = jax.device_get(res)
         curves = []
         for i, r in enumerate(robots):
@@ -257,8 +258,10 @@ class Trainer:
         return curves
 
     def _inherit(self, pad, parents_pop, bodies, keys, rng):
+        """Children's (params, obs_stats or None) from their parents (spec §3.3-§3.4)."""
         jax, jnp = self.jax, self.jax.numpy
         from . import inherit
+        from . import ppo_core as core
         cfg = self.cfg
         slot_of = {(p.gen, p.id): k for k, p in enumerate(parents_pop)}
         parent_idx = np.full((len(pad), 2), -1, np.int64)
@@ -272,11 +275,21 @@ class Trainer:
                                       inherit_obs_stats=cfg.inherit_obs_stats)
         tables = inherit.build_tables(cfg.task, np.stack([r.body for r in pad]),
                                       np.stack([p.body for p in parents_pop]), parent_idx, cuts,
-                                      rng, options=opts)
-        fresh_keys = jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys)  # as train's init
-        fresh = jax.vmap(self.pol.init_params, (None, 0, 0))(self.net, fresh_keys, bodies.layout)
-        parents = jax.tree.map(lambda *x: jnp.stack(x), *[p.params for p in parents_pop])
-        return inherit.apply(tables, parents, fresh)
+                                      rng, options=opts, hidden=self.pcfg.hidden)
+        if self._apply is None:
+            self._apply = jax.jit(inherit.apply)
+            self._fresh = jax.jit(jax.vmap(lambda k, lay: self.pol.init_params(
+                self.net, jax.random.split(k, 3)[0], lay)))       # the key train() would use
+        stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)
+        params = self._apply(tables, stack([p.params for p in parents_pop]),
+                             self._fresh(keys, bodies.layout))
+        stats = None
+        if cfg.inherit_obs_stats:
+            I = int(bodies.layout.in_mask.shape[-1])
+            fresh = stack([core.stats_init(I) for _ in pad])
+            stats = inherit.apply_obs_stats(tables, stack([p.obs_stats for p in parents_pop]),
+                                            fresh)
+        return params, stats
 
     def _curve(self, res, i):
         p = self.pcfg

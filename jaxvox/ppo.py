@@ -24,7 +24,9 @@ network and observation statistics of that evaluation (what children inherit).
 `key` is one key (body i then uses `fold_in(key, i)`) or a (B,) batch of keys, one per body;
 with per-body keys, training a body in a batch gives the same result as training it alone.
 `init_params` (optional, batched like `TrainResult.best_params`) replaces the fresh network,
-e.g. an inherited one; the normalisers, Adam and the schedule always start fresh (spec §3.3).
+e.g. an inherited one; `init_obs_stats` (optional) likewise replaces the fresh observation
+statistics (the reference discards them: spec §3.3); the reward normaliser, Adam and the
+schedule always start fresh.
 """
 from __future__ import annotations
 
@@ -185,7 +187,8 @@ def optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 def make_train(cfg: PPOConfig):
-    """`train(key, bodies: Bodies, init_params=None) -> TrainResult` (pure; jit at the top)."""
+    """`train(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> TrainResult`
+    (pure; jit at the top)."""
     if cfg.batch_size % cfg.num_minibatches:
         raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
     base = TimeLimit(make(cfg.task, cfg.mode), cfg.max_episode_steps)
@@ -205,13 +208,14 @@ def make_train(cfg: PPOConfig):
                                   mask=layout.in_mask).astype(jnp.float32)
 
     # --- one body ---------------------------------------------------------------------------
-    def init_body(key, ep: EnvParams, layout, params=None) -> BodyState:
+    def init_body(key, ep: EnvParams, layout, params=None, stats=None) -> BodyState:
         k_net, k_env, key = jax.random.split(key, 3)
         if params is None:
             params = pol.init_params(net, k_net, layout)
         obs, env_state = jax.vmap(env.reset, (0, None))(jax.random.split(k_env, E), ep)
         slots = pol.obs_to_slots(obs, layout)
-        stats = core.stats_init(slots.shape[-1], slots.dtype)
+        if stats is None:
+            stats = core.stats_init(slots.shape[-1], slots.dtype)
         if cfg.norm_obs:                           # VecNormalize.reset updates the statistics
             stats = core.stats_update(stats, slots, mask=layout.in_mask)
         return BodyState(
@@ -351,16 +355,13 @@ def make_train(cfg: PPOConfig):
     is_eval = np.zeros(cfg.num_updates, bool)
     is_eval[evals] = True
 
-    def train(key, bodies: Bodies, init_params=None) -> TrainResult:
+    def train(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> TrainResult:
         B = bodies.layout.n_act.shape[0]
         typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
         keys = key if key.ndim == (1 if typed else 2) else None
         if keys is None:
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
-        if init_params is None:
-            s = jax.vmap(init_body)(keys, bodies.env, bodies.layout)
-        else:
-            s = jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params)
+        s = jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params, init_obs_stats)
         nan = jnp.full((B,), jnp.nan, s.best_return.dtype)
 
         # one scan over updates, vmapped over bodies inside: the update index is not batched,

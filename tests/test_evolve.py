@@ -21,6 +21,8 @@ TINY = ["--task", "Walker-v0", "--population", "3", "--budget", "5", "--ppo-upda
         "--ppo-envs", "2", "--ppo-steps", "16", "--episode-steps", "20", "--eval-interval", "2",
         "--seed", "3", "--no-progress"]
 ROOT = Path(__file__).resolve().parent.parent
+# one worker runs this file: its tests share one uninterrupted reference run
+pytestmark = pytest.mark.xdist_group("evolve")
 
 
 @pytest.fixture(scope="module")
