@@ -270,7 +270,9 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
                 order = np.argsort(init_min[fc, 0], kind="stable")
                 fc, fx = fc[order], init_min[fc[order], 0]
                 dc = obj_cells(drv)
-                span = (max(rw, rh) + 4) * C.CELL + 2 * WINDOW_MARGIN
+                # the driver's own extent: a beam (BeamToppler-v0) outspans a 5x5 robot
+                dsz = (rh, rw) if drv == 0 else objs[drv].structure.shape
+                span = (max(rw, rh, *dsz) + 4) * C.CELL + 2 * WINDOW_MARGIN
                 size = int(max(np.sum((fx >= x0 - 1e-9) & (fx <= x0 + span)) for x0 in fx))
                 windows.append(Window(field_cells=jnp.asarray(fc, jnp.int32),
                                       field_minx=jnp.asarray(fx),
