@@ -102,7 +102,7 @@ def bench_evogym(python, task, bodies, actions, n_procs, envs_per_proc, duration
 
 # --------------------------------------------------------------------------- jaxvox side
 
-def _make_runner(mode):
+def _make_runner(mode, mesh=None):
     import jax
     import jax.numpy as jnp
     from jax import lax
@@ -123,10 +123,14 @@ def _make_runner(mode):
         return st, n
 
     opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" else None
+    if mesh is not None and mesh.devices.size > 1:
+        from sim import shard
+        # actions arrive batch-major here: (B, S, A)
+        return shard.sharded(run, mesh, compiler_options=opts)
     return jax.jit(jax.vmap(run, in_axes=(0, 0, 1)), compiler_options=opts)
 
 
-def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s) -> dict:
+def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -145,7 +149,15 @@ def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s) -> dict:
             a = np.concatenate([a, np.ones(a.shape[:2] + (A - tab.shape[2],))], axis=2)
         return jnp.asarray(np.ascontiguousarray(a.transpose(1, 0, 2)))
 
-    f = _make_runner(mode)
+    f = _make_runner(mode, mesh)
+    sharded = mesh is not None and mesh.devices.size > 1
+    if sharded:
+        from sim import shard
+        if B % mesh.devices.size:
+            raise ValueError(f"batch {B} is not a multiple of {mesh.devices.size} devices")
+        batch, state = shard.put((batch, state), mesh)
+        acts_at_ = acts_at
+        acts_at = lambda t0: shard.put(jnp.swapaxes(acts_at_(t0), 0, 1), mesh)
     a0 = acts_at(0)
     t0 = time.perf_counter()
     compiled = f.lower(batch, state, a0).compile()
@@ -253,7 +265,10 @@ def main(argv=None):
                         "clip(work // batch, 1, --steps) (default 256; --quick 32)")
     p.add_argument("--exact-steps", type=int, default=None, help="exact-mode steps (default 10)")
     p.add_argument("--no-exact", action="store_true")
-    p.add_argument("--device", choices=("cpu", "gpu"), default="cpu")
+    p.add_argument("--device", choices=("cpu", "gpu", "tpu"), default="cpu")
+    p.add_argument("--devices", type=int, default=1,
+                   help="shard each batch over this many local devices (sim.shard); on the CPU "
+                        "they are forced host devices (XLA_FLAGS), batches not divisible skipped")
     p.add_argument("--quick", action="store_true", help="smoke test: Walker-v0, batches 1,16")
     p.add_argument("--n-bodies", type=int, default=None, help="sampled bodies (default 256)")
     p.add_argument("--seed", type=int, default=0, help="action seed")
@@ -283,12 +298,22 @@ def main(argv=None):
     if unknown:
         p.error(f"no robot start cell known for {unknown}; known: {sorted(ROBOT_POS)}")
 
-    os.environ["JAX_PLATFORMS"] = "cpu" if a.device == "cpu" else "cuda"
+    os.environ["JAX_PLATFORMS"] = {"cpu": "cpu", "gpu": "cuda", "tpu": "tpu"}[a.device]
+    if a.device == "cpu" and a.devices > 1:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={a.devices}")
     import jax
     import jax.numpy as jnp
     sys.path.insert(0, str(ROOT))
     import sim
 
+    mesh = None
+    if a.devices > 1:
+        from sim import shard
+        if len(jax.devices()) < a.devices:
+            p.error(f"--devices {a.devices} but only {len(jax.devices())} devices")
+        mesh = shard.batch_mesh(jax.devices()[:a.devices])
+        batches = [b for b in batches if b % a.devices == 0]
     t_start = time.perf_counter()
     load0 = os.getloadavg()
     python = _venv_python()
@@ -305,7 +330,7 @@ def main(argv=None):
                    "work_per_call": work, "exact_steps": exact_steps, "n_bodies": n_bodies,
                    "action_seed": a.seed, "action_table_len": ACTION_LEN,
                    "evogym_seconds": ev_s, "envs_per_proc": a.envs_per_proc,
-                   "max_warmup_s": a.max_warmup_s, "robot_pos": {t: ROBOT_POS[t] for t in tasks}},
+                   "max_warmup_s": a.max_warmup_s, "devices": a.devices, "robot_pos": {t: ROBOT_POS[t] for t in tasks}},
         "definitions": {
             "env_step": "30 substeps",
             "evogym": "task-level gym.make(task, body=...).step, reset on terminated/truncated, "
@@ -341,7 +366,7 @@ def main(argv=None):
             r["jaxvox_fast"] = []
             for B in batches:
                 x = bench_jaxvox(models_all, tab, B, steps_for(B, max_steps, work), "fast",
-                                 a.max_warmup_s)
+                                 a.max_warmup_s, mesh)
                 r["jaxvox_fast"].append(x)
                 print(f"  fast B={B:<5} {x['steps_per_s']:9.1f} steps/s  (compile "
                       f"{x['compile_s']:.1f}s, {x['steps_per_call']} steps, {x['timed_call']} "

@@ -10,7 +10,7 @@ from . import constants as C
 from .bbtree import build_tree, leaf_paths
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
-from .types import Model, Window
+from .types import FastBlock, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
 
 MAX_INCIDENCE = 8
@@ -52,6 +52,37 @@ def _objects(world, body, robot_pos, connections, robot_size):
     s, conns = check_robot(body, connections, robot_size)
     robot = place_robot(world, s, conns, robot_pos)
     return load_order(robot, world)
+
+
+def _fast_blocks(pair_x, pair_y, pair_mask, cell_pts, cell_obj):
+    """Static pairs regrouped per main cell for fast mode (one FastBlock per main object).
+
+    evogym resolves every static pair (x, y) both ways: main x against ref y, then main y
+    against ref x. Fast mode evaluates each distinct (main, ref) once and weights its force
+    by how many valid pairs give it. Row and column layout depend on the pair list only (the
+    same for every body of a world); the weights carry the body.
+    """
+    refs: dict = {}
+    for q, (x, y) in enumerate(zip(pair_x.tolist(), pair_y.tolist())):
+        for m, r in ((x, y), (y, x)):
+            refs.setdefault(m, {}).setdefault(r, 0)
+            refs[m][r] += int(pair_mask[q])
+    blocks = []
+    for obj in sorted({int(cell_obj[m]) for m in refs}):
+        mains = sorted(m for m in refs if cell_obj[m] == obj)
+        D = max(len(refs[m]) for m in mains)
+        ref = np.zeros((len(mains), D), np.int64)
+        w = np.zeros((len(mains), 4, D))
+        for i, m in enumerate(mains):
+            rs = sorted(refs[m])
+            ref[i, :len(rs)] = rs
+            ref[i, len(rs):] = rs[0]
+            for j, r in enumerate(rs):
+                shared = np.isin(cell_pts[m], cell_pts[r])          # (4,) corner is a ref point
+                w[i, :, j] = np.where(shared, 0.0, refs[m][r])
+        blocks.append(FastBlock(main=jnp.asarray(mains, jnp.int32), ref=jnp.asarray(ref, jnp.int32),
+                                weight=jnp.asarray(w)))
+    return tuple(blocks)
 
 
 def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
@@ -306,6 +337,9 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     active_cap = int(min(len(pair_x) + sum(rc_cap * w.size for w in windows),
                          8 * rc_cap + terrain_pairs + 4 * rc_cap * robot_groups + 64))
     contact_cap = 4 * rc_cap + 64
+    # fast mode: main-cell corners inside some candidate box, and candidate boxes per corner
+    fast_rows = 2 * rc_cap + 32 * max(robot_groups, 1)
+    fast_per_row = 4
     path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
     if path_length > 62:
         raise ValueError("bounding-box trees too deep for the exact contact order")
@@ -328,6 +362,7 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         pair_x=i32(pair_x), pair_y=i32(pair_y), pair_rank=i32(pair_rank),
         pair_mask=jnp.asarray(pair_mask), robot_self=jnp.asarray(robot_self),
         windows=tuple(windows),
+        fast_blocks=_fast_blocks(pair_x, pair_y, pair_mask, cell_pts, cell_obj),
         n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
         n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
         six=jnp.full((Nm, 2), 6.0), dt=jnp.full((N, 2), C.DT),
@@ -337,4 +372,5 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         robot_size=(rh, rw),
         objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),
         active_capacity=active_cap, contact_capacity=contact_cap,
+        fast_rows=int(fast_rows), fast_per_row=fast_per_row,
         path_length=int(path_length), tree_depth=int(D))

@@ -146,19 +146,27 @@ def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bo
     e, md = re[rows, best], dist[rows, best]
     a, b = ea[e], eb[e]
 
-    nx, ny = _normalized(-(P[b, 1] - P[a, 1]), P[b, 0] - P[a, 0])
+    terms = _contact_terms(model, P[a], P[b], md, vel_true[p], vel_true[a], vel_true[b],
+                           active, exact)
+    return active, (p, a, b), terms
+
+
+def _contact_terms(model: Model, Pa, Pb, md, vp, va, vb, active, exact: bool):
+    """Penalty, damping and friction terms of one resolved contact: point p against the ref
+    edge a -> b at distance md; Pa, Pb, vp, va, vb are (S, 2). Returns (tp1, tp2, ta1, ta2,
+    tb1, tb2), each (S, 2)."""
+    nx, ny = _normalized(-(Pb[:, 1] - Pa[:, 1]), Pb[:, 0] - Pa[:, 0])
     fnx = nx * C.K_CONTACT * (C.BASE_OFFSET + md)
     fny = ny * C.K_CONTACT * (C.BASE_OFFSET + md)
     ux, uy = _normalized(nx, ny)
-    vt = vel_true
-    dp = ux * vt[p, 0] + uy * vt[p, 1]
-    da = ux * vt[a, 0] + uy * vt[a, 1]
-    db = ux * vt[b, 0] + uy * vt[b, 1]
+    dp = ux * vp[:, 0] + uy * vp[:, 1]
+    da = ux * va[:, 0] + uy * va[:, 1]
+    db = ux * vb[:, 0] + uy * vb[:, 1]
     v1x, v1y = ux * -1 * dp * C.C_DAMP, uy * -1 * dp * C.C_DAMP
     v2x, v2y = ux * 1 * da * C.C_DAMP, uy * 1 * da * C.C_DAMP
     v3x, v3y = ux * 1 * db * C.C_DAMP, uy * 1 * db * C.C_DAMP
     tx, ty = -uy, ux
-    proj = tx * vt[p, 0] + ty * vt[p, 1]
+    proj = tx * vp[:, 0] + ty * vp[:, 1]
     fmag = jnp.sqrt(fnx * fnx + fny * fny)
     kf, mu = model.k_friction, model.mu_d
     flip = proj < 0
@@ -174,7 +182,7 @@ def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bo
     tb1 = -vec(fnx / 2 + v3x / 2, fny / 2 + v3y / 2)
     tp2 = vec(ffx, ffy)
     ta2 = -vec(ffx / 2, ffy / 2)
-    return active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, ta2)
+    return tp1, tp2, ta1, ta2, tb1, ta2
 
 
 def node_areas(model: Model, boxes: jax.Array) -> jax.Array:
@@ -256,3 +264,135 @@ def contact_forces(model: Model, pos, vel_true, exact: bool):
         return CF.at[b[i]].set((CF[b[i]] + tb1[i]) + tb2[i])
 
     return lax.fori_loop(0, jnp.sum(active), body, jnp.zeros((N, 2))), self_count, overflow
+
+
+# --------------------------------------------------------------------------- fast mode
+#
+# Fast mode finds the same (main cell, corner, ref cell) contacts without compacting long pair
+# lists (nonzero/cumsum over thousands of slots per substep is what XLA's CPU backend does
+# worst under vmap). A main corner inside the ref quad is inside the ref cell's box, so:
+# 1. every candidate (main corner, ref) is tested point-in-box, as dense (rows, D) blocks: the
+#    static pairs regrouped per main cell (`model.fast_blocks`), and per x-window the driver
+#    cells against the window cells and back;
+# 2. the first `model.fast_rows` corner rows with any hit are kept (top_k on a short vector),
+#    and in each the first `model.fast_per_row` ref cells;
+# 3. those slots get the exact point-in-quad test and evogym's resolve_point; the forces are
+#    scatter-added, weighted by how often evogym resolves that (main, corner, ref).
+# Measured (2 shared CPU cores): a structure-of-arrays rewrite of resolve_point was slower,
+# because XLA fuses the whole contact computation into the scatter's update operand.
+
+
+def _first(mask, k):
+    """Indices of up to k True entries along the last axis (order irrelevant) and validity."""
+    n = mask.shape[-1]
+    score = jnp.where(mask, jnp.arange(n, 0, -1, dtype=jnp.float32), 0.0)
+    val, idx = lax.top_k(score, k)
+    return idx.astype(jnp.int32), val > 0
+
+
+def _window_cells(model: Model, w, box):
+    """The x-window of field cells for driver cells [driver_lo, driver_hi), the driver cells'
+    mask, and overflow (as `candidate_pairs`); box is (4, C)."""
+    dm = model.cell_mask[w.driver_lo:w.driver_hi]
+    lo = jnp.min(jnp.where(dm, box[0, w.driver_lo:w.driver_hi], jnp.inf)) - C.CELL - w.margin
+    hi = jnp.max(jnp.where(dm, box[2, w.driver_lo:w.driver_hi], -jnp.inf)) + w.margin
+    F = w.field_cells.shape[0]
+    start = jnp.clip(jnp.searchsorted(w.field_minx, lo), 0, F - w.size).astype(jnp.int32)
+    win = lax.dynamic_slice(w.field_cells, (start,), (w.size,))
+    nxt = jnp.minimum(start + w.size, F - 1)
+    return win, dm, (start + w.size < F) & (w.field_minx[nxt] <= hi)
+
+
+def fast_slots(model: Model, X, Y, box):
+    """Candidate contact slots: (main, corner, ref, weight, ok) of shape (S,), and overflow.
+
+    X, Y: (4, C) corner coordinates of every cell; box: (4, C) min x, min y, max x, max y.
+    Arrays keep the long axis last (structure of arrays): XLA's CPU loops vectorise over it.
+    """
+    def block(main, ref_cols, hit_extra):
+        """main (R,), ref_cols (R, D) or (D,) -> (R*4,) corner rows and (R*4, D) hits."""
+        r = ref_cols if ref_cols.ndim == 2 else ref_cols[None, :]
+        lo_x, lo_y, hi_x, hi_y = (box[i][r][:, None, :] for i in range(4))   # (R|1, 1, D)
+        px, py = X[:, main].T[:, :, None], Y[:, main].T[:, :, None]          # (R, 4, 1)
+        hit = (px >= lo_x) & (px <= hi_x) & (py >= lo_y) & (py <= hi_y) & hit_extra
+        n = main.shape[0]
+        return hit.reshape(n * 4, hit.shape[-1])
+
+    rows = []                                   # (main, corner, ref, weight, hit) per block
+    for b in model.fast_blocks:
+        R, D = b.ref.shape
+        hit = block(b.main, b.ref, b.weight > 0)
+        rows.append((jnp.repeat(b.main, 4), jnp.tile(jnp.arange(4, dtype=jnp.int32), R),
+                     jnp.repeat(b.ref, 4, axis=0), b.weight.reshape(R * 4, D), hit))
+    overflow = jnp.bool_(False)
+    for w in model.windows:
+        win, dm, over = _window_cells(model, w, box)
+        overflow |= over
+        wm = model.cell_mask[win]
+        d = jnp.arange(w.driver_lo, w.driver_hi, dtype=jnp.int32)
+        for main, ref, mm, rm in ((d, win, dm, wm), (win, d, wm, dm)):
+            n, m = main.shape[0], ref.shape[0]
+            hit = block(main, ref, mm[:, None, None] & rm[None, None, :])
+            rows.append((jnp.repeat(main, 4), jnp.tile(jnp.arange(4, dtype=jnp.int32), n),
+                         jnp.broadcast_to(ref, (n * 4, m)), jnp.ones((n * 4, m)), hit))
+    Dm = max(r[2].shape[1] for r in rows)
+    if Dm > 64:
+        raise ValueError(f"fast mode packs a row's candidates into 64 bits, got {Dm}")
+    pad = lambda a, v: jnp.pad(a, ((0, 0), (0, Dm - a.shape[1])), constant_values=v)
+    main = jnp.concatenate([r[0] for r in rows])
+    corner = jnp.concatenate([r[1] for r in rows])
+    ref = jnp.concatenate([pad(r[2], 0) for r in rows])
+    weight = jnp.concatenate([pad(r[3], 0.0) for r in rows])
+    # each corner row's hits as the bits of one word
+    bits = jnp.concatenate([_pack(r[4]) for r in rows])
+    row_hit = bits != 0
+    K1 = min(model.fast_rows, main.shape[0])
+    sel, sel_ok = _first(row_hit, K1)
+    overflow |= jnp.sum(row_hit) > K1
+    word = jnp.where(sel_ok, bits[sel], jnp.uint64(0))
+    Rk = min(model.fast_per_row, Dm)
+    overflow |= jnp.any(lax.population_count(word) > Rk)
+    cols, oks = [], []
+    for _ in range(Rk):
+        low = word & (~word + jnp.uint64(1))               # lowest set bit
+        oks.append(word != 0)
+        cols.append((jnp.uint64(63) - lax.clz(low)).astype(jnp.int32) % 64)
+        word = word & ~low
+    cols, ok = jnp.stack(cols), jnp.stack(oks)             # (Rk, K1)
+    rows_sel = jnp.broadcast_to(sel[None, :], cols.shape)
+    ref, weight = ref[rows_sel, cols], weight[rows_sel, cols]
+    main = main[rows_sel]
+    corner = corner[rows_sel]
+    f = lambda v: v.reshape(-1)
+    return f(main), f(corner), f(ref), f(weight), f(ok), overflow
+
+
+def _pack(hit):
+    """(R, D) bool -> (R,) uint64 with bit j set where hit[:, j] (D <= 64)."""
+    D = hit.shape[1]
+    w = jnp.left_shift(jnp.uint64(1), jnp.arange(D, dtype=jnp.uint64))
+    return jnp.sum(jnp.where(hit, w, jnp.uint64(0)), axis=1, dtype=jnp.uint64)
+
+
+def contact_forces_fast(model: Model, pos, vel_true):
+    """Fast mode's contact forces (N, 2), robot self-overlap count and overflow flag."""
+    cp = model.cell_pts.T                                      # (4, C)
+    X, Y = pos[:, 0][cp], pos[:, 1][cp]
+    box = jnp.stack([X.min(axis=0), Y.min(axis=0), X.max(axis=0), Y.max(axis=0)])  # (4, C)
+    main, corner, ref, weight, ok, overflow = fast_slots(model, X, Y, box)
+    p = model.cell_pts[main, corner]
+    inside = ok & _inside(pos, p, model.cell_pts[ref])
+    active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = resolve_points(
+        model, pos, vel_true, main, ref, corner, inside, False)
+    wt = jnp.where(active, weight, 0.0)[:, None]
+    idx_all = jnp.concatenate([p, a, b])
+    val = jnp.concatenate([(tp1 + tp2) * wt, (ta1 + ta2) * wt, (tb1 + tb2) * wt])
+    CF = jnp.zeros(pos.shape).at[idx_all].add(val)
+    nr = model.robot_size[0] * model.robot_size[1]
+    nr = nr * (nr - 1)
+    px, py = model.pair_x[:nr], model.pair_y[:nr]
+    bx, by = box[:, px], box[:, py]
+    hit = (bx[0] <= by[2]) & (bx[2] >= by[0]) & (bx[1] <= by[3]) & (bx[3] >= by[1])
+    self_count = jnp.sum(hit & model.robot_self[:nr])
+    return CF, self_count, overflow
+

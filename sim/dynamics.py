@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import constants as C
-from .contacts import contact_forces
+from .contacts import contact_forces, contact_forces_fast
 from .exactmath import glibc_tanh, no_contraction, runtime_zero
 from .types import Model, State
 
@@ -158,7 +158,10 @@ def _project_rigid(model: Model, pos):
 
 def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     """One substep of dt = 1e-4 s. Returns the new state and evogym's instability flag."""
-    CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true, exact)
+    if exact:
+        CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true, True)
+    else:
+        CF, self_count, overflow = contact_forces_fast(model, state.pos, state.vel_true)
     mi = model.mov_idx
     Pm, Vm = state.pos[mi], state.vel[mi]
     _, _, d = _edge_vectors(model, _local(model, Pm))

@@ -25,6 +25,17 @@ class Window:
 
 
 @struct.dataclass
+class FastBlock:
+    """Fast mode's candidate (main cell, corner, ref cell) slots from the static pair list,
+    grouped by main cell: R rows of one object, D candidate ref cells each (padded)."""
+    main: jax.Array            # (R,) int32 main cell of each row
+    ref: jax.Array             # (R, D) int32 candidate ref cells (padding repeats a cell)
+    weight: jax.Array          # (R, 4, D) float64 how often evogym resolves (main corner k, ref):
+    #                            number of valid static pairs giving it, 0 = never (padding,
+    #                            masked cell, or the corner is one of ref's points)
+
+
+@struct.dataclass
 class Model:
     # points (contacts and the visible state use all N)
     pos0: jax.Array            # (N, 2) float64 initial positions, metres
@@ -66,6 +77,7 @@ class Model:
     pair_mask: jax.Array       # (Q,) bool
     robot_self: jax.Array      # (Q,) bool robot pair that counts for the instability test
     windows: tuple             # of Window
+    fast_blocks: tuple         # of FastBlock (fast mode's form of the static pairs)
     # per-body counts
     n_robot_points: jax.Array  # () int32
     n_robot_edges: jax.Array   # () int32
@@ -87,6 +99,8 @@ class Model:
     objects: tuple = struct.field(pytree_node=False)            # ((name, start, count), ...) non-robot
     active_capacity: int = struct.field(pytree_node=False)      # overlapping cell pairs kept
     contact_capacity: int = struct.field(pytree_node=False)     # contacts summed in exact order
+    fast_rows: int = struct.field(pytree_node=False)            # fast mode: corner rows kept
+    fast_per_row: int = struct.field(pytree_node=False)         # fast mode: ref cells per row
     path_length: int = struct.field(pytree_node=False)          # longest pair path (bits)
     tree_depth: int = struct.field(pytree_node=False)           # D
 

@@ -112,23 +112,33 @@ def test_render_and_plot_commands(baseline_run, tmp_path):
     assert p.returncode == 2 and "gen_07" in p.stderr and "Traceback" not in p.stderr
 
 
-@pytest.mark.parametrize("point", ["finished-0", "trained-1", "saving-2"])
-def test_kill_and_resume_equals_uninterrupted(baseline_run, xla_cache, tmp_path, point):
+def test_kill_and_resume_equals_uninterrupted(baseline_run, xla_cache, tmp_path):
+    """kill -9 twice (after generation 1 trained but before any of it was written; while
+    generation 2 was being written), resume each time: nothing finished is lost or changed
+    and the folder ends identical to the uninterrupted run's."""
     ref, _ = baseline_run
     out = tmp_path / "killed"
-    p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache, kill_at=point,
-               check=False)
+    p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache,
+               kill_at="trained-1", check=False)
     assert p.returncode == -9, p.stderr            # SIGKILL, as kill -9
-    done = int(point.split("-")[1]) - (0 if point.startswith("finished") else 1)
-    assert (out / f"gen_{done:02d}" / "generation.json").exists()
-    before = folder_files(out)
-    p = evolve(["--resume", str(out), "--no-progress"], xla_cache)
-    assert "resuming" in p.stdout
-    after = folder_files(out)
-    for name, data in before.items():             # nothing finished was lost or changed
-        if "generation.json" in name or name == "config.json":
-            assert after[name] == data, name
-    assert after == folder_files(ref)
+    assert (out / "gen_00" / "generation.json").exists()
+    assert not (out / "gen_01").exists()
+    for kill_at, done in (("saving-2", 1), (None, 2)):
+        before = folder_files(out)
+        p = evolve(["--resume", str(out), "--no-progress"], xla_cache, kill_at=kill_at,
+                   check=kill_at is None)
+        if kill_at:
+            assert p.returncode == -9, p.stderr
+            assert list((out / "gen_02").glob("id_*/info.json"))         # half written
+            assert not (out / "gen_02" / "generation.json").exists()
+        else:
+            assert "resuming" in p.stdout
+        after = folder_files(out)
+        assert (out / f"gen_{done:02d}" / "generation.json").exists()
+        for name, data in before.items():          # nothing finished was lost or changed
+            if "generation.json" in name or name == "config.json" or "gen_00" in name:
+                assert after[name] == data, name
+    assert folder_files(out) == folder_files(ref)
 
 
 def test_lamarck_crossover_run(tmp_path, xla_cache):

@@ -1,0 +1,194 @@
+"""PPO training throughput and learning curves, side by side with evogym's simulation.
+
+    python benchmarks/train_throughput.py                  # throughput: one generation
+    python benchmarks/train_throughput.py curve            # learning curves (long: see --help)
+
+throughput: trains a generation of `--bodies` different bodies (evogym's sampler, seeded) on
+`--task` for `--updates` PPO updates of the paper's setting (4 envs x 128 steps per body per
+update) in one jitted `jaxvox.ppo` program, times it after compilation (compile time reported
+apart), and in the same run times evogym 2.0.0 stepping the same bodies with random actions
+(simulation only, no learning) with one process per core. Training env steps/s, evogym env
+steps/s and their ratio go to stdout and to benchmarks/results/train_throughput-*.json.
+
+curve: best evaluation return against update for `--bodies` bodies x `--seeds` seeds on
+Walker-v0 (default 3 x 3, 1000 updates: the paper's length), written as CSV + PNG under
+benchmarks/results/. Each seed is one batched training program of all bodies.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+GOOD_WALKER = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
+               [3, 3, 0, 3, 3]]
+
+
+def _evogym_python() -> Path:
+    sys.path.insert(0, str(ROOT))
+    from tests.reference.evogym_venv import ensure_venv
+    return ensure_venv()
+
+
+def sample_bodies(n: int, seed: int) -> np.ndarray:
+    """Bodies from jaxvox's port of evogym's sampler (same weights and validity rule)."""
+    from jaxvox import structure
+    rng = np.random.default_rng(seed)
+    seen: set = set()
+    out = []
+    for _ in range(n):
+        b = structure.sample_body(rng, seen=seen)
+        seen.add(structure.body_hash(b))
+        out.append(b)
+    return np.stack(out)
+
+
+def evogym_steps_per_s(task: str, bodies: np.ndarray, seconds: float, procs: int) -> dict:
+    """evogym 2.0.0 env steps/s over `procs` processes (benchmarks/evogym_worker.py)."""
+    python = _evogym_python()
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(0.6, 1.6, (len(bodies), 64, 25))
+    with tempfile.TemporaryDirectory() as tmp:
+        req = {"task": task, "n_procs": procs, "envs_per_proc": max(1, len(bodies) // procs),
+               "duration_s": seconds, "warmup_steps": 5}
+        inp, outp = Path(tmp) / "in.npz", Path(tmp) / "out.json"
+        np.savez(inp, request=np.array(json.dumps(req)), bodies=bodies.astype(np.int64),
+                 actions=actions)
+        subprocess.run([str(python), str(ROOT / "benchmarks" / "evogym_worker.py"), "bench",
+                        str(inp), str(outp)], check=True, timeout=seconds * 4 + 300)
+        res = json.loads(outp.read_text())
+    return res
+
+
+def _train_program(cfg, bodies):
+    import jax
+    from jaxvox import ppo
+    b = ppo.make_bodies(cfg, list(bodies))
+    keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(0), i) for i in range(len(bodies))])
+    t = time.perf_counter()
+    compiled = jax.jit(ppo.make_train(cfg)).lower(keys, b).compile()
+    return compiled, keys, b, time.perf_counter() - t
+
+
+def throughput(ns) -> dict:
+    import jax
+    from jaxvox import ppo
+    bodies = sample_bodies(ns.bodies, ns.seed)
+    cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, eval_interval=10 ** 9)
+    compiled, keys, b, t_compile = _train_program(cfg, bodies)
+    t = time.perf_counter()
+    res = compiled(keys, b)
+    jax.block_until_ready(res.fitness)
+    t_run = time.perf_counter() - t
+    # evaluation points (update 0 and the last) add one episode per body where they run
+    train_steps = ns.bodies * ns.updates * cfg.batch_size
+    jv = train_steps / t_run
+    procs = ns.procs or os.cpu_count()
+    ev = evogym_steps_per_s(ns.task, bodies, ns.evogym_seconds, procs)
+    ev_sps = float(ev["steps_per_s"])
+    out = {
+        "benchmark": "train_throughput", "task": ns.task, "bodies": ns.bodies,
+        "updates": ns.updates, "steps_per_update_per_body": cfg.batch_size,
+        "jaxvox_compile_s": t_compile, "jaxvox_run_s": t_run,
+        "jaxvox_train_env_steps_per_s": jv, "evogym_procs": procs,
+        "evogym_sim_env_steps_per_s": ev_sps, "ratio_jaxvox_train_over_evogym_sim": jv / ev_sps,
+        "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+        "jax_version": jax.__version__, "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "note": ns.note,
+    }
+    print(f"{ns.task}: {ns.bodies} bodies x {ns.updates} updates x {cfg.batch_size} steps")
+    print(f"  jaxvox PPO training : {jv:10.1f} env steps/s  (compile {t_compile:.1f} s, "
+          f"run {t_run:.1f} s)")
+    print(f"  evogym sim only     : {ev_sps:10.1f} env steps/s  ({procs} processes)")
+    print(f"  ratio jaxvox/evogym : {jv / ev_sps:10.3f}")
+    return out
+
+
+def curve(ns) -> dict:
+    import jax
+    from jaxvox import ppo
+    bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
+    cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates)
+    train = jax.jit(ppo.make_train(cfg))
+    b = ppo.make_bodies(cfg, bodies)
+    rows, t0 = [], time.perf_counter()
+    finals = {}
+    for seed in range(ns.seeds):
+        res = jax.device_get(train(jax.random.key(seed), b))
+        for i in range(len(bodies)):
+            best = -np.inf
+            for u, r in zip(res.eval_updates, res.eval_returns[i]):
+                if np.isfinite(r):
+                    best = max(best, float(r))
+                rows.append([i, seed, int(u), "" if not np.isfinite(r) else float(r),
+                             "" if not np.isfinite(best) else best])
+            finals[f"body{i}_seed{seed}"] = float(res.fitness[i])
+        print(f"seed {seed}: fitness {np.round(np.asarray(res.fitness), 4).tolist()} "
+              f"({time.perf_counter() - t0:.0f} s so far)", flush=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    csv_path = RESULTS / f"learning_curve-{ns.task}-{stamp}.csv"
+    with csv_path.open("w") as f:
+        f.write("body,seed,update,eval_return,best_so_far\n")
+        for r in rows:
+            f.write(",".join(str(x) for x in r) + "\n")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    arr = np.array([[np.nan if x == "" else x for x in r] for r in rows], dtype=float)
+    for i in range(len(bodies)):
+        for s in range(ns.seeds):
+            sel = (arr[:, 0] == i) & (arr[:, 1] == s)
+            ax.plot(arr[sel, 2], arr[sel, 4], color=f"C{i}", alpha=0.8,
+                    label=f"body {i}" if s == 0 else None)
+    ax.set_xlabel("PPO update")
+    ax.set_ylabel("best evaluation return")
+    ax.set_title(f"{ns.task}: {len(bodies)} bodies x {ns.seeds} seeds")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(csv_path.with_suffix(".png"))
+    print(f"wrote {csv_path} and {csv_path.with_suffix('.png')}")
+    return {"benchmark": "learning_curve", "task": ns.task, "updates": ns.updates,
+            "bodies": [np.asarray(b).tolist() for b in bodies], "seeds": ns.seeds,
+            "fitness": finals, "wall_s": time.perf_counter() - t0,
+            "device": str(jax.devices()[0]), "jax_version": jax.__version__}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("what", nargs="?", default="throughput", choices=("throughput", "curve"))
+    p.add_argument("--task", default="Walker-v0")
+    p.add_argument("--bodies", type=int, default=None, help="throughput 25, curve 3")
+    p.add_argument("--updates", type=int, default=None, help="throughput 2, curve 1000")
+    p.add_argument("--seeds", type=int, default=3, help="curve: seeds per body")
+    p.add_argument("--seed", type=int, default=0, help="body sampler seed")
+    p.add_argument("--evogym-seconds", type=float, default=20.0)
+    p.add_argument("--procs", type=int, default=None, help="evogym processes (cpu count)")
+    p.add_argument("--note", default="")
+    ns = p.parse_args(argv)
+    if ns.bodies is None:
+        ns.bodies = 25 if ns.what == "throughput" else 3
+    if ns.updates is None:
+        ns.updates = 2 if ns.what == "throughput" else 1000
+    out = throughput(ns) if ns.what == "throughput" else curve(ns)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{out['benchmark']}-{ns.task}-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    path.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""Spread a batch of bodies/envs over every local device (jax.sharding, no process pools).
+
+    mesh = sim.shard.batch_mesh()                       # 1-D mesh over jax.devices()
+    run = sim.shard.sharded(per_env_fn, mesh)           # jit(shard_map(vmap(per_env_fn)))
+    out = run(*sim.shard.put(batched_args, mesh))       # leading axis split over devices
+
+Every argument and result carries the batch on its leading axis, whose length must be a
+multiple of the device count (`pad_batch` repeats the last env to get there). Each device runs
+`vmap(per_env_fn)` on its own slice: envs never talk to each other, so there is no
+communication. With several hosts, call `jax.distributed.initialize()` first in every process;
+`jax.devices()` then lists all hosts' devices and the same code spans them (each process feeds
+its own addressable shard, see benchmarks/README.md).
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+AXIS = "batch"
+
+
+def batch_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named "batch" over `devices` (default: all of `jax.devices()`)."""
+    devs = list(jax.devices() if devices is None else devices)
+    return Mesh(np.array(devs), (AXIS,))
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(AXIS))
+
+
+def pad_batch(tree, multiple: int):
+    """Pad every leaf's leading axis to a multiple of `multiple` by repeating its last row.
+    Returns (padded tree, original batch size)."""
+    leaves = jax.tree.leaves(tree)
+    n = leaves[0].shape[0]
+    extra = (-n) % multiple
+    if extra == 0:
+        return tree, n
+    idx = np.concatenate([np.arange(n), np.full(extra, n - 1)])
+    return jax.tree.map(lambda x: x[idx], tree), n
+
+
+def put(tree, mesh: Mesh):
+    """Place a batched pytree with its leading axis split over the mesh's devices."""
+    n = mesh.devices.size
+    for x in jax.tree.leaves(tree):
+        if x.shape[0] % n:
+            raise ValueError(f"batch {x.shape[0]} is not a multiple of {n} devices; use pad_batch")
+    return jax.device_put(tree, batch_sharding(mesh))
+
+
+def sharded(fn, mesh: Mesh, **jit_kwargs):
+    """jit(shard_map(vmap(fn))): `fn` maps one env's arguments to its results."""
+    spec = P(AXIS)
+    # check_vma off: the per-env code (scans whose carries start from constants) needs no
+    # replication bookkeeping, every value is per-device
+    body = jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return jax.jit(body, **jit_kwargs)
