@@ -24,7 +24,8 @@ Default (CI) protocol, one test per task:
 Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
 budget): all 8 edge bodies, and whole rollouts with physics, exact mode bit-identical for 200
 steps (every entry, orientations and Flipper-v0's reward included) and fast mode within 1e-9
-for 100 steps, one compile per (task, mode) over the stacked bodies.
+for 100 steps, one compile per (task, mode) over the stacked bodies. Known to fail: Traverser-v0
+(its 27 resting blocks overflow the simulator's contact capacity; docs/tasks.md).
 """
 from __future__ import annotations
 
