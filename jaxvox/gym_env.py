@@ -358,7 +358,7 @@ class JaxvoxVectorEnv(VectorEnv):
 
 
 def register_envs() -> list[str]:
-    """Register `jaxvox/<Task>` for every paper task (idempotent); returns the ids."""
+    """Register `jaxvox/<Task>` for every task (idempotent); returns the ids."""
     ids = []
     for name in _tasks.TASK_NAMES:
         env_id = ID_PREFIX + name

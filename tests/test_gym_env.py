@@ -93,11 +93,14 @@ def test_ids_spaces_and_limits_match_evogym(evogym):
     env_vars = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
     proc = subprocess.run([str(evogym.python), "-c", _EVOGYM_SPACES], capture_output=True,
                           text=True, timeout=300, env=dict(env_vars, PYTHONNOUSERSITE="1"),
-                          input=json.dumps(dict(tasks=list(jaxvox.TASK_NAMES),
+                          # Traverser-v0 last: evogym 2.0.0 passes an uninitialised connection
+                          # array for its 1x1 block, which can crash the next env built
+                          input=json.dumps(dict(tasks=sorted(jaxvox.TASK_NAMES,
+                                                             key=lambda t: t == "Traverser-v0"),
                                                 body=body.tolist())))
     assert proc.returncode == 0, proc.stderr[-3000:]
     ref = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(ref) == set(jaxvox.TASK_NAMES) and len(ref) == 7
+    assert set(ref) == set(jaxvox.TASK_NAMES) and len(ref) == 32
     for task in jaxvox.TASK_NAMES:
         env_id = "jaxvox/" + task
         assert env_id in gymnasium.registry
