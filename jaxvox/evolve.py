@@ -45,7 +45,6 @@ METHODS = ("lamarck", "baseline")
 FORMAT_VERSION = 1
 
 
-@dataclasses.dataclass(frozen=True)
 class ConfigError(ValueError):
     """Settings that cannot make a run (the message says which and why)."""
 
