@@ -335,9 +335,15 @@ def fast_slots(model: Model, X, Y, box):
             hit = block(main, ref, mm[:, None, None] & rm[None, None, :])
             rows.append((jnp.repeat(main, 4), jnp.tile(jnp.arange(4, dtype=jnp.int32), n),
                          jnp.broadcast_to(ref, (n * 4, m)), jnp.ones((n * 4, m)), hit))
+    # a corner row packs its candidates into one 64-bit word: wider rows (long windows, e.g.
+    # Climber-v2's) are split into chunks of at most 64 columns, each a row of its own
+    split = []
+    for m_, c_, r_, w_, h_ in rows:
+        D = r_.shape[1]
+        for j in range(0, D, 64):
+            split.append((m_, c_, r_[:, j:j + 64], w_[:, j:j + 64], h_[:, j:j + 64]))
+    rows = split
     Dm = max(r[2].shape[1] for r in rows)
-    if Dm > 64:
-        raise ValueError(f"fast mode packs a row's candidates into 64 bits, got {Dm}")
     pad = lambda a, v: jnp.pad(a, ((0, 0), (0, Dm - a.shape[1])), constant_values=v)
     main = jnp.concatenate([r[0] for r in rows])
     corner = jnp.concatenate([r[1] for r in rows])

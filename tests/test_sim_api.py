@@ -4,6 +4,8 @@ from __future__ import annotations
 import chex
 import jax
 import jax.numpy as jnp
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -18,8 +20,11 @@ def test_world_files_and_names():
     names = sim.world_names()
     for task in C.PAPER_TASKS:
         assert task in names
-    # evogym's 32 tasks use 27 task-named files plus ShapeChange (shared by 4 shape tasks)
-    assert len([n for n in names if n[-3:-1] == "-v"]) == 27 and "ShapeChange" in names
+    # evogym's 32 tasks use 27 task-named files plus ShapeChange (shared by 4 shape tasks);
+    # Catcher-v0's world is composed in code (Walker-v0's ground, a package and two pegs)
+    files = sorted(f.stem for f in (Path(sim.__file__).parent / "worlds").glob("*-v*.json"))
+    assert len(files) == 27 and "ShapeChange" in names and "Catcher-v0" not in files
+    assert sorted(n for n in names if n[-3:-1] == "-v") == sorted(files + ["Catcher-v0"])
     w = sim.load_world("Carrier-v0")
     assert sorted(o.name for o in w.objects) == ["ground", "package"]
 
