@@ -24,8 +24,11 @@ Default (CI) protocol, one test per task:
 Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
 budget): all 8 edge bodies, and whole rollouts with physics, exact mode bit-identical for 200
 steps (every entry, orientations and Flipper-v0's reward included) and fast mode within 1e-9
-for 100 steps, one compile per (task, mode) over the stacked bodies. Known to fail: Traverser-v0
-(its 27 resting blocks overflow the simulator's contact capacity; docs/tasks.md).
+for 100 steps, one compile per (task, mode) over the stacked bodies; exact and fast are separate
+tests. Known to fail: Traverser-v0 (its 27 resting blocks overflow the simulator's contact
+capacity), and fast mode on some symmetric edge bodies of about half the tasks, where evogym's orientation
+mirror, floor-sight bins or a chaotic bounce turn fast physics' last-bit differences into jumps
+(docs/tasks.md, "Equivalence status"; exact mode is bit-identical there).
 """
 from __future__ import annotations
 
@@ -242,29 +245,56 @@ def test_catcher_relocation_equals_fresh_build():
 
 # --- the full protocol: whole rollouts with physics -----------------------------------------------
 
+def _first_diff(ours, ref):
+    """(step, col) of the first entry that differs, or None."""
+    bad = np.argwhere(ours != ref)
+    return None if len(bad) == 0 else tuple(bad[0].tolist())
+
+
 @pytest.mark.skipif(not SLOW, reason="whole rollouts of 25 tasks: set JAXVOX_SLOW_TESTS=1")
 @pytest.mark.parametrize("task", TASKS)
-def test_rollouts_match_evogym(recorded, task):
+def test_rollouts_exact_match_evogym(recorded, task):
+    """Exact mode, physics included: every entry bit-identical for T_STEPS steps."""
     pairs = recorded(task)
-    bodies = [c["body"] for c, _ in pairs]
-    eps = [_episode(task, r) for _, r in pairs]
-    goals = [r["goals"] for _, r in pairs]
-    exact = jaxvox.rollouts(task, bodies, [c["actions"][:T_STEPS] for c, _ in pairs],
-                            mode="exact", goals=goals, episodes=eps)
-    fast = jaxvox.rollouts(task, bodies, [c["actions"][:T_FAST] for c, _ in pairs],
-                           goals=goals, episodes=eps)
-    worst = 0.0
-    for k, ((case, res), ex, fa) in enumerate(zip(pairs, exact, fast)):
-        where = f" case {k}"
-        assert not ex.overflow and not fa.overflow, where
-        _check_obs(task, ex.observations, res["obs"], where, replay=False)
-        _check_rewards(task, ex.rewards, res["rewards"], where, replay=False)
-        assert np.array_equal(ex.terminated, res["terminated"]), where
-        assert np.array_equal(ex.unstable, res["unstable_flags"]), where
+    exact = jaxvox.rollouts(task, [c["body"] for c, _ in pairs],
+                            [c["actions"][:T_STEPS] for c, _ in pairs], mode="exact",
+                            goals=[r["goals"] for _, r in pairs],
+                            episodes=[_episode(task, r) for _, r in pairs])
+    for k, ((case, res), ex) in enumerate(zip(pairs, exact)):
+        where = f"{task} case {k}"
+        assert not ex.overflow, f"{where}: contact capacity overflow"
+        assert ex.observations.shape == res["obs"].shape, f"{where}: episode length"
+        assert _first_diff(ex.observations, res["obs"]) is None, \
+            f"{where}: first obs difference (step, col) {_first_diff(ex.observations, res['obs'])}"
+        assert _first_diff(ex.rewards, res["rewards"]) is None, \
+            f"{where}: first reward difference (step,) {_first_diff(ex.rewards, res['rewards'])}"
+        assert np.array_equal(ex.terminated, res["terminated"]), f"{where}: terminated"
+        assert np.array_equal(ex.unstable, res["unstable_flags"]), f"{where}: unstable"
+    print(f"{task}: exact bit-identical x {T_STEPS}")
+
+
+@pytest.mark.skipif(not SLOW, reason="whole rollouts of 25 tasks: set JAXVOX_SLOW_TESTS=1")
+@pytest.mark.parametrize("task", TASKS)
+def test_rollouts_fast_match_evogym(recorded, task):
+    """Fast mode, physics included: within 1e-9 for T_FAST steps (docs/tasks.md lists the tasks
+    where evogym's own discontinuities turn fast mode's last-bit differences into jumps)."""
+    pairs = recorded(task)
+    fast = jaxvox.rollouts(task, [c["body"] for c, _ in pairs],
+                           [c["actions"][:T_FAST] for c, _ in pairs],
+                           goals=[r["goals"] for _, r in pairs],
+                           episodes=[_episode(task, r) for _, r in pairs])
+    worst, where_worst = 0.0, ""
+    for k, ((case, res), fa) in enumerate(zip(pairs, fast)):
+        where = f"{task} case {k}"
+        assert not fa.overflow, f"{where}: contact capacity overflow"
         n = min(T_FAST, res["steps"])
-        assert np.array_equal(fa.terminated[:n], res["terminated"][:n]), where
-        d = max(np.abs(fa.observations[:n + 1] - res["obs"][:n + 1]).max(),
-                np.abs(fa.rewards[:n] - res["rewards"][:n]).max())
-        worst = max(worst, d)
-    print(f"{task}: exact bit-identical x {T_STEPS}, fast max |d| {worst:.3g} over {T_FAST}")
-    assert worst <= 1e-9
+        assert np.array_equal(fa.terminated[:n], res["terminated"][:n]), f"{where}: terminated"
+        dev = np.concatenate([np.abs(fa.observations[1:n + 1] - res["obs"][1:n + 1]).max(1),
+                              np.abs(fa.rewards[:n] - res["rewards"][:n])[:, None]], 1)
+        dev = np.maximum(dev.max(1), np.abs(fa.observations[0] - res["obs"][0]).max())
+        if dev.max() > worst:
+            over = np.argwhere(dev > 1e-9)
+            worst = dev.max()
+            where_worst = f"{where}, first step over 1e-9: {over[0][0] + 1 if len(over) else None}"
+    print(f"{task}: fast max |d| {worst:.3g} over {T_FAST} ({where_worst})")
+    assert worst <= 1e-9, f"fast max |d| {worst:.3g} ({where_worst})"
