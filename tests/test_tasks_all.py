@@ -26,9 +26,9 @@ budget): all 8 edge bodies, and whole rollouts with physics, exact mode bit-iden
 steps (every entry, orientations and Flipper-v0's reward included) and fast mode within 1e-9
 for 100 steps, one compile per (task, mode) over the stacked bodies; exact and fast are separate
 tests. Known to fail: Traverser-v0 (its 27 resting blocks overflow the simulator's contact
-capacity), and fast mode on some symmetric edge bodies of about half the tasks, where evogym's orientation
-mirror, floor-sight bins or a chaotic bounce turn fast physics' last-bit differences into jumps
-(docs/tasks.md, "Equivalence status"; exact mode is bit-identical there).
+capacity), and fast mode on some symmetric edge bodies of about half the tasks, where
+evogym's orientation mirror, floor-sight bins or a chaotic bounce turn fast physics' last-bit
+differences into jumps (docs/tasks.md, "Equivalence status"; exact mode is bit-identical there).
 """
 from __future__ import annotations
 
@@ -289,9 +289,10 @@ def test_rollouts_fast_match_evogym(recorded, task):
         assert not fa.overflow, f"{where}: contact capacity overflow"
         n = min(T_FAST, res["steps"])
         assert np.array_equal(fa.terminated[:n], res["terminated"][:n]), f"{where}: terminated"
-        dev = np.concatenate([np.abs(fa.observations[1:n + 1] - res["obs"][1:n + 1]).max(1),
-                              np.abs(fa.rewards[:n] - res["rewards"][:n])[:, None]], 1)
-        dev = np.maximum(dev.max(1), np.abs(fa.observations[0] - res["obs"][0]).max())
+        # dev[s - 1]: the worst entry of step s (its observation and reward), s = 1..n
+        dev = np.maximum(np.abs(fa.observations[1:n + 1] - res["obs"][1:n + 1]).max(1),
+                         np.abs(fa.rewards[:n] - res["rewards"][:n]))
+        dev = np.maximum(dev, np.abs(fa.observations[0] - res["obs"][0]).max())
         if dev.max() > worst:
             over = np.argwhere(dev > 1e-9)
             worst = dev.max()
