@@ -19,7 +19,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -125,13 +124,6 @@ def finished_generations(run: Path) -> list[int]:
         out.append(g)
         g += 1
     return out
-
-
-def _finite_or_none(x) -> float | None:
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def save_robot(run: Path, robot: dict, controller: bytes | None, curve: tuple | None) -> None:
