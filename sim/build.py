@@ -336,7 +336,11 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     robot_groups = len(windows) + sum(1 for k in range(1, n_obj) if not anchored[k])
     active_cap = int(min(len(pair_x) + sum(rc_cap * w.size for w in windows),
                          8 * rc_cap + terrain_pairs + 4 * rc_cap * robot_groups + 64))
-    contact_cap = 4 * rc_cap + 64
+    # every corner of the robot and of each loose object (packages, Traverser-v0's 27 blocks)
+    # can be inside some other cell at once
+    loose_cells = sum(int(np.count_nonzero(objs[k].structure)) for k in range(1, n_obj)
+                      if not anchored[k])
+    contact_cap = 4 * (rc_cap + loose_cells) + 64
     # fast mode: main-cell corners inside some candidate box, and candidate boxes per corner
     fast_rows = 2 * rc_cap + 32 * max(robot_groups, 1)
     fast_per_row = 4
