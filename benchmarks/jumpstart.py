@@ -105,7 +105,6 @@ def _load_parent(path, like):
 def make_evaluate(cfg: ppo.PPOConfig):
     """Batched deterministic episode (raw return), statistics frozen: as ppo's evaluation."""
     base = TimeLimit(jaxvox.make(cfg.task, cfg.mode), cfg.max_episode_steps)
-    net = ppo.network(cfg)
     T = base.max_episode_steps
 
     def one(params, stats, ep, layout, key):
@@ -113,10 +112,7 @@ def make_evaluate(cfg: ppo.PPOConfig):
 
         def step(c, _):
             obs, st, ret, done = c
-            x = core.normalize_obs(stats, pol.obs_to_slots(obs, layout), cfg.norm_clip,
-                                   cfg.norm_eps, mask=layout.in_mask).astype(jnp.float32)
-            mean, _, _ = net.apply(params, x, layout)
-            a = pol.slots_to_action(mean, layout).astype(ret.dtype)
+            a = ppo.policy_actions(cfg, params, stats, ep, layout, obs).astype(ret.dtype)
             obs2, st2, r, term, trunc, _ = base.step(key, st, a, ep)
             keep = lambda new, old: jax.tree.map(lambda u, v: jnp.where(done, v, u), new, old)
             obs2, st2 = keep((obs2, st2), (obs, st))

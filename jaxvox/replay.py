@@ -42,23 +42,17 @@ def _episode_fn(task: str, mode: str, episode_steps: int | None):
     import jax.numpy as jnp
 
     from . import ppo
-    from . import ppo_core as core
-    from . import policy as pol
     from .env import make
     from .wrappers import TimeLimit
     cfg = ppo.PPOConfig(task=task, mode=mode)
     env = TimeLimit(make(task, mode), episode_steps)
-    net = ppo.network(cfg)
 
     def episode(params, stats, ep, layout, key):
         obs, st = env.reset(key, ep)
 
         def step(c, _):
             obs, st, done, ret = c
-            x = core.normalize_obs(stats, pol.obs_to_slots(obs, layout), cfg.norm_clip,
-                                   cfg.norm_eps, mask=layout.in_mask).astype(jnp.float32)
-            mean, _, _ = net.apply(params, x, layout)
-            a = pol.slots_to_action(mean, layout).astype(ret.dtype)
+            a = ppo.policy_actions(cfg, params, stats, ep, layout, obs).astype(ret.dtype)
             obs2, st2, r, term, trunc, _ = env.step(key, st, a, ep)
             keep = lambda new, old: jax.tree.map(lambda u, v: jnp.where(done, v, u), new, old)
             c2 = (keep(obs2, obs), keep(st2, st), done | term | trunc,
