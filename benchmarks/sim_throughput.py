@@ -266,9 +266,10 @@ def main(argv=None):
     p.add_argument("--exact-steps", type=int, default=None, help="exact-mode steps (default 10)")
     p.add_argument("--no-exact", action="store_true")
     p.add_argument("--device", choices=("cpu", "gpu", "tpu"), default="cpu")
-    p.add_argument("--devices", type=int, default=1,
+    p.add_argument("--devices", type=int, default=0,
                    help="shard each batch over this many local devices (sim.shard); on the CPU "
-                        "they are forced host devices (XLA_FLAGS), batches not divisible skipped")
+                        "they are forced host devices, one per core by default (0), as evogym "
+                        "uses one process per core; a batch not divisible runs on one device")
     p.add_argument("--quick", action="store_true", help="smoke test: Walker-v0, batches 1,16")
     p.add_argument("--n-bodies", type=int, default=None, help="sampled bodies (default 256)")
     p.add_argument("--seed", type=int, default=0, help="action seed")
@@ -299,6 +300,8 @@ def main(argv=None):
         p.error(f"no robot start cell known for {unknown}; known: {sorted(ROBOT_POS)}")
 
     os.environ["JAX_PLATFORMS"] = {"cpu": "cpu", "gpu": "cuda", "tpu": "tpu"}[a.device]
+    if a.devices < 1:
+        a.devices = n_cores if a.device == "cpu" else 1
     if a.device == "cpu" and a.devices > 1:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    f" --xla_force_host_platform_device_count={a.devices}")
@@ -313,7 +316,6 @@ def main(argv=None):
         if len(jax.devices()) < a.devices:
             p.error(f"--devices {a.devices} but only {len(jax.devices())} devices")
         mesh = shard.batch_mesh(jax.devices()[:a.devices])
-        batches = [b for b in batches if b % a.devices == 0]
     t_start = time.perf_counter()
     load0 = os.getloadavg()
     python = _venv_python()
@@ -365,10 +367,12 @@ def main(argv=None):
             del models
             r["jaxvox_fast"] = []
             for B in batches:
+                m = mesh if mesh is not None and B % a.devices == 0 else None
                 x = bench_jaxvox(models_all, tab, B, steps_for(B, max_steps, work), "fast",
-                                 a.max_warmup_s, mesh)
+                                 a.max_warmup_s, m)
+                x["devices"] = 1 if m is None else a.devices
                 r["jaxvox_fast"].append(x)
-                print(f"  fast B={B:<5} {x['steps_per_s']:9.1f} steps/s  (compile "
+                print(f"  fast B={B:<5} {x['steps_per_s']:9.1f} steps/s  ({x['devices']} dev, compile "
                       f"{x['compile_s']:.1f}s, {x['steps_per_call']} steps, {x['timed_call']} "
                       f"call {x['timed_s']:.2f}s)", file=sys.stderr, flush=True)
             if not a.no_exact:

@@ -2,13 +2,16 @@
 
     python benchmarks/train_throughput.py                  # throughput: one generation
     python benchmarks/train_throughput.py curve            # learning curves (long: see --help)
+    python benchmarks/train_throughput.py --devices 1,2    # time 1 and 2 (forced CPU) devices
 
 throughput: trains a generation of `--bodies` different bodies (evogym's sampler, seeded) on
 `--task` for `--updates` PPO updates of the paper's setting (4 envs x 128 steps per body per
 update) in one jitted `jaxvox.ppo` program, times it after compilation (compile time reported
 apart), and in the same run times evogym 2.0.0 stepping the same bodies with random actions
-(simulation only, no learning) with one process per core. Training env steps/s, evogym env
-steps/s and their ratio go to stdout and to benchmarks/results/train_throughput-*.json.
+(simulation only, no learning) with one process per core. jaxvox is timed on one device and
+split over every core (`ppo.make_train(cfg, mesh)`, forced host devices on the CPU) in the
+same run. Training env steps/s, evogym env steps/s and the ratio of jaxvox's best to evogym go
+to stdout and to benchmarks/results/train_throughput-*.json.
 
 curve: best evaluation return against update for `--bodies` bodies x `--seeds` seeds on
 Walker-v0 (default 3 x 3, 1000 updates: the paper's length), written as CSV + PNG under
@@ -70,13 +73,19 @@ def evogym_steps_per_s(task: str, bodies: np.ndarray, seconds: float, procs: int
     return res
 
 
-def _train_program(cfg, bodies):
+def _mesh(n_devices: int):
+    import jax
+    from sim import shard
+    return shard.batch_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
+
+
+def _train_program(cfg, bodies, n_devices=1):
     import jax
     from jaxvox import ppo
     b = ppo.make_bodies(cfg, list(bodies))
     keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(0), i) for i in range(len(bodies))])
     t = time.perf_counter()
-    compiled = jax.jit(ppo.make_train(cfg)).lower(keys, b).compile()
+    compiled = jax.jit(ppo.make_train(cfg, _mesh(n_devices))).lower(keys, b).compile()
     return compiled, keys, b, time.perf_counter() - t
 
 
@@ -85,33 +94,38 @@ def throughput(ns) -> dict:
     from jaxvox import ppo
     bodies = sample_bodies(ns.bodies, ns.seed)
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, eval_interval=10 ** 9)
-    compiled, keys, b, t_compile = _train_program(cfg, bodies)
-    t = time.perf_counter()
-    res = compiled(keys, b)
-    jax.block_until_ready(res.fitness)
-    t_run = time.perf_counter() - t
     # evaluation points (update 0 and the last) add one episode per body where they run
     train_steps = ns.bodies * ns.updates * cfg.batch_size
-    jv = train_steps / t_run
+    runs = {}
+    print(f"{ns.task}: {ns.bodies} bodies x {ns.updates} updates x {cfg.batch_size} steps")
+    for n in ns.device_counts:
+        compiled, keys, b, t_compile = _train_program(cfg, bodies, n)
+        t = time.perf_counter()
+        res = compiled(keys, b)
+        jax.block_until_ready(res.fitness)
+        t_run = time.perf_counter() - t
+        runs[n] = {"compile_s": t_compile, "run_s": t_run, "env_steps_per_s": train_steps / t_run}
+        print(f"  jaxvox PPO training, {n} device(s): {train_steps / t_run:10.1f} env steps/s  "
+              f"(compile {t_compile:.1f} s, run {t_run:.1f} s)", flush=True)
+    best_n = max(runs, key=lambda n: runs[n]["env_steps_per_s"])
+    jv = runs[best_n]["env_steps_per_s"]
     procs = ns.procs or os.cpu_count()
     ev = evogym_steps_per_s(ns.task, bodies, ns.evogym_seconds, procs)
     ev_sps = float(ev["steps_per_s"])
     out = {
         "benchmark": "train_throughput", "task": ns.task, "bodies": ns.bodies,
         "updates": ns.updates, "steps_per_update_per_body": cfg.batch_size,
-        "jaxvox_compile_s": t_compile, "jaxvox_run_s": t_run,
+        "jaxvox_by_devices": {str(n): r for n, r in runs.items()}, "best_devices": best_n,
+        "jaxvox_compile_s": runs[best_n]["compile_s"], "jaxvox_run_s": runs[best_n]["run_s"],
         "jaxvox_train_env_steps_per_s": jv, "evogym_procs": procs,
         "evogym_sim_env_steps_per_s": ev_sps, "ratio_jaxvox_train_over_evogym_sim": jv / ev_sps,
-        "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+        "device": str(jax.local_devices()[:max(runs)]), "backend": jax.default_backend(),
         "jax_version": jax.__version__, "cpu": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "note": ns.note,
+        "cpu_count": os.cpu_count(), "loadavg_after": os.getloadavg(),
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"), "note": ns.note,
     }
-    print(f"{ns.task}: {ns.bodies} bodies x {ns.updates} updates x {cfg.batch_size} steps")
-    print(f"  jaxvox PPO training : {jv:10.1f} env steps/s  (compile {t_compile:.1f} s, "
-          f"run {t_run:.1f} s)")
     print(f"  evogym sim only     : {ev_sps:10.1f} env steps/s  ({procs} processes)")
-    print(f"  ratio jaxvox/evogym : {jv / ev_sps:10.3f}")
+    print(f"  ratio jaxvox ({best_n} device(s))/evogym : {jv / ev_sps:10.3f}")
     return out
 
 
@@ -120,7 +134,7 @@ def curve(ns) -> dict:
     from jaxvox import ppo
     bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates)
-    train = jax.jit(ppo.make_train(cfg))
+    train = jax.jit(ppo.make_train(cfg, _mesh(max(ns.device_counts))))
     b = ppo.make_bodies(cfg, bodies)
     rows, t0 = [], time.perf_counter()
     finals = {}
@@ -176,8 +190,21 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="body sampler seed")
     p.add_argument("--evogym-seconds", type=float, default=20.0)
     p.add_argument("--procs", type=int, default=None, help="evogym processes (cpu count)")
+    p.add_argument("--devices", default=None,
+                   help="comma list of device counts to time (CPU: forced host devices; "
+                        "default: 1 and every core for throughput, every core for curve)")
     p.add_argument("--note", default="")
     ns = p.parse_args(argv)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if ns.devices is None:
+        ns.device_counts = sorted({1, cores}) if ns.what == "throughput" else [cores]
+    else:
+        ns.device_counts = sorted({int(x) for x in ns.devices.split(",")})
+    import jax
+    try:
+        jax.config.update("jax_num_cpu_devices", max(ns.device_counts))
+    except RuntimeError:
+        pass
     if ns.bodies is None:
         ns.bodies = 25 if ns.what == "throughput" else 3
     if ns.updates is None:

@@ -212,8 +212,11 @@ def controller_templates(cfg: EvolveConfig, body):
 class Trainer:
     """Trains batches of robots of one run with one jitted PPO program per batch size."""
 
-    def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None):
+    def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
+                 devices: int | None = None):
         import jax
+
+        from sim import shard
 
         from . import ppo
         from . import policy as pol
@@ -221,7 +224,10 @@ class Trainer:
         self.pcfg = cfg.ppo_config(on_update=on_update)
         self.ppo, self.pol, self.jax = ppo, pol, jax
         self.net = ppo.network(self.pcfg)
-        self.train = jax.jit(ppo.make_train(self.pcfg))
+        devs = shard.host_devices(devices)
+        self.n_devices = len(devs)
+        mesh = shard.batch_mesh(devs) if len(devs) > 1 else None
+        self.train = jax.jit(ppo.make_train(self.pcfg, mesh))
         self._apply = self._fresh = None
 
     def env_steps_per_robot(self) -> int:
@@ -414,8 +420,13 @@ def enable_compilation_cache() -> None:
 
 
 def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
-        log: Callable[[str], None] = print) -> Path:
-    """Run (or continue) the co-design GA in folder `out`; returns `out`."""
+        log: Callable[[str], None] = print, devices: int | None = None) -> Path:
+    """Run (or continue) the co-design GA in folder `out`; returns `out`.
+
+    `devices`: split each generation's bodies over this many devices (None: every CPU core,
+    or every local accelerator; see `sim.shard.host_devices`). Results are reproducible for
+    a given device count; another count places bodies at other batch positions, where fast
+    mode's vectorised arithmetic may round differently."""
     cfg.validate()
     enable_compilation_cache()
     out = Path(out)
@@ -444,7 +455,9 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     if progress:
         holder: list[Progress] = []
         on_update = lambda j: holder[0].on_update(j) if holder else None  # noqa: E731
-    trainer = Trainer(cfg, on_update=on_update)
+    trainer = Trainer(cfg, on_update=on_update, devices=devices)
+    if trainer.n_devices > 1:
+        log(f"training each generation split over {trainer.n_devices} devices")
     gens, records, seen, pop = _load_state(out, cfg)
     if progress:
         bar = Progress(cfg, trainer.pcfg.batch_size)
@@ -584,6 +597,9 @@ def parser() -> argparse.ArgumentParser:
     a("--resume", metavar="RUN", default=None,
       help="continue the run in folder RUN (its config.json decides everything else)")
     a("--no-progress", action="store_true", help="no progress bar")
+    a("--devices", type=int, default=0,
+      help="split each generation's robots over N devices (0: every CPU core, or every "
+           "local GPU/TPU); results are reproducible for a given N")
     return p
 
 
@@ -616,14 +632,14 @@ def main(argv=None) -> int:
             if not cfg_path.exists():
                 raise RunFolderError(f"nothing to resume: {cfg_path} does not exist")
             cfg = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
-            run(cfg, out, resume=True, progress=not ns.no_progress)
+            run(cfg, out, resume=True, progress=not ns.no_progress, devices=ns.devices)
         else:
             cfg = config_from_args(ns)
             cfg.validate()
             out = Path(ns.out) if ns.out else Path("runs") / (
                 f"{cfg.task}-{cfg.method}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             print(f"run folder: {out}")
-            run(cfg, out, progress=not ns.no_progress)
+            run(cfg, out, progress=not ns.no_progress, devices=ns.devices)
     except (ConfigError, RunFolderError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

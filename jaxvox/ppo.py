@@ -186,9 +186,16 @@ def optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
                        optax.adam(lr, eps=cfg.adam_eps))
 
 
-def make_train(cfg: PPOConfig):
+def make_train(cfg: PPOConfig, mesh=None):
     """`train(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> TrainResult`
-    (pure; jit at the top)."""
+    (pure; jit at the top).
+
+    `mesh`: a 1-D `jax.sharding.Mesh` (e.g. `sim.shard.batch_mesh()`) to split the bodies over
+    its devices: each update and evaluation runs as a `shard_map` over the body axis (bodies
+    never talk to each other), the batch padded to a multiple of the device count by
+    repeating the last body and the padding dropped from the result. On a CPU, XLA runs these
+    small programs on one core, so forced host devices (`jax_num_cpu_devices`) put every core
+    to work. A body's result does not depend on the device count."""
     if cfg.batch_size % cfg.num_minibatches:
         raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
     base = TimeLimit(make(cfg.task, cfg.mode), cfg.max_episode_steps)
@@ -351,6 +358,14 @@ def make_train(cfg: PPOConfig):
     # --- the batch ----------------------------------------------------------------------------
     v_update = jax.vmap(update)
     v_eval = jax.vmap(eval_point, (0, 0, 0, None))
+    n_dev = 1 if mesh is None else int(mesh.devices.size)
+    if n_dev > 1:
+        from jax.sharding import PartitionSpec as P
+        split = P(mesh.axis_names[0])
+        v_update = jax.shard_map(v_update, mesh=mesh, in_specs=(split, split, split),
+                                 out_specs=(split, split), check_vma=False)
+        v_eval = jax.shard_map(v_eval, mesh=mesh, in_specs=(split, split, split, P()),
+                               out_specs=(split, split), check_vma=False)
     evals = cfg.eval_updates()
     is_eval = np.zeros(cfg.num_updates, bool)
     is_eval[evals] = True
@@ -361,6 +376,11 @@ def make_train(cfg: PPOConfig):
         keys = key if key.ndim == (1 if typed else 2) else None
         if keys is None:
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
+        if B % n_dev:
+            res = train(*_pad_rows((keys, bodies, init_params, init_obs_stats),
+                                   n_dev - B % n_dev))
+            cut = jax.tree.map(lambda x: x[:B], res.replace(eval_updates=None))
+            return cut.replace(eval_updates=res.eval_updates)
         s = jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params, init_obs_stats)
         nan = jnp.full((B,), jnp.nan, s.best_return.dtype)
 
@@ -392,6 +412,12 @@ def make_train(cfg: PPOConfig):
             metrics=jax.tree.map(lambda x: x.T, metrics))
 
     return train
+
+
+def _pad_rows(tree, extra: int):
+    """Every leaf's leading axis grown by `extra` copies of its last row."""
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]),
+                        tree)
 
 
 def policy_actions(cfg: PPOConfig, params, obs_stats, env_params: EnvParams, layout, obs):

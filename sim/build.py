@@ -85,6 +85,23 @@ def _fast_blocks(pair_x, pair_y, pair_mask, cell_pts, cell_obj):
     return tuple(blocks)
 
 
+GS_NEAR = 16      # a side edge's two points meet <= 4 side edges each, listed <= twice
+
+
+def _gs_neighbours(gs, spring_a, spring_b, G):
+    """(G, GS_NEAR) for each Gauss-Seidel entry, the entries whose spring shares a point with
+    its spring (itself included; padding repeats the entry): the only entries whose violation
+    test a correction of this entry can change."""
+    near = np.tile(np.arange(G)[:, None], (1, GS_NEAR))
+    ends = [(int(spring_a[e]), int(spring_b[e])) for e in gs]
+    for i, (a, b) in enumerate(ends):
+        ks = [k for k, (c, d) in enumerate(ends) if {a, b} & {c, d}]
+        if len(ks) > GS_NEAR:
+            raise AssertionError(f"RIGID edge {i} meets {len(ks)} Gauss-Seidel entries")
+        near[i, :len(ks)] = ks
+    return near
+
+
 def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
 
@@ -210,6 +227,7 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     gs_mask = np.zeros(G, dtype=bool)
     gs_edge[:len(gs)] = gs
     gs_mask[:len(gs)] = True
+    gs_near = _gs_neighbours(gs, sa, sb, G)
 
     # surface cells: robot block indexed by grid cell, then every other object's tree order
     cell_off = [0]
@@ -358,7 +376,7 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         stiff=jnp.asarray(stiff[spring_idx]), spring_mask=jnp.asarray(edge_mask[spring_idx]),
         act_slot=i32(act_slot), act_count=jnp.asarray(act_count),
         inc_edge=i32(inc_edge), inc_sign=jnp.asarray(inc_sign),
-        gs_edge=i32(gs_edge), gs_mask=jnp.asarray(gs_mask),
+        gs_edge=i32(gs_edge), gs_mask=jnp.asarray(gs_mask), gs_near=i32(gs_near),
         cell_pts=i32(cell_pts), cell_edges=i32(cell_edges), cell_mask=jnp.asarray(cell_mask),
         cell_gxy=i32(cell_gxy),
         node_child=i32(node_child), node_cell=i32(node_cell), cell_path=i32(cell_path),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import constants as C
@@ -18,7 +19,7 @@ from .types import Model
 
 # the two side edges (top, right, bottom, left = 0..3) of a cell that meet at each corner,
 # corners in resolve order TL, TR, BR, BL
-_MAIN_EDGES = jnp.array([[0, 3], [0, 1], [2, 1], [2, 3]], dtype=jnp.int32)
+_MAIN_EDGES = np.array([[0, 3], [0, 1], [2, 1], [2, 3]], dtype=np.int32)
 
 
 def cell_boxes(model: Model, pos: jax.Array) -> jax.Array:
@@ -133,7 +134,7 @@ def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bo
     """
     P = pos
     p = model.cell_pts[main, corner]
-    me = model.cell_edges[main][jnp.arange(main.shape[0])[:, None], _MAIN_EDGES[corner]]  # (S, 2)
+    me = model.cell_edges[main][jnp.arange(main.shape[0])[:, None], jnp.asarray(_MAIN_EDGES)[corner]]  # (S, 2)
     re = model.cell_edges[ref]                                # (S, 4) top right bottom left
     ea, eb = model.edge_a, model.edge_b
     hit = _intersect(P, ea[me][:, :, None], eb[me][:, :, None],

@@ -116,25 +116,30 @@ def _project_edges(model: Model, pos):
     return jnp.where(model.mov_mask[:, None], new, pos)
 
 
-def _rigid_terms(model: Model, pos):
-    e = model.gs_edge
-    a, b = model.spring_a[e], model.spring_b[e]
+def _rigid_terms(model: Model, pos, e):
+    """Violation test and correction of Gauss-Seidel entries `e` (any shape) at `pos`."""
+    spring = model.gs_edge[e]
+    a, b = model.spring_a[spring], model.spring_b[spring]
     qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
     d = jnp.sqrt(qx * qx + qy * qy)
-    L = model.rest[e]
+    L = model.rest[spring]
     r = d / L
-    safe = jnp.where(model.gs_mask, d, 1.0)
+    mask = model.gs_mask[e]
+    safe = jnp.where(mask, d, 1.0)
     over = (d - L * C.RIGID_HI) / (safe * 2)
     under = (d - L * C.RIGID_LO) / (safe * 2)
     use_o, use_u = ~(r < C.RIGID_HI), ~(r > C.RIGID_LO)
     cx = (jnp.where(use_o, qx * over, 0.0) + jnp.where(use_u, qx * under, 0.0)) * C.RIGID_GAIN
     cy = (jnp.where(use_o, qy * over, 0.0) + jnp.where(use_u, qy * under, 0.0)) * C.RIGID_GAIN
-    return model.gs_mask & (use_o | use_u), a, b, cx, cy
+    return mask & (use_o | use_u), a, b, cx, cy
 
 
 def _project_rigid(model: Model, pos):
     """Gauss-Seidel pass over RIGID side edges (spec §3.6b). Edges inside +-3 % change nothing,
-    so the loop jumps from one violated edge to the next, in sequence order."""
+    so the loop jumps from one violated edge to the next, in sequence order. The violation
+    flags are computed once; a correction moves two points, so afterwards only the entries
+    sharing a point with it (`gs_near`) are tested again: each flag is always the one the
+    sequential pass would see, at a fraction of re-testing every edge."""
     G = model.gs_edge.shape[0]
     idx = jnp.arange(G)
 
@@ -142,17 +147,19 @@ def _project_rigid(model: Model, pos):
         return carry[0] < G
 
     def body(carry):
-        t, pos = carry
-        act, a, b, cx, cy = _rigid_terms(model, pos)
-        act = act & (idx >= t)
-        j = jnp.argmax(act)
-        any_ = act[j]
-        c = jnp.stack([cx[j], cy[j]])
-        pos = jnp.where(any_, pos.at[a[j]].add(-c).at[b[j]].add(c), pos)
-        return jnp.where(any_, j + 1, G), pos
+        t, pos, act = carry
+        j = jnp.argmax(act & (idx >= t))
+        any_ = act[j] & (j >= t)
+        _, a, b, cx, cy = _rigid_terms(model, pos, j)
+        c = jnp.stack([cx, cy])
+        pos = jnp.where(any_, pos.at[a].add(-c).at[b].add(c), pos)
+        near = model.gs_near[j]
+        act = act.at[near].set(_rigid_terms(model, pos, near)[0])
+        return jnp.where(any_, j + 1, G), pos, act
 
     L = _local(model, pos)
-    L = lax.while_loop(cond, body, (jnp.zeros((), idx.dtype), L))[1]
+    act = _rigid_terms(model, L, idx)[0]
+    L = lax.while_loop(cond, body, (jnp.zeros((), idx.dtype), L, act))[1]
     return jnp.where(model.mov_mask[:, None], L[: pos.shape[0]], pos)
 
 

@@ -13,6 +13,8 @@ its own addressable shard, see benchmarks/README.md).
 """
 from __future__ import annotations
 
+import os
+
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -24,6 +26,21 @@ def batch_mesh(devices=None) -> Mesh:
     """A 1-D mesh named "batch" over `devices` (default: all of `jax.devices()`)."""
     devs = list(jax.devices() if devices is None else devices)
     return Mesh(np.array(devs), (AXIS,))
+
+
+def host_devices(n: int | None = None) -> list:
+    """The local devices a batch should be split over. On the CPU, XLA runs the simulator's
+    small kernels on one core, so `n` forced host devices (default: the cores this process may
+    use) put every core to work; this must happen before JAX's first operation, afterwards the
+    CPU devices that already exist are used. On an accelerator: its local devices (`n` caps)."""
+    if n is None or n < 1:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        if jax.config.jax_num_cpu_devices in (-1, None) or jax.config.jax_num_cpu_devices < n:
+            jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError:          # the backend is up: keep what it has
+        pass
+    return jax.local_devices()[:n]
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:

@@ -59,6 +59,7 @@ class Model:
     inc_sign: jax.Array        # (Nm, 8) float64 -1 (a-side), +1 (b-side), 0 (padding)
     gs_edge: jax.Array         # (G,) int32 springs of RIGID side edges in Gauss-Seidel order
     gs_mask: jax.Array         # (G,) bool
+    gs_near: jax.Array         # (G, 16) int32 entries whose spring shares a point with the entry's
     # surface cells
     cell_pts: jax.Array        # (C, 4) int32 corner points TL, TR, BR, BL
     cell_edges: jax.Array      # (C, 4) int32 side edges top, right, bottom, left

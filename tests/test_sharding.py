@@ -52,3 +52,51 @@ def test_sharded_step_matches_vmap():
                           env=env, cwd=ROOT, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-1000:]
     assert "OK" in proc.stdout
+
+
+PPO_SCRIPT = textwrap.dedent("""
+    import jax
+    jax.config.update("jax_num_cpu_devices", 2)
+    import jax.numpy as jnp, numpy as np
+    from jaxvox import ppo
+    from jaxvox.structure import sample_body
+    from sim import shard
+    devs = shard.host_devices(2)
+    assert len(devs) == 2, devs
+    cfg = ppo.PPOConfig(num_envs=2, num_steps=8, num_updates=3, update_epochs=2,
+                        num_minibatches=2, eval_interval=2, max_episode_steps=8,
+                        eval_min_episodes=1)
+    rng = np.random.default_rng(5)
+    bodies = [sample_body(rng) for _ in range(3)]
+    keys = jax.random.split(jax.random.key(7), 3)
+    sharded = jax.jit(ppo.make_train(cfg, shard.batch_mesh(devs)))
+    plain = jax.jit(ppo.make_train(cfg))
+    got = jax.device_get(sharded(keys, ppo.make_bodies(cfg, bodies)))
+    assert got.fitness.shape == (3,) and got.eval_returns.shape == (3, 2), got.eval_returns.shape
+    assert got.eval_updates.shape == (2,)
+    # 3 bodies on 2 devices: [b0, b1] on one, [b2, b2 (padding)] on the other; each device's
+    # slice must give the plain program's result on that slice. Not bit for bit: the
+    # partitioned program is compiled anew and fast mode's fused arithmetic rounds
+    # differently (~1e-12 seen); the tolerance is test_ppo's batch-vs-alone one
+    a = jax.device_get(plain(keys[:2], ppo.make_bodies(cfg, bodies[:2])))
+    b = jax.device_get(plain(keys[jnp.array([2, 2])], ppo.make_bodies(cfg, [bodies[2]] * 2)))
+    for i, (ref, j) in enumerate([(a, 0), (a, 1), (b, 0)]):
+        for name in ("fitness", "eval_returns", "final_params", "best_obs_stats", "metrics"):
+            jax.tree.map(lambda u, w: np.testing.assert_allclose(
+                np.asarray(u)[i], np.asarray(w)[j], rtol=1e-5, atol=1e-6),
+                         getattr(got, name), getattr(ref, name))
+    assert np.all(np.isfinite(got.eval_returns))
+    print("OK", got.fitness)
+""")
+
+
+def test_sharded_ppo_equals_plain_program_per_device():
+    """ppo.make_train(cfg, mesh): bodies split over 2 forced CPU devices, padded to a
+    multiple of 2; every body's result equals the unsharded program run on its device's
+    slice (to rounding), and the padding is dropped."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run([sys.executable, "-c", PPO_SCRIPT], capture_output=True, text=True,
+                          env=env, cwd=ROOT, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-1000:]
+    assert "OK" in proc.stdout
