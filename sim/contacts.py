@@ -391,10 +391,13 @@ def contact_forces_fast(model: Model, pos, vel_true):
     inside = ok & _inside(pos, p, model.cell_pts[ref])
     active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = resolve_points(
         model, pos, vel_true, main, ref, corner, inside, False)
-    wt = jnp.where(active, weight, 0.0)[:, None]
+    wt = jnp.where(active, weight, 0.0)
     idx_all = jnp.concatenate([p, a, b])
-    val = jnp.concatenate([(tp1 + tp2) * wt, (ta1 + ta2) * wt, (tb1 + tb2) * wt])
-    CF = jnp.zeros(pos.shape).at[idx_all].add(val)
+    # one scatter per coordinate: with an (S, 2) operand XLA's CPU loop runs the fused contact
+    # arithmetic element by element over the minor axis of 2 (measured: ~40% slower)
+    CF = jnp.stack([jnp.zeros(pos.shape[0]).at[idx_all].add(jnp.concatenate(
+        [(tp1[:, k] + tp2[:, k]) * wt, (ta1[:, k] + ta2[:, k]) * wt,
+         (tb1[:, k] + tb2[:, k]) * wt])) for k in (0, 1)], axis=-1)
     nr = model.robot_size[0] * model.robot_size[1]
     nr = nr * (nr - 1)
     px, py = model.pair_x[:nr], model.pair_y[:nr]
