@@ -19,16 +19,29 @@ Default (CI) protocol, one test per task:
   So on replay they are compared to 1e-10 (up to that mirror) where the angle exceeds 0.02
   rad, and below it only as small; Flipper-v0's reward, a difference of orientations, to 1e-10.
   (Exact rollouts below have the true metres and glibc's acos: bit-identical there too.)
-* relocation (Catcher-v0): a Model moved to another package offset equals a fresh build.
+* relocation (Catcher-v0): a Model moved to another package offset equals a fresh build;
+* one whole exact-mode episode per task, physics included (`test_one_rollout_exact_matches_
+  evogym`): evogym's first sampled body of the task under its random actions (case 0 of the
+  recording above, no extra evogym run), 200 steps, no capacity overflow, positions,
+  observations (orientations included), rewards, terminated and unstable bit-identical at every
+  step. The physics runs as one jitted program taking the model as an argument, so the four
+  tasks of the ShapeChange world share one executable (22 compiles for 25 tasks), and the task
+  layer runs over our own snapshots through the replay program of `test_task_matches_evogym`;
+  both tests of a world are in one xdist group, so the replay compile is shared. Measured at
+  commit f32a569 (`-n 0`, after the task-layer tests) on the 2-core x86-64 CPU while another
+  job kept it busy (load average ~4): the 25 tests took 431 s; Traverser-v0 60 s (its 27
+  blocks: 36-46 s of run time in a separate timing), each other world 15-25 s (separately
+  timed: physics compile 7-17 s, 200 exact steps 2-9 s), the three tasks sharing
+  AreaMaximizer-v0's executable 2.4-3.1 s.
 
 Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
-budget): all 8 edge bodies, and whole rollouts with physics, exact mode bit-identical for 200
-steps (every entry, orientations and Flipper-v0's reward included) and fast mode within 1e-9
-for 100 steps, one compile per (task, mode) over the stacked bodies; exact and fast are separate
-tests. Known to fail: Traverser-v0 (its 27 resting blocks overflow the simulator's contact
-capacity), and fast mode on some symmetric edge bodies of about half the tasks, where
-evogym's orientation mirror, floor-sight bins or a chaotic bounce turn fast physics' last-bit
-differences into jumps (docs/tasks.md, "Equivalence status"; exact mode is bit-identical there).
+budget): all 8 edge bodies, and whole rollouts with physics through `jaxvox.rollouts`, exact
+mode bit-identical for 200 steps (every entry, orientations and Flipper-v0's reward included)
+and fast mode within 1e-9 for 100 steps, one compile per (task, mode) over the stacked bodies;
+exact and fast are separate tests. Exact mode has passed for all 25 tasks (at the commits
+docs/tasks.md names, "Equivalence status"). Known to fail: fast mode on some symmetric edge bodies of about half
+the tasks, where evogym's orientation mirror, floor-sight bins or a chaotic bounce turn fast
+physics' last-bit differences into jumps (exact mode is bit-identical there).
 """
 from __future__ import annotations
 
@@ -162,7 +175,17 @@ def _check_rewards(task, ours, ref, where="", replay=True):
         assert np.array_equal(ours, ref), f"{where} max |dr| {np.abs(ours - ref).max()}"
 
 
-@pytest.mark.parametrize("task", TASKS)
+def _world_group(task):
+    """xdist group of a task: its world (tasks of one world share the physics executable, and
+    a task's CI tests share its task-layer executable, when they run in one worker)."""
+    return pytest.param(task, marks=pytest.mark.xdist_group("tasks_all-" + jaxvox.tasks.get(
+        task).world))
+
+
+BY_WORLD = [_world_group(t) for t in TASKS]
+
+
+@pytest.mark.parametrize("task", BY_WORLD)
 def test_task_matches_evogym(recorded, task):
     """World, start cell and the task layer, bit for bit, on every recorded step."""
     pairs = recorded(task)
@@ -243,13 +266,65 @@ def test_catcher_relocation_equals_fresh_build():
         env.params(body, offset=(5, 0))
 
 
-# --- the full protocol: whole rollouts with physics -----------------------------------------------
+# --- CI: one whole exact rollout per task ------------------------------------------------------
 
 def _first_diff(ours, ref):
     """(step, col) of the first entry that differs, or None."""
     bad = np.argwhere(ours != ref)
     return None if len(bad) == 0 else tuple(bad[0].tolist())
 
+
+def _physics_exact(model, actions):
+    """Exact-mode physics alone, `model` an argument: snapshots (T+1, N, 2) in metres, the
+    unstable flag per step and the overflow flag. One executable per set of model shapes."""
+    def body(st, a):
+        st, bad = sim.step(model, st, a, "exact")
+        return st, (st.snap_pos, st.snap_vel, bad)
+    s0 = sim.init(model)
+    last, (P, V, bad) = lax.scan(body, s0, actions)
+    return (jnp.concatenate([s0.snap_pos[None], P]), jnp.concatenate([s0.snap_vel[None], V]),
+            bad, last.overflow)
+
+
+_PHYSICS = jax.jit(_physics_exact, compiler_options=sim.EXACT_COMPILER_OPTIONS)
+
+
+@pytest.mark.parametrize("task", BY_WORLD)
+def test_one_rollout_exact_matches_evogym(recorded, task):
+    """A whole exact-mode episode with physics: evogym's first sampled body of the task under
+    its random actions, T_STEPS steps from the reset; positions, observations, rewards,
+    terminated and unstable bit-identical to evogym's at every step.
+
+    `env.step` is `sim.step` then `env.transition`; they run here as two programs, the physics
+    over the whole episode first, then the task layer over our own snapshots, so that the
+    physics executable is shared by the tasks of one world and the task layer's with
+    `test_task_matches_evogym` (same xdist group)."""
+    case, res = recorded(task)[0]
+    assert res["steps"] == T_STEPS, "evogym's episode ended early: pick another case"
+    env = jaxvox.make(task, "exact")
+    params = _params(env, case, res)
+    model = env.model(params, env.reset(KEY, params)[1].task)
+    acts = jnp.asarray(env.pad_action(case["actions"][:T_STEPS], params))
+    P, V, bad, overflow = jax.device_get(_PHYSICS(model, acts))
+    assert not overflow, f"{task}: contact capacity overflow"
+    keep = np.asarray(model.point_mask)
+    pos = np.transpose(P[:, keep], (0, 2, 1)) / 0.1          # evogym records voxel units
+    assert pos.shape == res["pos"].shape, f"{task}: point count"
+    assert _first_diff(pos.reshape(T_STEPS + 1, -1), res["pos"].reshape(T_STEPS + 1, -1)) \
+        is None, f"{task}: first position difference (step, entry) " \
+        f"{_first_diff(pos.reshape(T_STEPS + 1, -1), res['pos'].reshape(T_STEPS + 1, -1))}"
+    assert np.array_equal(bad, res["unstable_flags"]), f"{task}: unstable"
+    obs, rew, term = jax.device_get(_replay_fn(env)(params, P, V, bad))
+    obs = env.unpad_obs(obs, params)
+    assert obs.shape == res["obs"].shape, f"{task}: observation size"
+    assert _first_diff(obs, res["obs"]) is None, \
+        f"{task}: first obs difference (step, col) {_first_diff(obs, res['obs'])}"
+    assert _first_diff(rew, res["rewards"]) is None, \
+        f"{task}: first reward difference (step,) {_first_diff(rew, res['rewards'])}"
+    assert np.array_equal(term, res["terminated"]), f"{task}: terminated"
+
+
+# --- the full protocol: whole rollouts with physics -----------------------------------------------
 
 @pytest.mark.skipif(not SLOW, reason="whole rollouts of 25 tasks: set JAXVOX_SLOW_TESTS=1")
 @pytest.mark.parametrize("task", TASKS)
