@@ -102,7 +102,7 @@ def bench_evogym(python, task, bodies, actions, n_procs, envs_per_proc, duration
 
 # --------------------------------------------------------------------------- jaxvox side
 
-def _make_runner(mode, mesh=None):
+def _make_runner(mode, mesh=None, chunk=None):
     import jax
     import jax.numpy as jnp
     from jax import lax
@@ -126,11 +126,14 @@ def _make_runner(mode, mesh=None):
     if mesh is not None and mesh.devices.size > 1:
         from sim import shard
         # actions arrive batch-major here: (B, S, A)
-        return shard.sharded(run, mesh, compiler_options=opts)
-    return jax.jit(jax.vmap(run, in_axes=(0, 0, 1)), compiler_options=opts)
+        return shard.sharded(run, mesh, chunk=chunk, compiler_options=opts)
+    from sim import shard
+    per_env = shard.chunked(run, chunk)
+    # actions arrive step-major here: (S, B, A)
+    return jax.jit(lambda m, s, a: per_env(m, s, jnp.swapaxes(a, 0, 1)), compiler_options=opts)
 
 
-def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None) -> dict:
+def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None, chunk=None) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -149,7 +152,7 @@ def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None) -> 
             a = np.concatenate([a, np.ones(a.shape[:2] + (A - tab.shape[2],))], axis=2)
         return jnp.asarray(np.ascontiguousarray(a.transpose(1, 0, 2)))
 
-    f = _make_runner(mode, mesh)
+    f = _make_runner(mode, mesh, chunk)
     sharded = mesh is not None and mesh.devices.size > 1
     if sharded:
         from sim import shard
@@ -270,6 +273,9 @@ def main(argv=None):
                    help="shard each batch over this many local devices (sim.shard); on the CPU "
                         "they are forced host devices, one per core by default (0), as evogym "
                         "uses one process per core; a batch not divisible runs on one device")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="each device walks its envs this many at a time (sim.shard.chunked; "
+                        "same results, smaller working set); default 64 on the CPU, 0 = off")
     p.add_argument("--quick", action="store_true", help="smoke test: Walker-v0, batches 1,16")
     p.add_argument("--n-bodies", type=int, default=None, help="sampled bodies (default 256)")
     p.add_argument("--seed", type=int, default=0, help="action seed")
@@ -302,6 +308,9 @@ def main(argv=None):
     os.environ["JAX_PLATFORMS"] = {"cpu": "cpu", "gpu": "cuda", "tpu": "tpu"}[a.device]
     if a.devices < 1:
         a.devices = n_cores if a.device == "cpu" else 1
+    if a.chunk is None:
+        a.chunk = 64 if a.device == "cpu" else 0
+    chunk = a.chunk or None
     if a.device == "cpu" and a.devices > 1:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    f" --xla_force_host_platform_device_count={a.devices}")
@@ -332,7 +341,7 @@ def main(argv=None):
                    "work_per_call": work, "exact_steps": exact_steps, "n_bodies": n_bodies,
                    "action_seed": a.seed, "action_table_len": ACTION_LEN,
                    "evogym_seconds": ev_s, "envs_per_proc": a.envs_per_proc,
-                   "max_warmup_s": a.max_warmup_s, "devices": a.devices, "robot_pos": {t: ROBOT_POS[t] for t in tasks}},
+                   "max_warmup_s": a.max_warmup_s, "devices": a.devices, "chunk": a.chunk, "robot_pos": {t: ROBOT_POS[t] for t in tasks}},
         "definitions": {
             "env_step": "30 substeps",
             "evogym": "task-level gym.make(task, body=...).step, reset on terminated/truncated, "
@@ -369,7 +378,7 @@ def main(argv=None):
             for B in batches:
                 m = mesh if mesh is not None and B % a.devices == 0 else None
                 x = bench_jaxvox(models_all, tab, B, steps_for(B, max_steps, work), "fast",
-                                 a.max_warmup_s, m)
+                                 a.max_warmup_s, m, chunk)
                 x["devices"] = 1 if m is None else a.devices
                 r["jaxvox_fast"].append(x)
                 print(f"  fast B={B:<5} {x['steps_per_s']:9.1f} steps/s  ({x['devices']} dev, compile "

@@ -1,7 +1,7 @@
 """Spread a batch of bodies/envs over every local device (jax.sharding, no process pools).
 
     mesh = sim.shard.batch_mesh()                       # 1-D mesh over jax.devices()
-    run = sim.shard.sharded(per_env_fn, mesh)           # jit(shard_map(vmap(per_env_fn)))
+    run = sim.shard.sharded(per_env_fn, mesh, chunk=64) # jit(shard_map(vmap(per_env_fn)))
     out = run(*sim.shard.put(batched_args, mesh))       # leading axis split over devices
 
 Every argument and result carries the batch on its leading axis, whose length must be a
@@ -68,10 +68,29 @@ def put(tree, mesh: Mesh):
     return jax.device_put(tree, batch_sharding(mesh))
 
 
-def sharded(fn, mesh: Mesh, **jit_kwargs):
-    """jit(shard_map(vmap(fn))): `fn` maps one env's arguments to its results."""
+def chunked(fn, chunk: int | None = None):
+    """`vmap(fn)` that walks a long batch in slices of `chunk` envs (`lax.map` with
+    `batch_size`): same results, bit for bit, but each slice's working set stays in the CPU's
+    caches (Walker-v0 on this 2-core CPU: 256 envs in one vmap 188 env steps/s, in slices of
+    64 245). None or a batch no longer than `chunk`: plain vmap."""
+    vf = jax.vmap(fn)
+    if chunk is None:
+        return vf
+
+    def run(*args):
+        n = jax.tree.leaves(args)[0].shape[0]
+        if n <= chunk:
+            return vf(*args)
+        return jax.lax.map(lambda a: fn(*a), args, batch_size=chunk)
+    return run
+
+
+def sharded(fn, mesh: Mesh, chunk: int | None = None, **jit_kwargs):
+    """jit(shard_map(vmap(fn))): `fn` maps one env's arguments to its results. `chunk`: each
+    device walks its slice `chunk` envs at a time (see `chunked`)."""
     spec = P(AXIS)
     # check_vma off: the per-env code (scans whose carries start from constants) needs no
     # replication bookkeeping, every value is per-device
-    body = jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    body = jax.shard_map(chunked(fn, chunk), mesh=mesh, in_specs=spec, out_specs=spec,
+                         check_vma=False)
     return jax.jit(body, **jit_kwargs)
