@@ -100,3 +100,29 @@ def test_sharded_ppo_equals_plain_program_per_device():
                           env=env, cwd=ROOT, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-1000:]
     assert "OK" in proc.stdout
+
+
+def test_chunked_vmap_is_bit_identical():
+    """shard.chunked walks 6 envs 4 at a time (a full slice and a remainder) with the same bits
+    as one vmap."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sim
+    from jaxvox.structure import sample_body
+    from sim import shard
+    rng = np.random.default_rng(4)
+    models = [sim.build("Walker-v0", sample_body(rng), (1, 1)) for _ in range(6)]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
+    acts = jnp.asarray(rng.uniform(0.6, 1.6, (6, 2, batch.action_capacity)))
+
+    def run(model, acts):
+        return jax.lax.scan(lambda s, a: (sim.step(model, s, a)[0], None), sim.init(model),
+                            acts)[0].pos
+
+    ref = jax.jit(jax.vmap(run))(batch, acts)
+    got = jax.jit(shard.chunked(run, 4))(batch, acts)
+    assert got.shape == ref.shape == (6,) + models[0].pos0.shape
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    assert float(jnp.abs(got - batch.pos0).max()) > 0       # the envs moved
