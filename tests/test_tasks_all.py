@@ -27,12 +27,12 @@ Default (CI) protocol, one test per task:
   step. The physics runs as one jitted program taking the model as an argument, so the four
   tasks of the ShapeChange world share one executable (22 compiles for 25 tasks), and the task
   layer runs over our own snapshots through the replay program of `test_task_matches_evogym`;
-  both tests of a world are in one xdist group, so the replay compile is shared. Measured at
-  commit f32a569 (`-n 0`, after the task-layer tests) on the 2-core x86-64 CPU while another
-  job kept it busy (load average ~4): the 25 tests took 431 s; Traverser-v0 60 s (its 27
-  blocks: 36-46 s of run time in a separate timing), each other world 15-25 s (separately
-  timed: physics compile 7-17 s, 200 exact steps 2-9 s), the three tasks sharing
-  AreaMaximizer-v0's executable 2.4-3.1 s.
+  both tests of a world are in one xdist group, so the replay compile is shared. Measured in
+  three runs between commits 02ce063 and 8b86b2c (`-n 0`, after the task-layer tests) on the
+  2-core x86-64 CPU while another job kept it busy (load average 3-4): the 25 tests took 348,
+  431 and 377 s; Traverser-v0 49-60 s of it (its 27 blocks: 36-46 s of run time in a separate
+  timing), each other world 10-25 s (separately timed: physics compile 7-17 s, 200 exact
+  steps 2-9 s), the three tasks sharing AreaMaximizer-v0's executable 2.3-3.5 s.
 
 Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
 budget): all 8 edge bodies, and whole rollouts with physics through `jaxvox.rollouts`, exact
