@@ -389,6 +389,13 @@ def contact_forces_fast(model: Model, pos, vel_true):
     main, corner, ref, weight, ok, overflow = fast_slots(model, X, Y, box)
     p = model.cell_pts[main, corner]
     inside = ok & _inside(pos, p, model.cell_pts[ref])
+    # few candidate slots hold a corner inside its ref quad (Walker-v0: <= 9 of 328 seen):
+    # resolve only the first `contact_capacity` of them, the capacity exact mode sums
+    K2 = min(model.contact_capacity, inside.shape[0])
+    if K2 < inside.shape[0]:
+        overflow |= jnp.sum(inside) > K2
+        keep, inside = _first(inside, K2)
+        main, corner, ref, weight = main[keep], corner[keep], ref[keep], weight[keep]
     active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = resolve_points(
         model, pos, vel_true, main, ref, corner, inside, False)
     wt = jnp.where(active, weight, 0.0)
