@@ -64,6 +64,15 @@ def _ordered_point_sum(model: Model, start, fx, fy):
     return acc
 
 
+def _scatter_point_sum(model: Model, start, fx, fy):
+    """start[p] + sum over springs (+f at the b end, -f at the a end), any order (fast mode):
+    one scatter-add per coordinate instead of `_ordered_point_sum`'s chain of selects."""
+    n = start.shape[0] + model.pin_pos.shape[0]
+    ends = jnp.concatenate([model.spring_a, model.spring_b])
+    out = [jnp.zeros(n).at[ends].add(jnp.concatenate([-f, f]))[:start.shape[0]] for f in (fx, fy)]
+    return start + jnp.stack(out, axis=-1)
+
+
 def _ground_tanh(model: Model, arg, below):
     # no task's terrain reaches y < 0: skip the exact tanh unless a point is below the plane
     return lax.cond(jnp.any(below), lambda v: glibc_tanh(v, model.exact_consts),
@@ -74,7 +83,8 @@ def _slope(model: Model, P, V, rest_eq, CF, exact):
     qx, qy, d = _edge_vectors(model, _local(model, P))
     safe = jnp.where(model.spring_mask, d, 1.0)
     s = ((d - rest_eq) * model.stiff) / safe
-    force = _ordered_point_sum(model, jnp.zeros_like(P), qx * s, qy * s)
+    psum = _ordered_point_sum if exact else _scatter_point_sum
+    force = psum(model, jnp.zeros_like(P), qx * s, qy * s)
     force = force + V * (-C.DRAG)
     fy = force[:, 1] + (-C.GRAVITY)
     fx = force[:, 0]
@@ -101,7 +111,7 @@ def _rk4(model: Model, pos, vel, rest_eq, CF, exact):
     return jnp.where(m, pos + Tp, pos), jnp.where(m, vel + Tv, vel)
 
 
-def _project_edges(model: Model, pos):
+def _project_edges(model: Model, pos, exact: bool = True):
     """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (spec §3.6a)."""
     qx, qy, d = _edge_vectors(model, _local(model, pos))
     L0 = model.rest
@@ -112,7 +122,7 @@ def _project_edges(model: Model, pos):
     is_over, is_under = model.spring_mask & (r > C.EDGE_HI), model.spring_mask & (r < C.EDGE_LO)
     cx = (jnp.where(is_over, qx * over, 0.0) + jnp.where(is_under, qx * under, 0.0)) * C.EDGE_GAIN
     cy = (jnp.where(is_over, qy * over, 0.0) + jnp.where(is_under, qy * under, 0.0)) * C.EDGE_GAIN
-    new = _ordered_point_sum(model, pos, cx, cy)
+    new = (_ordered_point_sum if exact else _scatter_point_sum)(model, pos, cx, cy)
     return jnp.where(model.mov_mask[:, None], new, pos)
 
 
@@ -174,7 +184,7 @@ def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     _, _, d = _edge_vectors(model, _local(model, Pm))
     rest_eq = d + (goals - d) * C.ACT_RATE
     Pm, Vm = _rk4(model, Pm, Vm, rest_eq, CF[mi], exact)
-    Pm = _project_edges(model, Pm)
+    Pm = _project_edges(model, Pm, exact)
     Pm = _project_rigid(model, Pm)
     pos, vel = state.pos.at[mi].set(Pm), state.vel.at[mi].set(Vm)
     vel_true = (pos - state.pos_last) / model.dt
