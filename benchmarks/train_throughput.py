@@ -15,7 +15,7 @@ to stdout and to benchmarks/results/train_throughput-*.json.
 
 curve: best evaluation return against update for `--bodies` bodies x `--seeds` seeds on
 Walker-v0 (default 3 x 3, 1000 updates: the paper's length), written as CSV + PNG under
-benchmarks/results/. Each seed is one batched training program of all bodies.
+benchmarks/results/. All bodies x seeds train in one batched program, split over every core.
 """
 from __future__ import annotations
 
@@ -135,21 +135,28 @@ def curve(ns) -> dict:
     bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates)
     train = jax.jit(ppo.make_train(cfg, _mesh(max(ns.device_counts))))
-    b = ppo.make_bodies(cfg, bodies)
+    # every (seed, body) in one batch: body i of seed s gets key fold_in(key(s), i), the key
+    # train(key(s), bodies) would give it, so the batch changes nothing but the wall time
+    nb = len(bodies)
+    b = ppo.make_bodies(cfg, bodies * ns.seeds)
+    keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(s), i)
+                            for s in range(ns.seeds) for i in range(nb)])
     rows, t0 = [], time.perf_counter()
     finals = {}
+    res = jax.device_get(train(keys, b))
     for seed in range(ns.seeds):
-        res = jax.device_get(train(jax.random.key(seed), b))
-        for i in range(len(bodies)):
+        for i in range(nb):
+            k = seed * nb + i
             best = -np.inf
-            for u, r in zip(res.eval_updates, res.eval_returns[i]):
+            for u, r in zip(res.eval_updates, res.eval_returns[k]):
                 if np.isfinite(r):
                     best = max(best, float(r))
                 rows.append([i, seed, int(u), "" if not np.isfinite(r) else float(r),
                              "" if not np.isfinite(best) else best])
-            finals[f"body{i}_seed{seed}"] = float(res.fitness[i])
-        print(f"seed {seed}: fitness {np.round(np.asarray(res.fitness), 4).tolist()} "
-              f"({time.perf_counter() - t0:.0f} s so far)", flush=True)
+            finals[f"body{i}_seed{seed}"] = float(res.fitness[k])
+        print(f"seed {seed}: fitness {np.round(np.asarray(res.fitness[seed * nb:(seed + 1) * nb]), 4).tolist()}",
+              flush=True)
+    print(f"{nb * ns.seeds} trainings in one program: {time.perf_counter() - t0:.0f} s", flush=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     RESULTS.mkdir(parents=True, exist_ok=True)
     csv_path = RESULTS / f"learning_curve-{ns.task}-{stamp}.csv"
