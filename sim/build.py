@@ -362,6 +362,10 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     # fast mode: main-cell corners inside some candidate box, and candidate boxes per corner
     fast_rows = 2 * rc_cap + 32 * max(robot_groups, 1)
     fast_per_row = 4
+    # fast mode: corners inside their ref quad that are resolved per substep. Seen: <= 9 for
+    # Walker-v0 bodies under random actions; the robot's share is kept at 64 (resolving 164
+    # slots made the whole Walker-v0 step 1.45x slower), each loose cell adds its 4 corners
+    fast_contacts = min(contact_cap, 64 + 4 * loose_cells)
     path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
     if path_length > 62:
         raise ValueError("bounding-box trees too deep for the exact contact order")
@@ -394,5 +398,5 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         robot_size=(rh, rw),
         objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),
         active_capacity=active_cap, contact_capacity=contact_cap,
-        fast_rows=int(fast_rows), fast_per_row=fast_per_row,
+        fast_rows=int(fast_rows), fast_per_row=fast_per_row, fast_contacts=int(fast_contacts),
         path_length=int(path_length), tree_depth=int(D))

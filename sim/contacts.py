@@ -390,8 +390,8 @@ def contact_forces_fast(model: Model, pos, vel_true):
     p = model.cell_pts[main, corner]
     inside = ok & _inside(pos, p, model.cell_pts[ref])
     # few candidate slots hold a corner inside its ref quad (Walker-v0: <= 9 of 328 seen):
-    # resolve only the first `contact_capacity` of them, the capacity exact mode sums
-    K2 = min(model.contact_capacity, inside.shape[0])
+    # resolve only the first `fast_contacts` of them (overflow flagged beyond)
+    K2 = min(model.fast_contacts, inside.shape[0])
     if K2 < inside.shape[0]:
         overflow |= jnp.sum(inside) > K2
         keep, inside = _first(inside, K2)

@@ -102,6 +102,7 @@ class Model:
     contact_capacity: int = struct.field(pytree_node=False)     # contacts summed in exact order
     fast_rows: int = struct.field(pytree_node=False)            # fast mode: corner rows kept
     fast_per_row: int = struct.field(pytree_node=False)         # fast mode: ref cells per row
+    fast_contacts: int = struct.field(pytree_node=False)        # fast mode: inside slots resolved
     path_length: int = struct.field(pytree_node=False)          # longest pair path (bits)
     tree_depth: int = struct.field(pytree_node=False)           # D
 
