@@ -49,7 +49,7 @@ def make_step(contacts=True, rigid=True, edges=True):
         rest_eq = d + (goals - d) * C.ACT_RATE
         Pm, Vm = D._rk4(model, Pm, Vm, rest_eq, CF[mi], False)
         if edges:
-            Pm = D._project_edges(model, Pm)
+            Pm = D._project_edges(model, Pm, False)
         if rigid:
             Pm = D._project_rigid(model, Pm)
         pos, vel = state.pos.at[mi].set(Pm), state.vel.at[mi].set(Vm)

@@ -73,6 +73,11 @@ def _scatter_point_sum(model: Model, start, fx, fy):
     return start + jnp.stack(out, axis=-1)
 
 
+def _point_sum(exact: bool):
+    """Per-point spring sum: evogym's order in exact mode, one scatter per coordinate in fast."""
+    return _ordered_point_sum if exact else _scatter_point_sum
+
+
 def _ground_tanh(model: Model, arg, below):
     # no task's terrain reaches y < 0: skip the exact tanh unless a point is below the plane
     return lax.cond(jnp.any(below), lambda v: glibc_tanh(v, model.exact_consts),
@@ -83,8 +88,7 @@ def _slope(model: Model, P, V, rest_eq, CF, exact):
     qx, qy, d = _edge_vectors(model, _local(model, P))
     safe = jnp.where(model.spring_mask, d, 1.0)
     s = ((d - rest_eq) * model.stiff) / safe
-    psum = _ordered_point_sum if exact else _scatter_point_sum
-    force = psum(model, jnp.zeros_like(P), qx * s, qy * s)
+    force = _point_sum(exact)(model, jnp.zeros_like(P), qx * s, qy * s)
     force = force + V * (-C.DRAG)
     fy = force[:, 1] + (-C.GRAVITY)
     fx = force[:, 0]
@@ -111,7 +115,7 @@ def _rk4(model: Model, pos, vel, rest_eq, CF, exact):
     return jnp.where(m, pos + Tp, pos), jnp.where(m, vel + Tv, vel)
 
 
-def _project_edges(model: Model, pos, exact: bool = True):
+def _project_edges(model: Model, pos, exact: bool):
     """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (spec §3.6a)."""
     qx, qy, d = _edge_vectors(model, _local(model, pos))
     L0 = model.rest
@@ -122,7 +126,7 @@ def _project_edges(model: Model, pos, exact: bool = True):
     is_over, is_under = model.spring_mask & (r > C.EDGE_HI), model.spring_mask & (r < C.EDGE_LO)
     cx = (jnp.where(is_over, qx * over, 0.0) + jnp.where(is_under, qx * under, 0.0)) * C.EDGE_GAIN
     cy = (jnp.where(is_over, qy * over, 0.0) + jnp.where(is_under, qy * under, 0.0)) * C.EDGE_GAIN
-    new = (_ordered_point_sum if exact else _scatter_point_sum)(model, pos, cx, cy)
+    new = _point_sum(exact)(model, pos, cx, cy)
     return jnp.where(model.mov_mask[:, None], new, pos)
 
 

@@ -36,7 +36,7 @@ def host_devices(n: int | None = None) -> list:
     if n is None or n < 1:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     try:
-        if jax.config.jax_num_cpu_devices in (-1, None) or jax.config.jax_num_cpu_devices < n:
+        if jax.config.jax_num_cpu_devices < n:          # -1: not set
             jax.config.update("jax_num_cpu_devices", int(n))
     except RuntimeError:          # the backend is up: keep what it has
         pass
