@@ -15,7 +15,9 @@ to stdout and to benchmarks/results/train_throughput-*.json.
 
 curve: best evaluation return against update for `--bodies` bodies x `--seeds` seeds on
 Walker-v0 (default 3 x 3, 1000 updates: the paper's length), written as CSV + PNG under
-benchmarks/results/. All bodies x seeds train in one batched program, split over every core.
+benchmarks/results/. All bodies x seeds train in one batched program, split over every core,
+in pieces of `--piece` updates; the state is checkpointed after each piece and a rerun of the
+same command resumes from the checkpoint (a long curve can span several sessions).
 """
 from __future__ import annotations
 
@@ -132,18 +134,54 @@ def throughput(ns) -> dict:
 def curve(ns) -> dict:
     import jax
     from jaxvox import ppo
+    from jaxvox import runfolder as rf
     bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates)
-    train = jax.jit(ppo.make_train(cfg, _mesh(max(ns.device_counts))))
+    pieces = ppo.Pieces(cfg, _mesh(max(ns.device_counts)))
     # every (seed, body) in one batch: body i of seed s gets key fold_in(key(s), i), the key
     # train(key(s), bodies) would give it, so the batch changes nothing but the wall time
-    nb = len(bodies)
-    b = ppo.make_bodies(cfg, bodies * ns.seeds)
+    nb, n = len(bodies), len(bodies) * ns.seeds
     keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(s), i)
                             for s in range(ns.seeds) for i in range(nb)])
-    rows, t0 = [], time.perf_counter()
-    finals = {}
-    res = jax.device_get(train(keys, b))
+    keys, b = pieces.pad((keys, ppo.make_bodies(cfg, bodies * ns.seeds)))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    base = RESULTS / f"learning_curve-{ns.task}-{nb}x{ns.seeds}x{ns.updates}"
+    ckpt = Path(ns.checkpoint) if ns.checkpoint else base.with_suffix(".partial.npz")
+    # wall time of the pieces over every process that worked on it; "steady": pieces whose
+    # program was already compiled in that process (the env steps/s reported)
+    wall = steady = 0.0
+    steady_updates = 0
+    if ckpt.exists():
+        with np.load(ckpt, allow_pickle=False) as z:
+            arrays = dict(z)
+        wall, steady, steady_updates = (float(arrays.pop(k)) for k in
+                                        ("wall_s", "steady_s", "steady_updates"))
+        ck = pieces.from_arrays(arrays, keys, b)
+        print(f"resuming from {ckpt}: {ck.done}/{ns.updates} updates done, {wall:.0f} s so far",
+              flush=True)
+    else:
+        ck = pieces.begin(keys, b)
+    compiled = set()
+    while ck.done < ns.updates:
+        length = min(ns.piece, ns.updates - ck.done)
+        t = time.perf_counter()
+        ck = pieces.advance(ck, b, length)
+        jax.block_until_ready(ck.state.best_return)
+        dt = time.perf_counter() - t
+        wall += dt
+        if length in compiled:
+            steady, steady_updates = steady + dt, steady_updates + length
+        compiled.add(length)
+        arrays = pieces.to_arrays(ck)
+        arrays.update(wall_s=np.asarray(wall), steady_s=np.asarray(steady),
+                      steady_updates=np.asarray(steady_updates))
+        rf.write_bytes(ckpt, _npz_bytes(arrays))
+        best = np.asarray(ck.state.best_return[:n])
+        rate = n * steady_updates * cfg.batch_size / steady if steady else float("nan")
+        print(f"{ck.done}/{ns.updates} updates, {wall:.0f} s, {rate:.0f} env steps/s; best "
+              f"so far {np.round(best, 3).tolist()}", flush=True)
+    res = jax.device_get(pieces.result(ck, n))
+    rows, finals = [], {}
     for seed in range(ns.seeds):
         for i in range(nb):
             k = seed * nb + i
@@ -156,10 +194,10 @@ def curve(ns) -> dict:
             finals[f"body{i}_seed{seed}"] = float(res.fitness[k])
         print(f"seed {seed}: fitness {np.round(np.asarray(res.fitness[seed * nb:(seed + 1) * nb]), 4).tolist()}",
               flush=True)
-    print(f"{nb * ns.seeds} trainings in one program: {time.perf_counter() - t0:.0f} s", flush=True)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    csv_path = RESULTS / f"learning_curve-{ns.task}-{stamp}.csv"
+    rate = n * steady_updates * cfg.batch_size / steady if steady else float("nan")
+    print(f"{n} trainings in one program: {wall:.0f} s of training (compilation included), "
+          f"{rate:.0f} env steps/s", flush=True)
+    csv_path = base.parent / f"{base.name}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
     with csv_path.open("w") as f:
         f.write("body,seed,update,eval_return,best_so_far\n")
         for r in rows:
@@ -181,10 +219,20 @@ def curve(ns) -> dict:
     fig.tight_layout()
     fig.savefig(csv_path.with_suffix(".png"))
     print(f"wrote {csv_path} and {csv_path.with_suffix('.png')}")
+    ckpt.unlink()
     return {"benchmark": "learning_curve", "task": ns.task, "updates": ns.updates,
             "bodies": [np.asarray(b).tolist() for b in bodies], "seeds": ns.seeds,
-            "fitness": finals, "wall_s": time.perf_counter() - t0,
-            "device": str(jax.devices()[0]), "jax_version": jax.__version__}
+            "fitness": finals, "train_wall_s": wall,
+            "env_steps_per_s_compiled_pieces": rate,
+            "devices": max(ns.device_counts), "device": str(jax.devices()[0]),
+            "jax_version": jax.__version__}
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    import io
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
 
 
 def main(argv=None) -> int:
@@ -200,6 +248,12 @@ def main(argv=None) -> int:
     p.add_argument("--devices", default=None,
                    help="comma list of device counts to time (CPU: forced host devices; "
                         "default: 1 and every core for throughput, every core for curve)")
+    p.add_argument("--piece", type=int, default=10,
+                   help="curve: updates per jitted piece; the state is checkpointed after each")
+    p.add_argument("--checkpoint", default=None,
+                   help="curve: checkpoint file (default benchmarks/results/learning_curve-"
+                        "TASK-BxSxU.partial.npz); an existing one is resumed, and removed at "
+                        "the end")
     p.add_argument("--note", default="")
     ns = p.parse_args(argv)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -370,19 +370,23 @@ def make_train(cfg: PPOConfig, mesh=None):
     is_eval = np.zeros(cfg.num_updates, bool)
     is_eval[evals] = True
 
-    def train(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> TrainResult:
+    def init(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> BodyState:
+        """Batched training state before update 0 (B a multiple of the device count)."""
         B = bodies.layout.n_act.shape[0]
         typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
         keys = key if key.ndim == (1 if typed else 2) else None
         if keys is None:
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
-        if B % n_dev:
-            res = train(*_pad_rows((keys, bodies, init_params, init_obs_stats),
-                                   n_dev - B % n_dev))
-            cut = jax.tree.map(lambda x: x[:B], res.replace(eval_updates=None))
-            return cut.replace(eval_updates=res.eval_updates)
-        s = jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params, init_obs_stats)
+        return jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params,
+                                   init_obs_stats)
+
+    def advance(s: BodyState, bodies: Bodies, start, length: int):
+        """Updates start .. start + length - 1 (`length` static, `start` may be traced):
+        `(state, metrics (length, B), eval returns (length, B), nan off evaluation points)`.
+        Running 0 .. num_updates - 1 in pieces gives the bits of one piece."""
+        B = bodies.layout.n_act.shape[0]
         nan = jnp.full((B,), jnp.nan, s.best_return.dtype)
+        js = jnp.asarray(start, jnp.int32) + jnp.arange(length, dtype=jnp.int32)
 
         # one scan over updates, vmapped over bodies inside: the update index is not batched,
         # so the evaluation is a real conditional (it only runs at evaluation points)
@@ -403,18 +407,50 @@ def make_train(cfg: PPOConfig, mesh=None):
             s, r = jax.lax.cond(ready, do_eval, lambda s: (s, nan), s)
             return s, (m, r)
 
-        s, (metrics, rets) = jax.lax.scan(
-            one, s, (jnp.arange(cfg.num_updates, dtype=jnp.int32), jnp.asarray(is_eval)))
+        s, (metrics, rets) = jax.lax.scan(one, s, (js, jnp.asarray(is_eval)[js]))
+        return s, metrics, rets
+
+    def finish(s: BodyState, metrics: UpdateMetrics, rets) -> TrainResult:
+        """TrainResult from the final state and every update's metrics / returns (num_updates
+        leading)."""
         return TrainResult(
             fitness=s.best_return, best_update=s.best_update, best_params=s.best_params,
             best_obs_stats=s.best_obs_stats, eval_returns=rets[evals].T,
             eval_updates=jnp.asarray(evals), final_params=s.params, final_obs_stats=s.obs_stats,
             metrics=jax.tree.map(lambda x: x.T, metrics))
 
+    def train(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> TrainResult:
+        B = bodies.layout.n_act.shape[0]
+        if B % n_dev:
+            typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+            keys = key if key.ndim == (1 if typed else 2) else None
+            if keys is None:
+                keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
+            res = train(*pad_rows((keys, bodies, init_params, init_obs_stats),
+                                   n_dev - B % n_dev))
+            cut = jax.tree.map(lambda x: x[:B], res.replace(eval_updates=None))
+            return cut.replace(eval_updates=res.eval_updates)
+        s = init(key, bodies, init_params, init_obs_stats)
+        s, metrics, rets = advance(s, bodies, 0, cfg.num_updates)
+        return finish(s, metrics, rets)
+
+    train.stages = Stages(init=init, advance=advance, finish=finish, devices=n_dev)
     return train
 
 
-def _pad_rows(tree, extra: int):
+class Stages(NamedTuple):
+    """`make_train`'s pieces, for training in pieces (a checkpoint between them): `init(key,
+    bodies, init_params, init_obs_stats) -> BodyState`, `advance(state, bodies, start, length)
+    -> (state, metrics, returns)` and `finish(state, metrics, returns) -> TrainResult`, with
+    metrics and returns concatenated over the pieces. The batch must be a multiple of
+    `devices` (pad with `pad_rows`)."""
+    init: Callable
+    advance: Callable
+    finish: Callable
+    devices: int
+
+
+def pad_rows(tree, extra: int):
     """Every leaf's leading axis grown by `extra` copies of its last row."""
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]),
                         tree)
@@ -427,3 +463,111 @@ def policy_actions(cfg: PPOConfig, params, obs_stats, env_params: EnvParams, lay
     x = core.normalize_obs(obs_stats, slots, cfg.norm_clip, cfg.norm_eps, mask=layout.in_mask)
     mean, _, _ = net.apply(params, x.astype(jnp.float32), layout)
     return pol.slots_to_action(mean, layout)
+
+
+class Pieces:
+    """Training on the host in pieces of `make_train`'s program, with the whole state in hand
+    between pieces: for progress reports without host callbacks (so the compiled programs can
+    live in the persistent compilation cache) and checkpoints within a long training.
+
+        pieces = ppo.Pieces(cfg, mesh)
+        keys, bodies, init, stats = pieces.pad((keys, bodies, init, stats))
+        ck = pieces.begin(keys, bodies, init, stats)
+        while ck.done < cfg.num_updates:
+            ck = pieces.advance(ck, bodies, 10)      # save ck here if wanted (`to_arrays`)
+        res = pieces.result(ck, n)                   # the first n bodies
+
+    A body's bits depend on how its updates are cut into pieces only through XLA's choices
+    for each program; the pieces of one length always give the same bits."""
+
+    def __init__(self, cfg: PPOConfig, mesh=None):
+        self.cfg = cfg
+        st = make_train(cfg, mesh).stages
+        self.devices = st.devices
+        self._init = jax.jit(st.init)
+        self._advance = jax.jit(st.advance, static_argnums=3)
+        self._finish = jax.jit(st.finish)
+
+    def pad(self, tree):
+        """`tree`'s batch (leading axis; None leaves stay None) padded to the device count."""
+        n = jax.tree.leaves(tree)[0].shape[0]
+        return tree if n % self.devices == 0 else pad_rows(tree, self.devices - n % self.devices)
+
+    def begin(self, key, bodies: Bodies, init_params=None, init_obs_stats=None) -> "Checkpoint":
+        s = self._init(key, bodies, init_params, init_obs_stats)
+        return Checkpoint(done=0, state=s, metrics=[], returns=[])
+
+    def advance(self, ck: "Checkpoint", bodies: Bodies, length: int) -> "Checkpoint":
+        length = min(int(length), self.cfg.num_updates - ck.done)
+        if length <= 0:
+            return ck
+        s, m, r = self._advance(ck.state, bodies, ck.done, length)
+        return Checkpoint(done=ck.done + length, state=s, metrics=ck.metrics + [m],
+                          returns=ck.returns + [r])
+
+    def result(self, ck: "Checkpoint", n: int | None = None) -> TrainResult:
+        if ck.done != self.cfg.num_updates:
+            raise ValueError(f"training stopped after {ck.done} of {self.cfg.num_updates} "
+                             f"updates")
+        cat = lambda *xs: jnp.concatenate(xs)  # noqa: E731
+        res = self._finish(ck.state, jax.tree.map(cat, *ck.metrics), cat(*ck.returns))
+        if n is None:
+            return res
+        cut = jax.tree.map(lambda x: x[:n], res.replace(eval_updates=None))
+        return cut.replace(eval_updates=res.eval_updates)
+
+    # --- checkpoints: plain arrays (npz), never pickle ------------------------------------
+    def to_arrays(self, ck: "Checkpoint") -> dict:
+        """`ck` as a flat dict of numpy arrays (keys as their raw key data)."""
+        cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+        out = {"done": np.asarray(ck.done)}
+        for i, leaf in enumerate(jax.tree.leaves(ck.state)):
+            if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+                leaf = jax.random.key_data(leaf)
+            out[f"state_{i}"] = np.asarray(leaf)
+        if ck.done:
+            for i, leaf in enumerate(jax.tree.leaves(jax.tree.map(cat, *ck.metrics))):
+                out[f"metrics_{i}"] = leaf
+            out["returns"] = cat(*ck.returns)
+        return out
+
+    def from_arrays(self, arrays, key, bodies: Bodies, init_params=None,
+                    init_obs_stats=None) -> "Checkpoint":
+        """The Checkpoint `to_arrays` wrote, checked against the state this training's
+        `begin(key, bodies, ...)` would build (a mismatch raises ValueError)."""
+        tmpl = jax.eval_shape(self._init, key, bodies, init_params, init_obs_stats)
+        leaves, tdef = jax.tree.flatten(tmpl)
+        got = []
+        for i, t in enumerate(leaves):
+            a = np.asarray(arrays[f"state_{i}"]) if f"state_{i}" in arrays else None
+            typed = jax.dtypes.issubdtype(t.dtype, jax.dtypes.prng_key)
+            want = jax.random.key_data(jax.random.key(0)).dtype if typed else t.dtype
+            if a is None or a.dtype != want or (not typed and a.shape != t.shape):
+                raise ValueError(f"checkpoint state leaf {i} does not fit this training")
+            got.append(jax.random.wrap_key_data(a) if typed else jnp.asarray(a))
+        if f"state_{len(leaves)}" in arrays:
+            raise ValueError("checkpoint holds more state than this training")
+        done = int(arrays["done"])
+        if not 0 <= done <= self.cfg.num_updates:
+            raise ValueError(f"checkpoint says {done} updates done of {self.cfg.num_updates}")
+        metrics, returns = [], []
+        if done:
+            m_leaves, m_def = jax.tree.flatten(
+                UpdateMetrics(*[0] * len(dataclasses.fields(UpdateMetrics))))
+            ms = [jnp.asarray(arrays[f"metrics_{i}"]) for i in range(len(m_leaves))]
+            metrics = [jax.tree.unflatten(m_def, ms)]
+            returns = [jnp.asarray(arrays["returns"])]
+            if returns[0].shape[0] != done or any(m.shape[0] != done for m in ms):
+                raise ValueError("checkpoint metrics do not cover its updates")
+        return Checkpoint(done=done, state=jax.tree.unflatten(tdef, got), metrics=metrics,
+                          returns=returns)
+
+
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    """Where a `Pieces` training stands: `done` updates, the batched state after them, and
+    their metrics / evaluation returns (lists of pieces, update axis first)."""
+    done: int
+    state: BodyState
+    metrics: list
+    returns: list
