@@ -152,8 +152,7 @@ def curve(ns) -> dict:
     wall = steady = 0.0
     steady_updates = 0
     if ckpt.exists():
-        with np.load(ckpt, allow_pickle=False) as z:
-            arrays = dict(z)
+        arrays = rf.read_npz(ckpt)
         wall, steady, steady_updates = (float(arrays.pop(k)) for k in
                                         ("wall_s", "steady_s", "steady_updates"))
         ck = pieces.from_arrays(arrays, keys, b)
@@ -175,7 +174,7 @@ def curve(ns) -> dict:
         arrays = pieces.to_arrays(ck)
         arrays.update(wall_s=np.asarray(wall), steady_s=np.asarray(steady),
                       steady_updates=np.asarray(steady_updates))
-        rf.write_bytes(ckpt, _npz_bytes(arrays))
+        rf.write_bytes(ckpt, rf.npz_bytes(arrays))
         best = np.asarray(ck.state.best_return[:n])
         rate = n * steady_updates * cfg.batch_size / steady if steady else float("nan")
         print(f"{ck.done}/{ns.updates} updates, {wall:.0f} s, {rate:.0f} env steps/s; best "
@@ -226,13 +225,6 @@ def curve(ns) -> dict:
             "env_steps_per_s_compiled_pieces": rate,
             "devices": max(ns.device_counts), "device": str(jax.devices()[0]),
             "jax_version": jax.__version__}
-
-
-def _npz_bytes(arrays: dict) -> bytes:
-    import io
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
 
 
 def main(argv=None) -> int:

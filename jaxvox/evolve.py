@@ -213,7 +213,7 @@ class Trainer:
     """Trains batches of robots of one run with one jitted PPO program per batch size."""
 
     def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
-                 devices: int | None = None):
+                 devices: int | None = None, checkpoint_s: float = 600.0):
         import jax
 
         from sim import shard
@@ -221,22 +221,29 @@ class Trainer:
         from . import ppo
         from . import policy as pol
         self.cfg = cfg
-        self.pcfg = cfg.ppo_config(on_update=on_update)
+        self.pcfg = cfg.ppo_config()
+        self.on_update = on_update
+        self.checkpoint_s = checkpoint_s
         self.ppo, self.pol, self.jax = ppo, pol, jax
         self.net = ppo.network(self.pcfg)
         devs = shard.host_devices(devices)
         self.n_devices = len(devs)
         mesh = shard.batch_mesh(devs) if len(devs) > 1 else None
-        self.train = jax.jit(ppo.make_train(self.pcfg, mesh))
+        # one update per jitted piece: progress from the host (no callbacks in the programs,
+        # so they can be cached on disk) and a checkpoint between any two updates
+        self.pieces = ppo.Pieces(self.pcfg, mesh)
         self._apply = self._fresh = None
 
     def env_steps_per_robot(self) -> int:
         p = self.pcfg
         return p.num_updates * p.num_envs * p.num_steps
 
-    def run(self, robots: list[Robot], parents_pop: list[Robot] | None, rng, gen: int):
+    def run(self, robots: list[Robot], parents_pop: list[Robot] | None, rng, gen: int,
+            ckpt: Path | None = None, log: Callable[[str], None] = print):
         """Train `robots` (fills fitness, best_update, params, obs_stats) and return their
-        learning curves. `parents_pop`: the previous generation (for inheritance)."""
+        learning curves. `parents_pop`: the previous generation (for inheritance). `ckpt`: the
+        training checkpoint file, written every `checkpoint_s` seconds and resumed from when
+        it holds this generation's training."""
         jax, jnp = self.jax, self.jax.numpy
         cfg, n = self.cfg, len(robots)
         B = bucket(n, cfg.population)
@@ -249,8 +256,31 @@ class Trainer:
             init, stats = self._inherit(pad, parents_pop, bodies, keys, rng)
             for r in robots:
                 r.inherited = True
-        res = self.train(keys, bodies, init, stats)
-        res = jax.device_get(res)
+        keys, bodies, init, stats = self.pieces.pad((keys, bodies, init, stats))
+        tag = {"gen": np.asarray(gen), "bodies": np.stack([r.body for r in pad]),
+               "devices": np.asarray(self.n_devices)}
+        ck = self._resume(ckpt, tag, keys, bodies, init, stats, log)
+        if ck is None:
+            ck = self.pieces.begin(keys, bodies, init, stats)
+        save = lambda ck: rf.write_bytes(  # noqa: E731
+            ckpt, rf.npz_bytes({**tag, **self.pieces.to_arrays(ck)}))
+        saved = time.monotonic()
+        try:
+            while ck.done < self.pcfg.num_updates:
+                ck = self.pieces.advance(ck, bodies, 1)
+                if self.on_update is not None:
+                    jax.block_until_ready(ck.state.best_return)
+                    self.on_update(ck.done - 1)
+                if ckpt is not None and (time.monotonic() - saved >= self.checkpoint_s
+                                         or ck.done == self.pcfg.num_updates):
+                    save(ck)
+                    saved = time.monotonic()
+                    _fault(f"update-{gen}-{ck.done}")
+        except KeyboardInterrupt:
+            if ckpt is not None and ck.done:      # Ctrl-C: keep the updates done so far
+                save(ck)
+            raise
+        res = jax.device_get(self.pieces.result(ck, n))
         curves = []
         for i, r in enumerate(robots):
             f = float(res.fitness[i])
@@ -260,6 +290,34 @@ class Trainer:
             r.obs_stats = jax.tree.map(lambda x: np.asarray(x[i]), res.best_obs_stats)
             curves.append(self._curve(res, i))
         return curves
+
+    def _resume(self, ckpt, tag, keys, bodies, init, stats, log):
+        """The checkpoint of this very training in `ckpt`, or None (no file, or one left by a
+        generation already finished)."""
+        if ckpt is None or not ckpt.exists():
+            return None
+        arrays = rf.read_npz(ckpt)
+        if "gen" not in arrays or int(arrays["gen"]) != int(tag["gen"]):
+            if "gen" in arrays and int(arrays["gen"]) < int(tag["gen"]):
+                return None                      # left by a finished generation
+            raise RunFolderError(f"{ckpt} is not the checkpoint of generation {int(tag['gen'])}"
+                                 f"'s training; remove it to retrain that generation")
+        if int(arrays["devices"]) != self.n_devices:
+            raise RunFolderError(f"{ckpt} was written training on {int(arrays['devices'])} "
+                                 f"device(s); resume with --devices {int(arrays['devices'])} "
+                                 f"(or remove it to retrain generation {int(tag['gen'])})")
+        if not np.array_equal(arrays["bodies"], tag["bodies"]):
+            raise RunFolderError(f"{ckpt} holds other bodies than generation "
+                                 f"{int(tag['gen'])}; remove it to retrain that generation")
+        try:
+            ck = self.pieces.from_arrays({k: v for k, v in arrays.items() if k not in tag},
+                                         keys, bodies, init, stats)
+        except (KeyError, ValueError) as e:
+            raise RunFolderError(f"corrupt training checkpoint {ckpt} ({e}); remove it to "
+                                 f"retrain generation {int(tag['gen'])}") from None
+        log(f"resuming generation {int(tag['gen'])}'s training after update {ck.done} of "
+            f"{self.pcfg.num_updates} ({ckpt.name})")
+        return ck
 
     def _inherit(self, pad, parents_pop, bodies, keys, rng):
         """Children's (params, obs_stats or None) from their parents (spec §3.3-§3.4)."""
@@ -420,13 +478,18 @@ def enable_compilation_cache() -> None:
 
 
 def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
-        log: Callable[[str], None] = print, devices: int | None = None) -> Path:
+        log: Callable[[str], None] = print, devices: int | None = None,
+        checkpoint_s: float = 600.0) -> Path:
     """Run (or continue) the co-design GA in folder `out`; returns `out`.
 
     `devices`: split each generation's bodies over this many devices (None: every CPU core,
     or every local accelerator; see `sim.shard.host_devices`). Results are reproducible for
     a given device count; another count places bodies at other batch positions, where fast
-    mode's vectorised arithmetic may round differently."""
+    mode's vectorised arithmetic may round differently.
+
+    `checkpoint_s`: the generation in training is checkpointed (`training.npz`) at least this
+    often and after its last update; a resumed run continues it from there, with the bits of
+    an uninterrupted run."""
     cfg.validate()
     enable_compilation_cache()
     out = Path(out)
@@ -455,7 +518,7 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     if progress:
         holder: list[Progress] = []
         on_update = lambda j: holder[0].on_update(j) if holder else None  # noqa: E731
-    trainer = Trainer(cfg, on_update=on_update, devices=devices)
+    trainer = Trainer(cfg, on_update=on_update, devices=devices, checkpoint_s=checkpoint_s)
     if trainer.n_devices > 1:
         log(f"training each generation split over {trainer.n_devices} devices")
     gens, records, seen, pop = _load_state(out, cfg)
@@ -501,7 +564,7 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
             to_train = born[:cfg.budget - n_trained]
             if bar is not None:
                 bar.start_batch(len(to_train), gen, n_trained, cfg.budget, best)
-            curves = trainer.run(to_train, parents_pop, rng, gen)
+            curves = trainer.run(to_train, parents_pop, rng, gen, out / rf.TRAINING, log)
             n_trained += len(to_train)
             for r in to_train:
                 if r.fitness is not None and math.isfinite(r.fitness):
@@ -510,6 +573,7 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
                                    {r.id: c for r, c in zip(to_train, curves)})
             records.append(rec)
             rf.write_fitness_csv(out, records)
+            (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
             _write_summary(out, log)
             _fault(f"finished-{gen}")
             pop = new_pop
@@ -600,6 +664,9 @@ def parser() -> argparse.ArgumentParser:
     a("--devices", type=int, default=0,
       help="split each generation's robots over N devices (0: every CPU core, or every "
            "local GPU/TPU); results are reproducible for a given N")
+    a("--checkpoint-minutes", type=float, default=10.0,
+      help="checkpoint the generation in training at least this often (training.npz in the "
+           "run folder; --resume continues it); 0: after every PPO update")
     return p
 
 
@@ -625,6 +692,8 @@ def config_from_args(ns) -> EvolveConfig:
 
 def main(argv=None) -> int:
     ns = parser().parse_args(argv)
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)   # log lines reach a pipe as they happen
     try:
         if ns.resume is not None:
             out = Path(ns.resume)
@@ -632,19 +701,22 @@ def main(argv=None) -> int:
             if not cfg_path.exists():
                 raise RunFolderError(f"nothing to resume: {cfg_path} does not exist")
             cfg = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
-            run(cfg, out, resume=True, progress=not ns.no_progress, devices=ns.devices)
+            run(cfg, out, resume=True, progress=not ns.no_progress, devices=ns.devices,
+                checkpoint_s=60.0 * ns.checkpoint_minutes)
         else:
             cfg = config_from_args(ns)
             cfg.validate()
             out = Path(ns.out) if ns.out else Path("runs") / (
                 f"{cfg.task}-{cfg.method}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             print(f"run folder: {out}")
-            run(cfg, out, progress=not ns.no_progress, devices=ns.devices)
+            run(cfg, out, progress=not ns.no_progress, devices=ns.devices,
+                checkpoint_s=60.0 * ns.checkpoint_minutes)
     except (ConfigError, RunFolderError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("\ninterrupted: finished generations are saved; continue with --resume",
+        print("\ninterrupted: finished generations (and the last training checkpoint) are "
+              "saved; continue with --resume",
               file=sys.stderr)
         return 130
     return 0

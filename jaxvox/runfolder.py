@@ -9,10 +9,13 @@
       gen_GG/id_II/info.json      operator, parents, cut, fitness, best update, ...
       gen_GG/id_II/curve.csv      evaluation returns and training returns per update
       summary.png, best.gif       figures (rewritten as the run goes)
+      training.npz                checkpoint of the generation in training (plain arrays),
+                                  removed once that generation is committed
+
 
 Every file is written to a temporary name in its folder and renamed into place, so a crash
-(even `kill -9`) never leaves a half-written file under a final name. Nothing here ever
-deletes a file. Readers raise `RunFolderError` naming the file that is missing or corrupt.
+(even `kill -9`) never leaves a half-written file under a final name. No result is ever
+deleted (only the training checkpoint, once its generation is written). Readers raise `RunFolderError` naming the file that is missing or corrupt.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ import io
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +34,7 @@ from flax import serialization
 CONFIG = "config.json"
 FITNESS = "fitness.csv"
 GENERATION = "generation.json"
+TRAINING = "training.npz"
 
 
 class RunFolderError(Exception):
@@ -58,6 +63,22 @@ def write_bytes(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def npz_bytes(arrays: dict) -> bytes:
+    """`arrays` (name -> numpy array) as the bytes of an uncompressed .npz file."""
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    return buf.getvalue()
+
+
+def read_npz(path: Path) -> dict:
+    """Every array of the .npz file `path` (no pickled objects); RunFolderError if unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        raise RunFolderError(f"corrupt file {path} ({e})") from None
 
 
 def write_json(path: Path, obj: Any) -> None:

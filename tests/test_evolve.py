@@ -113,29 +113,35 @@ def test_render_and_plot_commands(baseline_run, tmp_path):
 
 
 def test_kill_and_resume_equals_uninterrupted(baseline_run, xla_cache, tmp_path):
-    """kill -9 twice (after generation 1 trained but before any of it was written; while
-    generation 2 was being written), resume each time: nothing finished is lost or changed
-    and the folder ends identical to the uninterrupted run's."""
+    """kill -9 twice (in generation 1's training, after 2 of its 3 updates were checkpointed;
+    while generation 2 was being written), resume each time: nothing finished is lost or
+    changed, the training continues from its checkpoint, and the folder ends identical to the
+    uninterrupted run's (which wrote no checkpoint before its last update)."""
     ref, _ = baseline_run
     out = tmp_path / "killed"
-    p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache,
-               kill_at="trained-1", check=False)
+    p = evolve(TINY + ["--method", "baseline", "--out", str(out), "--checkpoint-minutes", "0"],
+               xla_cache, kill_at="update-1-2", check=False)
     assert p.returncode == -9, p.stderr            # SIGKILL, as kill -9
     assert (out / "gen_00" / "generation.json").exists()
     assert not (out / "gen_01").exists()
+    assert (out / "training.npz").exists()
     for kill_at, done in (("saving-2", 1), (None, 2)):
         before = folder_files(out)
         p = evolve(["--resume", str(out), "--no-progress"], xla_cache, kill_at=kill_at,
                    check=kill_at is None)
         if kill_at:
             assert p.returncode == -9, p.stderr
+            assert "resuming generation 1's training after update 2 of 3" in p.stdout, p.stdout
             assert list((out / "gen_02").glob("id_*/info.json"))         # half written
             assert not (out / "gen_02" / "generation.json").exists()
         else:
             assert "resuming" in p.stdout
+            assert not (out / "training.npz").exists()
         after = folder_files(out)
         assert (out / f"gen_{done:02d}" / "generation.json").exists()
         for name, data in before.items():          # nothing finished was lost or changed
+            if name == "training.npz":
+                continue
             if "generation.json" in name or name == "config.json" or "gen_00" in name:
                 assert after[name] == data, name
     assert folder_files(out) == folder_files(ref)
@@ -202,3 +208,11 @@ def test_bad_input_is_refused_clearly(tmp_path, xla_cache, baseline_run):
     snapshot = folder_files(broken)
     _fails(["--resume", str(broken)], xla_cache, str(victim))
     assert folder_files(broken) == snapshot
+    # a corrupt training checkpoint: named, kept, nothing else touched
+    stale = tmp_path / "stale"
+    shutil.copytree(ref, stale)
+    (stale / "gen_02" / "generation.json").unlink()
+    (stale / "training.npz").write_bytes(b"PK\x03\x04 not an npz")
+    snapshot = folder_files(stale)
+    _fails(["--resume", str(stale)], xla_cache, str(stale / "training.npz"), "corrupt")
+    assert folder_files(stale) == snapshot
