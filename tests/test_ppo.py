@@ -240,3 +240,22 @@ def test_short_training_improves_walker():
     res = train(jax.random.key(1), ppo.make_bodies(cfg, [WALKER_BODY]))
     ev = np.asarray(res.eval_returns[0])
     assert np.isfinite(ev[1]) and ev[-1] > ev[1] + 0.1, ev
+
+
+def test_pieces_equal_one_program(tiny_train):
+    """Training in pieces (1 then 2 updates, with a checkpoint round trip through plain
+    arrays between them) gives every bit of the one-program training."""
+    keys = jax.random.split(jax.random.key(3), 2)
+    bodies = ppo.make_bodies(TINY, [WALKER_BODY, SMALL_BODY])
+    want = tiny_train(keys, bodies)
+    pieces = ppo.Pieces(TINY)
+    ck = pieces.advance(pieces.begin(keys, bodies), bodies, 1)
+    arrays = pieces.to_arrays(ck)
+    assert all(isinstance(a, np.ndarray) and a.dtype != object for a in arrays.values())
+    ck = pieces.advance(pieces.from_arrays(arrays, keys, bodies), bodies, 5)   # capped at 2
+    assert ck.done == TINY.num_updates
+    got = pieces.result(ck)
+    for u, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(w))
+    with pytest.raises(ValueError, match="does not fit"):
+        pieces.from_arrays(arrays, keys[:1], ppo.make_bodies(TINY, [WALKER_BODY]))
