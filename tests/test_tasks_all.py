@@ -33,6 +33,12 @@ Default (CI) protocol, one test per task:
   431 and 377 s; Traverser-v0 49-60 s of it (its 27 blocks: 36-46 s of run time in a separate
   timing), each other world 10-25 s (separately timed: physics compile 7-17 s, 200 exact
   steps 2-9 s), the three tasks sharing AreaMaximizer-v0's executable 2.3-3.5 s.
+* the same episode in fast mode for T_FAST steps (`test_one_rollout_fast_matches_evogym`):
+  every point within 1e-9 voxel units (Traverser-v0: the robot's points; its blocks are
+  chaotic, see CHAOTIC_OBJECTS), observations and rewards within 1e-9, terminated and unstable
+  equal. Measured at 5bf1cbe with the curve benchmark on both cores (`nice -n 10 python -m
+  pytest tests/test_tasks_all.py -n 0 -k one_rollout_fast`): 25 passed in 266 s; worst
+  position 1.2e-10 voxels (CaveCrawler-v0), observation 3.5e-10, reward 1.2e-12.
 
 Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
 budget): all 8 edge bodies, and whole rollouts with physics through `jaxvox.rollouts`, exact
@@ -322,6 +328,62 @@ def test_one_rollout_exact_matches_evogym(recorded, task):
     assert _first_diff(rew, res["rewards"]) is None, \
         f"{task}: first reward difference (step,) {_first_diff(rew, res['rewards'])}"
     assert np.array_equal(term, res["terminated"]), f"{task}: terminated"
+
+
+def _physics_fast(model, actions):
+    """`_physics_exact` in fast mode (default compiler options)."""
+    def body(st, a):
+        st, bad = sim.step(model, st, a, "fast")
+        return st, (st.snap_pos, st.snap_vel, bad)
+    s0 = sim.init(model)
+    last, (P, V, bad) = lax.scan(body, s0, actions)
+    return (jnp.concatenate([s0.snap_pos[None], P]), jnp.concatenate([s0.snap_vel[None], V]),
+            bad, last.overflow)
+
+
+_PHYSICS_FAST = jax.jit(_physics_fast)
+# objects whose trajectory no non-bit-exact simulation can follow (docs/tasks.md): Traverser-v0's
+# 27 loose blocks start exactly touching, and exact mode with every movable x moved by one ulp
+# is 4.2e-2 voxel units off its own run after 2 steps; the robot and its observations are not
+CHAOTIC_OBJECTS = {"Traverser-v0": "block"}
+
+
+@pytest.mark.parametrize("task", BY_WORLD)
+def test_one_rollout_fast_matches_evogym(recorded, task):
+    """Fast mode, physics included, on the same episode as the exact test above for T_FAST
+    steps: every point within 1e-9 voxel units of evogym's (Traverser-v0: the robot's; its
+    blocks are chaotic, see CHAOTIC_OBJECTS), observations and rewards within 1e-9,
+    terminated and unstable equal, no capacity overflow. (Symmetric edge bodies, where evogym's
+    own discontinuities turn fast mode's last bits into jumps, are in the full protocol:
+    docs/tasks.md.)"""
+    case, res = recorded(task)[0]
+    env = jaxvox.make(task, "exact")                 # the exact task layer on fast snapshots
+    params = _params(env, case, res)
+    model = env.model(params, env.reset(KEY, params)[1].task)
+    acts = jnp.asarray(env.pad_action(case["actions"][:T_FAST], params))
+    P, V, bad, overflow = jax.device_get(_PHYSICS_FAST(model, acts))
+    assert not overflow, f"{task}: contact capacity overflow"
+    pos = np.transpose(P[:, np.asarray(model.point_mask)], (0, 2, 1)) / 0.1   # voxel units
+    ref = res["pos"][:T_FAST + 1]
+    assert pos.shape == ref.shape, f"{task}: point count"
+    follow = np.ones(pos.shape[-1], bool)
+    start = 0
+    for name, count in res["objects"]:
+        if CHAOTIC_OBJECTS.get(task) and name.startswith(CHAOTIC_OBJECTS[task]):
+            follow[start:start + count] = False
+        start += count
+    dpos = np.abs(pos - ref)[:, :, follow].reshape(T_FAST + 1, -1).max(1)
+    assert np.array_equal(bad, res["unstable_flags"][:T_FAST]), f"{task}: unstable"
+    obs, rew, term = jax.device_get(_replay_fn(env)(params, P, V, bad))
+    obs = env.unpad_obs(obs, params)
+    dobs = np.abs(obs - res["obs"][:T_FAST + 1]).max(1)
+    drew = np.abs(rew - res["rewards"][:T_FAST])
+    print(f"{task}: fast over {T_FAST} steps, max |dpos| {dpos.max():.2g} voxels, "
+          f"|dobs| {dobs.max():.2g}, |drew| {drew.max():.2g}")
+    for name, d in (("position", dpos), ("observation", dobs), ("reward", drew)):
+        assert d.max() <= 1e-9, f"{task}: {name} off by {d.max():.3g} (first step over " \
+            f"1e-9: {int(np.argmax(d > 1e-9))})"
+    assert np.array_equal(term, res["terminated"][:T_FAST]), f"{task}: terminated"
 
 
 # --- the full protocol: whole rollouts with physics -----------------------------------------------
