@@ -51,6 +51,7 @@ physics' last-bit differences into jumps (exact mode is bit-identical there).
 """
 from __future__ import annotations
 
+import functools
 import os
 
 import jax
@@ -280,11 +281,11 @@ def _first_diff(ours, ref):
     return None if len(bad) == 0 else tuple(bad[0].tolist())
 
 
-def _physics_exact(model, actions):
-    """Exact-mode physics alone, `model` an argument: snapshots (T+1, N, 2) in metres, the
-    unstable flag per step and the overflow flag. One executable per set of model shapes."""
+def _physics(model, actions, mode):
+    """The physics alone, `model` an argument: snapshots (T+1, N, 2) in metres, the unstable
+    flag per step and the overflow flag. One executable per mode and set of model shapes."""
     def body(st, a):
-        st, bad = sim.step(model, st, a, "exact")
+        st, bad = sim.step(model, st, a, mode)
         return st, (st.snap_pos, st.snap_vel, bad)
     s0 = sim.init(model)
     last, (P, V, bad) = lax.scan(body, s0, actions)
@@ -292,7 +293,8 @@ def _physics_exact(model, actions):
             bad, last.overflow)
 
 
-_PHYSICS = jax.jit(_physics_exact, compiler_options=sim.EXACT_COMPILER_OPTIONS)
+_PHYSICS = jax.jit(functools.partial(_physics, mode="exact"),
+                   compiler_options=sim.EXACT_COMPILER_OPTIONS)
 
 
 @pytest.mark.parametrize("task", BY_WORLD)
@@ -330,18 +332,7 @@ def test_one_rollout_exact_matches_evogym(recorded, task):
     assert np.array_equal(term, res["terminated"]), f"{task}: terminated"
 
 
-def _physics_fast(model, actions):
-    """`_physics_exact` in fast mode (default compiler options)."""
-    def body(st, a):
-        st, bad = sim.step(model, st, a, "fast")
-        return st, (st.snap_pos, st.snap_vel, bad)
-    s0 = sim.init(model)
-    last, (P, V, bad) = lax.scan(body, s0, actions)
-    return (jnp.concatenate([s0.snap_pos[None], P]), jnp.concatenate([s0.snap_vel[None], V]),
-            bad, last.overflow)
-
-
-_PHYSICS_FAST = jax.jit(_physics_fast)
+_PHYSICS_FAST = jax.jit(functools.partial(_physics, mode="fast"))
 # objects whose trajectory no non-bit-exact simulation can follow (docs/tasks.md): Traverser-v0's
 # 27 loose blocks start exactly touching, and exact mode with every movable x moved by one ulp
 # is 4.2e-2 voxel units off its own run after 2 steps; the robot and its observations are not
