@@ -372,11 +372,7 @@ def make_train(cfg: PPOConfig, mesh=None):
 
     def init(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> BodyState:
         """Batched training state before update 0 (B a multiple of the device count)."""
-        B = bodies.layout.n_act.shape[0]
-        typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
-        keys = key if key.ndim == (1 if typed else 2) else None
-        if keys is None:
-            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
+        keys = _body_keys(key, bodies.layout.n_act.shape[0])
         return jax.vmap(init_body)(keys, bodies.env, bodies.layout, init_params,
                                    init_obs_stats)
 
@@ -422,14 +418,8 @@ def make_train(cfg: PPOConfig, mesh=None):
     def train(key, bodies: Bodies, init_params=None, init_obs_stats=None) -> TrainResult:
         B = bodies.layout.n_act.shape[0]
         if B % n_dev:
-            typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
-            keys = key if key.ndim == (1 if typed else 2) else None
-            if keys is None:
-                keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
-            res = train(*pad_rows((keys, bodies, init_params, init_obs_stats),
-                                   n_dev - B % n_dev))
-            cut = jax.tree.map(lambda x: x[:B], res.replace(eval_updates=None))
-            return cut.replace(eval_updates=res.eval_updates)
+            return _first_bodies(train(*pad_rows(
+                (_body_keys(key, B), bodies, init_params, init_obs_stats), n_dev - B % n_dev)), B)
         s = init(key, bodies, init_params, init_obs_stats)
         s, metrics, rets = advance(s, bodies, 0, cfg.num_updates)
         return finish(s, metrics, rets)
@@ -448,6 +438,20 @@ class Stages(NamedTuple):
     advance: Callable
     finish: Callable
     devices: int
+
+
+def _first_bodies(res: TrainResult, n: int) -> TrainResult:
+    """`res` of its first `n` bodies (padding dropped)."""
+    cut = jax.tree.map(lambda x: x[:n], res.replace(eval_updates=None))
+    return cut.replace(eval_updates=res.eval_updates)
+
+
+def _body_keys(key, B: int):
+    """(B,) keys: `key` itself if it is a batch of keys, else fold_in(key, i) for body i."""
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if key.ndim == (1 if typed else 2):
+        return key
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
 
 
 def pad_rows(tree, extra: int):
@@ -511,10 +515,7 @@ class Pieces:
                              f"updates")
         cat = lambda *xs: jnp.concatenate(xs)  # noqa: E731
         res = self._finish(ck.state, jax.tree.map(cat, *ck.metrics), cat(*ck.returns))
-        if n is None:
-            return res
-        cut = jax.tree.map(lambda x: x[:n], res.replace(eval_updates=None))
-        return cut.replace(eval_updates=res.eval_updates)
+        return res if n is None else _first_bodies(res, n)
 
     # --- checkpoints: plain arrays (npz), never pickle ------------------------------------
     def to_arrays(self, ck: "Checkpoint") -> dict:
