@@ -259,11 +259,14 @@ class Trainer:
         keys, bodies, init, stats = self.pieces.pad((keys, bodies, init, stats))
         tag = {"gen": np.asarray(gen), "bodies": np.stack([r.body for r in pad]),
                "devices": np.asarray(self.n_devices)}
-        ck = self._resume(ckpt, tag, keys, bodies, init, stats, log)
+        t0 = time.perf_counter()
+        ck, before = self._resume(ckpt, tag, keys, bodies, init, stats, log)
         if ck is None:
             ck = self.pieces.begin(keys, bodies, init, stats)
-        save = lambda ck: rf.write_bytes(  # noqa: E731
-            ckpt, rf.npz_bytes({**tag, **self.pieces.to_arrays(ck)}))
+        # wall time of this training, over every process that worked on it (compilation in)
+        took = lambda: before + time.perf_counter() - t0  # noqa: E731
+        save = lambda ck: rf.write_bytes(ckpt, rf.npz_bytes(  # noqa: E731
+            {**tag, "train_s": np.asarray(took()), **self.pieces.to_arrays(ck)}))
         saved = time.monotonic()
         try:
             while ck.done < self.pcfg.num_updates:
@@ -281,6 +284,8 @@ class Trainer:
                 save(ck)
             raise
         res = jax.device_get(self.pieces.result(ck, n))
+        log(f"generation {gen}: {n} robots x {self.pcfg.num_updates} PPO updates trained in "
+            f"{took():.0f} s" + (" (over several processes)" if before else ""))
         curves = []
         for i, r in enumerate(robots):
             f = float(res.fitness[i])
@@ -292,14 +297,14 @@ class Trainer:
         return curves
 
     def _resume(self, ckpt, tag, keys, bodies, init, stats, log):
-        """The checkpoint of this very training in `ckpt`, or None (no file, or one left by a
-        generation already finished)."""
+        """(checkpoint of this very training in `ckpt` or None, its training seconds so far);
+        None where there is no file or it was left by a generation already finished."""
         if ckpt is None or not ckpt.exists():
-            return None
+            return None, 0.0
         arrays = rf.read_npz(ckpt)
         if "gen" not in arrays or int(arrays["gen"]) != int(tag["gen"]):
             if "gen" in arrays and int(arrays["gen"]) < int(tag["gen"]):
-                return None                      # left by a finished generation
+                return None, 0.0                 # left by a finished generation
             raise RunFolderError(f"{ckpt} is not the checkpoint of generation {int(tag['gen'])}"
                                  f"'s training; remove it to retrain that generation")
         if int(arrays["devices"]) != self.n_devices:
@@ -310,14 +315,16 @@ class Trainer:
             raise RunFolderError(f"{ckpt} holds other bodies than generation "
                                  f"{int(tag['gen'])}; remove it to retrain that generation")
         try:
-            ck = self.pieces.from_arrays({k: v for k, v in arrays.items() if k not in tag},
-                                         keys, bodies, init, stats)
-        except (KeyError, ValueError) as e:
+            before = float(arrays["train_s"])
+            ck = self.pieces.from_arrays(
+                {k: v for k, v in arrays.items() if k not in tag and k != "train_s"},
+                keys, bodies, init, stats)
+        except (KeyError, ValueError, TypeError) as e:
             raise RunFolderError(f"corrupt training checkpoint {ckpt} ({e}); remove it to "
                                  f"retrain generation {int(tag['gen'])}") from None
         log(f"resuming generation {int(tag['gen'])}'s training after update {ck.done} of "
-            f"{self.pcfg.num_updates} ({ckpt.name})")
-        return ck
+            f"{self.pcfg.num_updates} ({ckpt.name}, {before:.0f} s of training so far)")
+        return ck, before
 
     def _inherit(self, pad, parents_pop, bodies, keys, rng):
         """Children's (params, obs_stats or None) from their parents (spec §3.3-§3.4)."""
