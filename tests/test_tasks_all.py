@@ -241,6 +241,23 @@ def test_task_registry_and_layouts():
         assert t.obs_size(52) == t.head + 104 + t.tail
 
 
+def test_readme_task_table_matches_the_tasks():
+    """The README's table: every id once, obs size head + 72 + tail (the 5x5 body's 36 points),
+    25 actions, the task's episode length."""
+    from pathlib import Path
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) == 5 and cells[0] in jaxvox.TASK_NAMES:
+            rows[cells[0]] = cells
+    assert sorted(rows) == sorted(jaxvox.TASK_NAMES)
+    for name, (_, _, obs, act, steps) in rows.items():
+        t = jaxvox.tasks.get(name)
+        assert (int(obs), int(act), int(steps)) == (t.head + 72 + t.tail, 25,
+                                                   t.max_episode_steps), name
+
+
 def test_catcher_relocation_equals_fresh_build():
     """The new sim feature: objects moved without a rebuild equal a build at that offset (the
     bounding-box trees of the package and pegs do change with the offset), and reset draws the
