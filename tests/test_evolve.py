@@ -60,6 +60,10 @@ def test_run_folder_has_every_file(baseline_run):
     assert str(out) in p.stdout and "done: 5 robots trained" in p.stdout
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["population"] == 3 and cfg["budget"] == 5 and cfg["method"] == "baseline"
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (out / "config.json").stat().st_mode & 0o777 == 0o666 & ~mask   # not mkstemp's 0600
+    assert "generation 0: 3 robots x 3 PPO updates trained in" in p.stdout
     rows = list(csv.reader((out / "fitness.csv").open()))
     assert rows[0] == ["generation", "robots_trained", "slot_0", "slot_1", "slot_2"]
     # P = 3, B = 5: generation 0 trains 3, then one child per generation (2 elites survive)
