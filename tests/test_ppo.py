@@ -243,8 +243,8 @@ def test_short_training_improves_walker():
 
 
 def test_pieces_equal_one_program(tiny_train):
-    """Training in pieces (1 then 2 updates, with a checkpoint round trip through plain
-    arrays between them) gives every bit of the one-program training."""
+    """Training in pieces of one update (with a checkpoint round trip through plain arrays
+    after the first) gives every bit of the one-program training."""
     keys = jax.random.split(jax.random.key(3), 2)
     bodies = ppo.make_bodies(TINY, [WALKER_BODY, SMALL_BODY])
     want = tiny_train(keys, bodies)
@@ -252,7 +252,10 @@ def test_pieces_equal_one_program(tiny_train):
     ck = pieces.advance(pieces.begin(keys, bodies), bodies, 1)
     arrays = pieces.to_arrays(ck)
     assert all(isinstance(a, np.ndarray) and a.dtype != object for a in arrays.values())
-    ck = pieces.advance(pieces.from_arrays(arrays, keys, bodies), bodies, 5)   # capped at 2
+    ck = pieces.from_arrays(arrays, keys, bodies)
+    while ck.done < TINY.num_updates:
+        ck = pieces.advance(ck, bodies, 1)
+    assert pieces.advance(ck, bodies, 5) is ck                 # nothing left to train
     assert ck.done == TINY.num_updates
     got = pieces.result(ck)
     for u, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
