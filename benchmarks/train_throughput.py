@@ -151,8 +151,16 @@ def curve(ns) -> dict:
     # program was already compiled in that process (the env steps/s reported)
     wall = steady = 0.0
     steady_updates = 0
+
+    def rate():
+        return n * steady_updates * cfg.batch_size / steady if steady else float("nan")
+
+    body_arr = np.stack(bodies)
     if ckpt.exists():
         arrays = rf.read_npz(ckpt)
+        if not np.array_equal(arrays.pop("bodies", None), body_arr):
+            raise SystemExit(f"{ckpt} is the checkpoint of other bodies (another --seed?); "
+                             f"remove it or pass another --checkpoint")
         wall, steady, steady_updates = (float(arrays.pop(k)) for k in
                                         ("wall_s", "steady_s", "steady_updates"))
         ck = pieces.from_arrays(arrays, keys, b)
@@ -173,11 +181,10 @@ def curve(ns) -> dict:
         compiled.add(length)
         arrays = pieces.to_arrays(ck)
         arrays.update(wall_s=np.asarray(wall), steady_s=np.asarray(steady),
-                      steady_updates=np.asarray(steady_updates))
+                      steady_updates=np.asarray(steady_updates), bodies=body_arr)
         rf.write_bytes(ckpt, rf.npz_bytes(arrays))
         best = np.asarray(ck.state.best_return[:n])
-        rate = n * steady_updates * cfg.batch_size / steady if steady else float("nan")
-        print(f"{ck.done}/{ns.updates} updates, {wall:.0f} s, {rate:.0f} env steps/s; best "
+        print(f"{ck.done}/{ns.updates} updates, {wall:.0f} s, {rate():.0f} env steps/s; best "
               f"so far {np.round(best, 3).tolist()}", flush=True)
     res = jax.device_get(pieces.result(ck, n))
     rows, finals = [], {}
@@ -193,9 +200,8 @@ def curve(ns) -> dict:
             finals[f"body{i}_seed{seed}"] = float(res.fitness[k])
         print(f"seed {seed}: fitness {np.round(np.asarray(res.fitness[seed * nb:(seed + 1) * nb]), 4).tolist()}",
               flush=True)
-    rate = n * steady_updates * cfg.batch_size / steady if steady else float("nan")
     print(f"{n} trainings in one program: {wall:.0f} s of training (compilation included), "
-          f"{rate:.0f} env steps/s", flush=True)
+          f"{rate():.0f} env steps/s", flush=True)
     csv_path = base.parent / f"{base.name}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
     with csv_path.open("w") as f:
         f.write("body,seed,update,eval_return,best_so_far\n")
@@ -222,7 +228,7 @@ def curve(ns) -> dict:
     return {"benchmark": "learning_curve", "task": ns.task, "updates": ns.updates,
             "bodies": [np.asarray(b).tolist() for b in bodies], "seeds": ns.seeds,
             "fitness": finals, "train_wall_s": wall,
-            "env_steps_per_s_compiled_pieces": rate,
+            "env_steps_per_s_compiled_pieces": rate(),
             "devices": max(ns.device_counts), "device": str(jax.devices()[0]),
             "jax_version": jax.__version__}
 

@@ -102,12 +102,12 @@ class EvolveConfig:
         except ValueError as e:
             raise ConfigError(str(e)) from None
 
-    def ppo_config(self, **callbacks):
+    def ppo_config(self):
         from .ppo import PPOConfig
         return PPOConfig(task=self.task, mode=self.mode, num_envs=self.ppo_envs,
                          num_steps=self.ppo_steps, num_updates=self.ppo_updates,
                          eval_interval=self.eval_interval,
-                         max_episode_steps=self.episode_steps, **callbacks)
+                         max_episode_steps=self.episode_steps)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -210,7 +210,8 @@ def controller_templates(cfg: EvolveConfig, body):
 
 
 class Trainer:
-    """Trains batches of robots of one run with one jitted PPO program per batch size."""
+    """Trains batches of robots of one run, one PPO update per jitted call (`ppo.Pieces`: its
+    init / update / finish programs compile once per batch size)."""
 
     def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
                  devices: int | None = None, checkpoint_s: float = 600.0):

@@ -543,7 +543,8 @@ class Pieces:
             a = np.asarray(arrays[f"state_{i}"]) if f"state_{i}" in arrays else None
             typed = jax.dtypes.issubdtype(t.dtype, jax.dtypes.prng_key)
             want = jax.random.key_data(jax.random.key(0)).dtype if typed else t.dtype
-            if a is None or a.dtype != want or (not typed and a.shape != t.shape):
+            if a is None or a.dtype != want or a.shape[:t.ndim] != t.shape or \
+                    (not typed and a.ndim != t.ndim):
                 raise ValueError(f"checkpoint state leaf {i} does not fit this training")
             got.append(jax.random.wrap_key_data(a) if typed else jnp.asarray(a))
         if f"state_{len(leaves)}" in arrays:

@@ -12,10 +12,10 @@
       training.npz                checkpoint of the generation in training (plain arrays),
                                   removed once that generation is committed
 
-
 Every file is written to a temporary name in its folder and renamed into place, so a crash
 (even `kill -9`) never leaves a half-written file under a final name. No result is ever
-deleted (only the training checkpoint, once its generation is written). Readers raise `RunFolderError` naming the file that is missing or corrupt.
+deleted (only the training checkpoint, once its generation is written). Readers raise
+`RunFolderError` naming the file that is missing or corrupt.
 """
 from __future__ import annotations
 
