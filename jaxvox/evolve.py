@@ -7,7 +7,7 @@ inheritance of the parents' trained weights (Harada & Iba, GECCO '24), or evogym
     python -m jaxvox.evolve --resume runs/walker-lamarck    # continue a killed run
 
 The loop (spec §1): generation 0 samples `population` bodies; every generation trains all its
-new robots in one batched PPO program (`jaxvox.ppo`); fitness is the best evaluation return;
+new robots in one batched PPO training (`jaxvox.trainer`); fitness is the best evaluation return;
 `max(2, ceil(rate * P))` elites survive (rate falling linearly from 0.6 to `elite_rate_low`
 over the budget) with their fitness and controller, untouched; every other slot gets a child
 (crossover with probability `crossover_rate`, else mutation) that inherits from its parents
@@ -34,6 +34,7 @@ import numpy as np
 from . import runfolder as rf
 from . import structure as S
 from .runfolder import RunFolderError
+from .trainer import Trainer, controller_templates
 
 #: Robots trained per run in the paper's experiments (spec §6); Walker-v0 as BridgeWalker-v0.
 PAPER_BUDGETS = {
@@ -185,197 +186,6 @@ def make_child(rng: np.random.Generator, parents: list[Robot], seen: set, cfg: E
 
 
 # ---------------------------------------------------------------------------------------------
-# training a generation
-# ---------------------------------------------------------------------------------------------
-
-
-def bucket(n: int, population: int) -> int:
-    """Padded batch size for `n` robots: the smallest quarter of the population >= n, so a run
-    compiles its PPO program for at most 4 batch sizes."""
-    sizes = sorted({max(1, math.ceil(population * k / 4)) for k in range(1, 5)})
-    return next(s for s in sizes if s >= n)
-
-
-def controller_templates(cfg: EvolveConfig, body):
-    """Fresh (params, obs_stats) of `body`: the structure a controller file restores into."""
-    import jax
-
-    from . import policy as pol
-    from . import ppo
-    from . import ppo_core as core
-    from .env import make
-    layout = pol.body_layout(make(cfg.task, cfg.mode), body)
-    params = pol.init_params(ppo.network(cfg.ppo_config()), jax.random.key(0), layout)
-    return params, core.stats_init(int(layout.in_mask.shape[0]))
-
-
-class Trainer:
-    """Trains batches of robots of one run, one PPO update per jitted call (`ppo.Pieces`: its
-    init / update / finish programs compile once per batch size)."""
-
-    def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
-                 devices: int | None = None, checkpoint_s: float = 600.0):
-        import jax
-
-        from sim import shard
-
-        from . import ppo
-        from . import policy as pol
-        self.cfg = cfg
-        self.pcfg = cfg.ppo_config()
-        self.on_update = on_update
-        self.checkpoint_s = checkpoint_s
-        self.ppo, self.pol, self.jax = ppo, pol, jax
-        self.net = ppo.network(self.pcfg)
-        devs = shard.host_devices(devices)
-        self.n_devices = len(devs)
-        mesh = shard.batch_mesh(devs) if len(devs) > 1 else None
-        # one update per jitted piece: progress from the host (no callbacks in the programs,
-        # so they can be cached on disk) and a checkpoint between any two updates
-        self.pieces = ppo.Pieces(self.pcfg, mesh)
-        self._apply = self._fresh = None
-
-    def env_steps_per_robot(self) -> int:
-        p = self.pcfg
-        return p.num_updates * p.num_envs * p.num_steps
-
-    def run(self, robots: list[Robot], parents_pop: list[Robot] | None, rng, gen: int,
-            ckpt: Path | None = None, log: Callable[[str], None] = print):
-        """Train `robots` (fills fitness, best_update, params, obs_stats) and return their
-        learning curves. `parents_pop`: the previous generation (for inheritance). `ckpt`: the
-        training checkpoint file, written every `checkpoint_s` seconds and resumed from when
-        it holds this generation's training."""
-        jax, jnp = self.jax, self.jax.numpy
-        cfg, n = self.cfg, len(robots)
-        B = bucket(n, cfg.population)
-        pad = robots + [robots[0]] * (B - n)
-        bodies = self.ppo.make_bodies(self.pcfg, [r.body for r in pad])
-        base = jax.random.fold_in(jax.random.key(cfg.seed), gen)
-        keys = jnp.stack([jax.random.fold_in(base, r.id) for r in pad])
-        init = stats = None
-        if cfg.method == "lamarck" and parents_pop is not None:
-            init, stats = self._inherit(pad, parents_pop, bodies, keys, rng)
-            for r in robots:
-                r.inherited = True
-        keys, bodies, init, stats = self.pieces.pad((keys, bodies, init, stats))
-        tag = {"gen": np.asarray(gen), "bodies": np.stack([r.body for r in pad]),
-               "devices": np.asarray(self.n_devices)}
-        t0 = time.perf_counter()
-        ck, before = self._resume(ckpt, tag, keys, bodies, init, stats, log)
-        if ck is None:
-            ck = self.pieces.begin(keys, bodies, init, stats)
-        # wall time of this training, over every process that worked on it (compilation in)
-        took = lambda: before + time.perf_counter() - t0  # noqa: E731
-        save = lambda ck: rf.write_bytes(ckpt, rf.npz_bytes(  # noqa: E731
-            {**tag, "train_s": np.asarray(took()), **self.pieces.to_arrays(ck)}))
-        saved = time.monotonic()
-        try:
-            while ck.done < self.pcfg.num_updates:
-                ck = self.pieces.advance(ck, bodies, 1)
-                if self.on_update is not None:
-                    jax.block_until_ready(ck.state.best_return)
-                    self.on_update(ck.done - 1)
-                if ckpt is not None and (time.monotonic() - saved >= self.checkpoint_s
-                                         or ck.done == self.pcfg.num_updates):
-                    save(ck)
-                    saved = time.monotonic()
-                    _fault(f"update-{gen}-{ck.done}")
-        except KeyboardInterrupt:
-            if ckpt is not None and ck.done:      # Ctrl-C: keep the updates done so far
-                save(ck)
-            raise
-        res = jax.device_get(self.pieces.result(ck, n))
-        log(f"generation {gen}: {n} robots x {self.pcfg.num_updates} PPO updates trained in "
-            f"{took():.0f} s" + (" (over several processes)" if before else ""))
-        curves = []
-        for i, r in enumerate(robots):
-            f = float(res.fitness[i])
-            r.fitness = f if math.isfinite(f) else -math.inf
-            r.best_update = int(res.best_update[i])
-            r.params = jax.tree.map(lambda x: np.asarray(x[i]), res.best_params)
-            r.obs_stats = jax.tree.map(lambda x: np.asarray(x[i]), res.best_obs_stats)
-            curves.append(self._curve(res, i))
-        return curves
-
-    def _resume(self, ckpt, tag, keys, bodies, init, stats, log):
-        """(checkpoint of this very training in `ckpt` or None, its training seconds so far);
-        None where there is no file or it was left by a generation already finished."""
-        if ckpt is None or not ckpt.exists():
-            return None, 0.0
-        arrays = rf.read_npz(ckpt)
-        if "gen" not in arrays or int(arrays["gen"]) != int(tag["gen"]):
-            if "gen" in arrays and int(arrays["gen"]) < int(tag["gen"]):
-                return None, 0.0                 # left by a finished generation
-            raise RunFolderError(f"{ckpt} is not the checkpoint of generation {int(tag['gen'])}"
-                                 f"'s training; remove it to retrain that generation")
-        if int(arrays["devices"]) != self.n_devices:
-            raise RunFolderError(f"{ckpt} was written training on {int(arrays['devices'])} "
-                                 f"device(s); resume with --devices {int(arrays['devices'])} "
-                                 f"(or remove it to retrain generation {int(tag['gen'])})")
-        if not np.array_equal(arrays["bodies"], tag["bodies"]):
-            raise RunFolderError(f"{ckpt} holds other bodies than generation "
-                                 f"{int(tag['gen'])}; remove it to retrain that generation")
-        try:
-            before = float(arrays["train_s"])
-            ck = self.pieces.from_arrays(
-                {k: v for k, v in arrays.items() if k not in tag and k != "train_s"},
-                keys, bodies, init, stats)
-        except (KeyError, ValueError, TypeError) as e:
-            raise RunFolderError(f"corrupt training checkpoint {ckpt} ({e}); remove it to "
-                                 f"retrain generation {int(tag['gen'])}") from None
-        log(f"resuming generation {int(tag['gen'])}'s training after update {ck.done} of "
-            f"{self.pcfg.num_updates} ({ckpt.name}, {before:.0f} s of training so far)")
-        return ck, before
-
-    def _inherit(self, pad, parents_pop, bodies, keys, rng):
-        """Children's (params, obs_stats or None) from their parents (spec §3.3-§3.4)."""
-        jax, jnp = self.jax, self.jax.numpy
-        from . import inherit
-        from . import ppo_core as core
-        cfg = self.cfg
-        slot_of = {(p.gen, p.id): k for k, p in enumerate(parents_pop)}
-        parent_idx = np.full((len(pad), 2), -1, np.int64)
-        cuts = np.full((len(pad), 2), -1, np.int64)
-        for i, r in enumerate(pad):
-            for k, pg in enumerate(r.parents):
-                parent_idx[i, k] = slot_of[tuple(pg)]
-            if r.cut is not None:
-                cuts[i] = r.cut
-        opts = inherit.InheritOptions(share_hv=cfg.share_hv,
-                                      inherit_obs_stats=cfg.inherit_obs_stats)
-        tables = inherit.build_tables(cfg.task, np.stack([r.body for r in pad]),
-                                      np.stack([p.body for p in parents_pop]), parent_idx, cuts,
-                                      rng, options=opts, hidden=self.pcfg.hidden)
-        if self._apply is None:
-            self._apply = jax.jit(inherit.apply)
-            self._fresh = jax.jit(jax.vmap(lambda k, lay: self.pol.init_params(
-                self.net, jax.random.split(k, 3)[0], lay)))       # the key train() would use
-        stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)
-        params = self._apply(tables, stack([p.params for p in parents_pop]),
-                             self._fresh(keys, bodies.layout))
-        stats = None
-        if cfg.inherit_obs_stats:
-            I = int(bodies.layout.in_mask.shape[-1])
-            fresh = stack([core.stats_init(I) for _ in pad])
-            stats = inherit.apply_obs_stats(tables, stack([p.obs_stats for p in parents_pop]),
-                                            fresh)
-        return params, stats
-
-    def _curve(self, res, i):
-        p = self.pcfg
-        m = res.metrics
-        ev = dict(zip(np.asarray(res.eval_updates).tolist(), np.asarray(res.eval_returns[i])))
-        rows = []
-        for j in range(p.num_updates):
-            e = ev.get(j)
-            rows.append([j, (j + 1) * p.batch_size,
-                         "" if e is None or not np.isfinite(e) else repr(float(e)),
-                         repr(float(m.last_ep_ret[i, j])) if m.episodes[i, j] > 0 else "",
-                         int(m.episodes[i, j])])
-        return (["update", "env_steps", "eval_return", "train_return", "train_episodes"], rows)
-
-
-# ---------------------------------------------------------------------------------------------
 # the run
 # ---------------------------------------------------------------------------------------------
 
@@ -414,27 +224,14 @@ class Progress:
         self.bar.close()
 
 
-def _pop_best(pop_history: list[Robot]) -> float | None:
-    fs = [r.fitness for r in pop_history if r.fitness is not None]
-    return max(fs) if fs else None
-
-
-def _fault(point: str) -> None:
-    """Fault injection for the resume tests: `JAXVOX_KILL_AT=point` makes the process kill
-    itself with SIGKILL (as `kill -9` would) when it reaches `point`."""
-    if os.environ.get("JAXVOX_KILL_AT") == point:
-        import signal
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
 def _save_generation(out: Path, gen: int, pop: list[Robot], survivors: list[int],
                      n_trained: int, born: list[Robot], curves: dict) -> dict:
-    _fault(f"trained-{gen}")
+    rf.fault(f"trained-{gen}")
     for k, r in enumerate(born):
         ctrl = None if r.params is None else rf.controller_bytes(r.params, r.obs_stats)
         rf.save_robot(out, r.info(), ctrl, curves.get(r.id))
         if k == 0:
-            _fault(f"saving-{gen}")
+            rf.fault(f"saving-{gen}")
     rec = {"gen": gen, "n_trained": n_trained, "slots": [[r.gen, r.id] for r in pop],
            "survivors": survivors, "born": [r.id for r in born],
            "fitness": [r.fitness for r in pop]}
@@ -583,7 +380,7 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
             rf.write_fitness_csv(out, records)
             (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
             _write_summary(out, log)
-            _fault(f"finished-{gen}")
+            rf.fault(f"finished-{gen}")
             pop = new_pop
             gen += 1
             if bar is not None:
@@ -694,7 +491,8 @@ def config_from_args(ns) -> EvolveConfig:
         ppo_envs=ns.ppo_envs, ppo_steps=ns.ppo_steps,
         eval_interval=ns.eval_interval if ns.eval_interval is not None else (50 if paper
                                                                             else d.eval_interval),
-        episode_steps=ns.episode_steps, mode=ns.mode, share_hv=not ns.no_share_hv, inherit_obs_stats=ns.inherit_obs_stats,
+        episode_steps=ns.episode_steps, mode=ns.mode, share_hv=not ns.no_share_hv,
+        inherit_obs_stats=ns.inherit_obs_stats,
         seed=ns.seed)
 
 

@@ -72,7 +72,8 @@ def robot_episode(run: Path, gen: int, slot: int):
     import jax
 
     from . import policy as pol
-    from .evolve import EvolveConfig, controller_templates
+    from .evolve import EvolveConfig
+    from .trainer import controller_templates
     run = Path(run)
     cfg = EvolveConfig.from_json(rf.read_json(run / rf.CONFIG), run / rf.CONFIG)
     info = rf.load_robot_info(run, gen, slot)

@@ -217,3 +217,11 @@ __all__ = ["RunFolderError", "write_bytes", "write_json", "write_csv", "write_np
            "read_npy", "gen_dir", "robot_dir", "finished_generations", "save_robot",
            "load_robot_info", "controller_bytes", "load_controller", "write_fitness_csv",
            "CONFIG", "FITNESS", "GENERATION"]
+
+
+def fault(point: str) -> None:
+    """Fault injection for the resume tests: `JAXVOX_KILL_AT=point` makes the process kill
+    itself with SIGKILL (as `kill -9` would) when it reaches `point`."""
+    if os.environ.get("JAXVOX_KILL_AT") == point:
+        import signal
+        os.kill(os.getpid(), signal.SIGKILL)
