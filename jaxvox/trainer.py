@@ -101,7 +101,11 @@ class Trainer:
         saved = time.monotonic()
         try:
             while ck.done < self.pcfg.num_updates:
-                ck = self.pieces.advance(ck, bodies, 1)
+                prev, ck = ck, self.pieces.advance(ck, bodies, 1)
+                # at most one update queued behind the running one: the host never runs far
+                # ahead of the devices (dispatch is asynchronous), so the checkpoint clock and
+                # Ctrl-C's save follow the training itself
+                jax.block_until_ready(prev.state.best_return)
                 if self.on_update is not None:
                     jax.block_until_ready(ck.state.best_return)
                     self.on_update(ck.done - 1)
