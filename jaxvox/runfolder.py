@@ -213,15 +213,16 @@ def write_fitness_csv(run: Path, generations: list[dict]) -> None:
               + [f"slot_{i}" for i in range(P)], rows)
 
 
-__all__ = ["RunFolderError", "write_bytes", "write_json", "write_csv", "write_npy", "read_json",
-           "read_npy", "gen_dir", "robot_dir", "finished_generations", "save_robot",
-           "load_robot_info", "controller_bytes", "load_controller", "write_fitness_csv",
-           "CONFIG", "FITNESS", "GENERATION"]
-
-
 def fault(point: str) -> None:
     """Fault injection for the resume tests: `JAXVOX_KILL_AT=point` makes the process kill
     itself with SIGKILL (as `kill -9` would) when it reaches `point`."""
     if os.environ.get("JAXVOX_KILL_AT") == point:
         import signal
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+__all__ = ["RunFolderError", "write_bytes", "write_json", "write_csv", "write_npy", "read_json",
+           "read_npy", "gen_dir", "robot_dir", "finished_generations", "save_robot",
+           "load_robot_info", "controller_bytes", "load_controller", "write_fitness_csv",
+           "fault", "CONFIG", "FITNESS", "GENERATION"]
+
