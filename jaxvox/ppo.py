@@ -491,14 +491,27 @@ class Pieces:
         self._init = jax.jit(st.init)
         self._advance = jax.jit(st.advance, static_argnums=3)
         self._finish = jax.jit(st.finish)
+        self._sharding = None
+        if mesh is not None and st.devices > 1:
+            from jax.sharding import NamedSharding, PartitionSpec
+            self._sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+
+    def _place(self, tree):
+        """Batched leaves split over the devices, as `advance` returns them: jit compiles a
+        program per input sharding, so a state fresh from `begin` or a checkpoint would
+        otherwise cost a second compilation of `advance`."""
+        return tree if self._sharding is None else jax.device_put(tree, self._sharding)
 
     def pad(self, tree):
-        """`tree`'s batch (leading axis; None leaves stay None) padded to the device count."""
+        """`tree`'s batch (leading axis; None leaves stay None) padded to the device count
+        and split over the devices."""
         n = jax.tree.leaves(tree)[0].shape[0]
-        return tree if n % self.devices == 0 else pad_rows(tree, self.devices - n % self.devices)
+        if n % self.devices:
+            tree = pad_rows(tree, self.devices - n % self.devices)
+        return self._place(tree)
 
     def begin(self, key, bodies: Bodies, init_params=None, init_obs_stats=None) -> "Checkpoint":
-        s = self._init(key, bodies, init_params, init_obs_stats)
+        s = self._place(self._init(key, bodies, init_params, init_obs_stats))
         return Checkpoint(done=0, state=s, metrics=[], returns=[])
 
     def advance(self, ck: "Checkpoint", bodies: Bodies, length: int) -> "Checkpoint":
@@ -561,8 +574,8 @@ class Pieces:
             returns = [jnp.asarray(arrays["returns"])]
             if returns[0].shape[0] != done or any(m.shape[0] != done for m in ms):
                 raise ValueError("checkpoint metrics do not cover its updates")
-        return Checkpoint(done=done, state=jax.tree.unflatten(tdef, got), metrics=metrics,
-                          returns=returns)
+        return Checkpoint(done=done, state=self._place(jax.tree.unflatten(tdef, got)),
+                          metrics=metrics, returns=returns)
 
 
 @dataclasses.dataclass(frozen=True)

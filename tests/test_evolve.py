@@ -52,6 +52,7 @@ def folder_files(run: Path) -> dict[str, bytes]:
 def baseline_run(tmp_path_factory, xla_cache):
     out = tmp_path_factory.mktemp("runs") / "baseline"
     p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache)
+    p.cached = sorted(f.name.split("-")[0] for f in xla_cache.iterdir())  # before other runs
     return out, p
 
 
@@ -64,6 +65,9 @@ def test_run_folder_has_every_file(baseline_run):
     os.umask(mask)
     assert (out / "config.json").stat().st_mode & 0o777 == 0o666 & ~mask   # not mkstemp's 0600
     assert "generation 0: 3 robots x 3 PPO updates trained in" in p.stdout
+    # two batch sizes (3 then 1 robots): one update program each, whether its state came
+    # from `begin` or from the previous update (a second sharding would compile it again)
+    assert p.cached.count("jit_advance") == 2, p.cached
     rows = list(csv.reader((out / "fitness.csv").open()))
     assert rows[0] == ["generation", "robots_trained", "slot_0", "slot_1", "slot_2"]
     # P = 3, B = 5: generation 0 trains 3, then one child per generation (2 elites survive)

@@ -206,18 +206,21 @@ def tiny_train():
     return jax.jit(ppo.make_train(TINY))
 
 
-def test_batch_equals_each_body_alone(tiny_train):
+@pytest.mark.xdist_group("ppo-tiny-train")   # one compilation of tiny_train
+def test_a_body_trains_the_same_beside_any_other(tiny_train):
+    """A body's training depends only on its own body and key: not on the other bodies of the
+    batch nor on its slot. [A, B], [A, A] and [B, A] (keys swapped with the bodies) give each
+    body the same bits; one batch size, so one compiled program."""
     keys = jax.random.split(jax.random.key(3), 2)
-    both = tiny_train(keys, ppo.make_bodies(TINY, [WALKER_BODY, SMALL_BODY]))
-    alone = [tiny_train(keys[i:i + 1], ppo.make_bodies(TINY, [b]))
-             for i, b in enumerate([WALKER_BODY, SMALL_BODY])]
-    for i, r in enumerate(alone):
-        got = jax.tree.map(lambda x: np.asarray(x[i]), (both.final_params, both.eval_returns,
-                                                        both.metrics.value_loss))
-        want = jax.tree.map(lambda x: np.asarray(x[0]), (r.final_params, r.eval_returns,
-                                                         r.metrics.value_loss))
-        jax.tree.map(lambda u, w: np.testing.assert_allclose(u, w, rtol=1e-5, atol=1e-6),
-                     got, want)
+    run = lambda k, bs: tiny_train(k, ppo.make_bodies(TINY, bs))  # noqa: E731
+    both = run(keys, [WALKER_BODY, SMALL_BODY])
+    twin = run(keys, [WALKER_BODY, WALKER_BODY])
+    swapped = run(keys[::-1], [SMALL_BODY, WALKER_BODY])
+    pick = lambda r, i: jax.tree.map(lambda x: np.asarray(x[i]), (   # noqa: E731
+        r.final_params, r.eval_returns, r.fitness, r.metrics.value_loss))
+    for (r, i), j in (((twin, 0), 0), ((swapped, 1), 0), ((swapped, 0), 1)):
+        jax.tree.map(np.testing.assert_array_equal, pick(r, i), pick(both, j))
+    assert not np.array_equal(np.asarray(twin.eval_returns[1]), np.asarray(both.eval_returns[1]))
     # training changed the network, evaluations ran (episodes of 8 steps finish), and the
     # fitness is the best evaluation
     lay0 = jax.tree.map(lambda x: x[0], ppo.make_bodies(TINY, [WALKER_BODY]).layout)
@@ -242,6 +245,7 @@ def test_short_training_improves_walker():
     assert np.isfinite(ev[1]) and ev[-1] > ev[1] + 0.1, ev
 
 
+@pytest.mark.xdist_group("ppo-tiny-train")   # one compilation of tiny_train
 def test_pieces_equal_one_program(tiny_train):
     """Training in pieces of one update (with a checkpoint round trip through plain arrays
     after the first) gives every bit of the one-program training."""
