@@ -359,9 +359,11 @@ def make_train(cfg: PPOConfig, mesh=None):
     v_update = jax.vmap(update)
     v_eval = jax.vmap(eval_point, (0, 0, 0, None))
     n_dev = 1 if mesh is None else int(mesh.devices.size)
+    sharding = None
     if n_dev > 1:
-        from jax.sharding import PartitionSpec as P
+        from jax.sharding import NamedSharding, PartitionSpec as P
         split = P(mesh.axis_names[0])
+        sharding = NamedSharding(mesh, split)
         v_update = jax.shard_map(v_update, mesh=mesh, in_specs=(split, split, split),
                                  out_specs=(split, split), check_vma=False)
         v_eval = jax.shard_map(v_eval, mesh=mesh, in_specs=(split, split, split, P()),
@@ -424,7 +426,8 @@ def make_train(cfg: PPOConfig, mesh=None):
         s, metrics, rets = advance(s, bodies, 0, cfg.num_updates)
         return finish(s, metrics, rets)
 
-    train.stages = Stages(init=init, advance=advance, finish=finish, devices=n_dev)
+    train.stages = Stages(init=init, advance=advance, finish=finish, devices=n_dev,
+                          sharding=sharding)
     return train
 
 
@@ -433,11 +436,13 @@ class Stages(NamedTuple):
     bodies, init_params, init_obs_stats) -> BodyState`, `advance(state, bodies, start, length)
     -> (state, metrics, returns)` and `finish(state, metrics, returns) -> TrainResult`, with
     metrics and returns concatenated over the pieces. The batch must be a multiple of
-    `devices` (pad with `pad_rows`)."""
+    `devices` (pad with `pad_rows`); `sharding`: the batch axis split over them, as
+    `advance` returns its state (None on one device)."""
     init: Callable
     advance: Callable
     finish: Callable
     devices: int
+    sharding: Any = None
 
 
 def _first_bodies(res: TrainResult, n: int) -> TrainResult:
@@ -491,10 +496,7 @@ class Pieces:
         self._init = jax.jit(st.init)
         self._advance = jax.jit(st.advance, static_argnums=3)
         self._finish = jax.jit(st.finish)
-        self._sharding = None
-        if mesh is not None and st.devices > 1:
-            from jax.sharding import NamedSharding, PartitionSpec
-            self._sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+        self._sharding = st.sharding
 
     def _place(self, tree):
         """Batched leaves split over the devices, as `advance` returns them: jit compiles a

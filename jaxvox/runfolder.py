@@ -225,4 +225,3 @@ __all__ = ["RunFolderError", "write_bytes", "write_json", "write_csv", "write_np
            "read_npy", "gen_dir", "robot_dir", "finished_generations", "save_robot",
            "load_robot_info", "controller_bytes", "load_controller", "write_fitness_csv",
            "fault", "CONFIG", "FITNESS", "GENERATION"]
-

@@ -52,7 +52,7 @@ def folder_files(run: Path) -> dict[str, bytes]:
 def baseline_run(tmp_path_factory, xla_cache):
     out = tmp_path_factory.mktemp("runs") / "baseline"
     p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache)
-    p.cached = sorted(f.name.split("-")[0] for f in xla_cache.iterdir())  # before other runs
+    p.cached = sorted(f.name.split("-")[0] for f in xla_cache.glob("*-cache"))  # before others
     return out, p
 
 
