@@ -233,3 +233,13 @@ def _step(model: Model, state: State, action: jax.Array, exact: bool):
         snap_vel=jnp.where(unstable, state.snap_vel, state.vel),
         time=jnp.where(unstable, state.time, state.time + 1))
     return state, unstable
+
+
+def contact_forces_at(model: Model, state: State, mode: str = "fast") -> jax.Array:
+    """(N, 2) contact forces the next substep would apply from `state` (evogym point order)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode == "exact":
+        return no_contraction(lambda m, s: contact_forces(m, s.pos, s.vel_true, True)[0],
+                              lambda m, s: runtime_zero(m.exact_consts))(model, state)
+    return contact_forces_fast(model, state.pos, state.vel_true)[0]
