@@ -10,6 +10,7 @@ from . import constants as C
 from .bbtree import build_tree, leaf_paths
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
+from .lattice_build import Lattice, robot_lattice, terrain_grid
 from .types import FastBlock, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
 
@@ -100,6 +101,24 @@ def _gs_neighbours(gs, spring_a, spring_b, G):
             raise AssertionError(f"RIGID edge {i} meets {len(ks)} Gauss-Seidel entries")
         near[i, :len(ks)] = ks
     return near
+
+
+def _lattice(world, objs, meshes, robot_size, rp_cap):
+    """The body on fast mode's lattice, or None where the lattice engine does not apply (a
+    world with free objects; a body with more than two points at a vertex)."""
+    key = ("grid", id(world), tuple((o.name, o.pos) for o in objs[1:]))
+    if key not in _TERRAIN_CACHE:
+        _TERRAIN_CACHE[key] = terrain_grid(objs[1:], meshes[1:])[0]
+    grid = _TERRAIN_CACHE[key]
+    if grid is None:
+        return None
+    arrays, _ = robot_lattice(meshes[0], robot_size)
+    if arrays is None:
+        return None
+    own = arrays.pop("_slot_of")
+    slot_of = np.zeros(rp_cap, np.int64)
+    slot_of[:len(own)] = own
+    return Lattice(slot_of_point=jnp.asarray(slot_of, jnp.int32), terrain=grid, **arrays)
 
 
 def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
@@ -370,6 +389,7 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
     if path_length > 62:
         raise ValueError("bounding-box trees too deep for the exact contact order")
 
+    lattice = _lattice(world, objs, meshes, robot_size, rp_cap)
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     return Model(
         pos0=jnp.asarray(pos0), point_mask=jnp.asarray(point_mask),
@@ -394,6 +414,7 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
         six=jnp.full((Nm, 2), 6.0), dt=jnp.full((N, 2), C.DT),
         k_friction=jnp.asarray(C.K_FRICTION), mu_d=jnp.asarray(C.MU_D),
         k_ground=jnp.asarray(C.K_GROUND), exact_consts=jnp.asarray(CONSTANT_VALUES),
+        lattice=lattice,
         action_capacity=rc_cap, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
         robot_size=(rh, rw),
         objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),

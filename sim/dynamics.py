@@ -10,8 +10,10 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import constants as C
+from . import lattice
 from .contacts import contact_forces, contact_forces_fast
 from .exactmath import glibc_tanh, no_contraction, runtime_zero
+from .stability import unstable as _unstable
 from .types import Model, State
 
 # XLA reassociates literal products and rewrites divisions (algsimp), and LLVM contracts
@@ -179,6 +181,8 @@ def _project_rigid(model: Model, pos):
 
 def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     """One substep of dt = 1e-4 s. Returns the new state and evogym's instability flag."""
+    if not exact and model.lattice is not None:
+        return _lattice_substeps(model, state, goals, 1)
     if exact:
         CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true, True)
     else:
@@ -192,7 +196,7 @@ def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     Pm = _project_rigid(model, Pm)
     pos, vel = state.pos.at[mi].set(Pm), state.vel.at[mi].set(Vm)
     vel_true = (pos - state.pos_last) / model.dt
-    unstable = self_count > model.n_robot_surface
+    unstable = _unstable(model, state.pos, self_count)      # boxes of the substep's start
     new = state.replace(pos=pos, vel=vel, pos_last=pos, vel_true=vel_true,
                         overflow=state.overflow | overflow)
     return new, unstable
@@ -214,12 +218,23 @@ def step(model: Model, state: State, action: jax.Array, mode: str = "fast"):
     return _step(model, state, action, False)
 
 
+def _lattice_substeps(model: Model, state: State, goals, n: int):
+    """`n` substeps of the lattice engine (fast mode), stopping at an unstable one."""
+    pos, vel, vel_true, unstable, overflow = lattice.advance(model, state, goals, n)
+    new = state.replace(pos=pos, vel=vel, pos_last=pos, vel_true=vel_true,
+                        overflow=state.overflow | overflow)
+    return new, unstable
+
+
 def _step_exact(model, state, action):
     return _step(model, state, action, True)
 
 
 def _step(model: Model, state: State, action: jax.Array, exact: bool):
     goals = actuator_goals(model, action)
+    if not exact and model.lattice is not None:
+        state, unstable = _lattice_substeps(model, state, goals, C.SUBSTEPS)
+        return _snapshot(state, unstable), unstable
 
     def one(carry, _):
         st, bad = carry
@@ -228,11 +243,15 @@ def _step(model: Model, state: State, action: jax.Array, exact: bool):
         return (new, bad | now_bad), None
 
     (state, unstable), _ = lax.scan(one, (state, jnp.bool_(False)), None, length=C.SUBSTEPS)
-    state = state.replace(
+    return _snapshot(state, unstable), unstable
+
+
+def _snapshot(state: State, unstable):
+    """evogym saves the step's snapshot and advances its clock only when it was stable."""
+    return state.replace(
         snap_pos=jnp.where(unstable, state.snap_pos, state.pos),
         snap_vel=jnp.where(unstable, state.snap_vel, state.vel),
         time=jnp.where(unstable, state.time, state.time + 1))
-    return state, unstable
 
 
 def contact_forces_at(model: Model, state: State, mode: str = "fast") -> jax.Array:
@@ -242,4 +261,6 @@ def contact_forces_at(model: Model, state: State, mode: str = "fast") -> jax.Arr
     if mode == "exact":
         return no_contraction(lambda m, s: contact_forces(m, s.pos, s.vel_true, True)[0],
                               lambda m, s: runtime_zero(m.exact_consts))(model, state)
+    if model.lattice is not None:
+        return lattice.contact_forces(model, state)
     return contact_forces_fast(model, state.pos, state.vel_true)[0]

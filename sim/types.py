@@ -92,6 +92,8 @@ class Model:
     mu_d: jax.Array            # () float64 0.2
     k_ground: jax.Array        # () float64 1.4e7
     exact_consts: jax.Array    # (15,) float64 constants of exact mode's tanh (exactmath)
+    lattice: object            # fast mode's lattice form of the body (sim.lattice_build.Lattice),
+    #                            None where the world has free objects (old fast path)
     # static
     action_capacity: int = struct.field(pytree_node=False)
     robot_point_capacity: int = struct.field(pytree_node=False)

@@ -1,0 +1,271 @@
+"""Host side of fast mode's lattice engine: one body as data on its world's fixed lattice.
+
+Every robot of an (H, W) capacity lives on the same vertex lattice: slot 0 of vertex (r, c)
+holds the first point evogym creates there, slot 1 the second one (evogym keeps two points
+where two voxels touch only at a corner). A voxel's springs are its six corner pairs (four
+sides, two diagonals); a side shared by two voxels is kept once, by the voxel visited first.
+Pinned terrain is a static grid of cells. What differs between bodies is masks, stiffness, rest
+lengths, actuator owners and the permutation to evogym's point order: arrays, never shapes.
+See docs/engine.md for the layout and the contact categories.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from . import constants as C
+
+# corners TL, TR, BL, BR: vertex offsets (row, col)
+CORNERS = ((0, 0), (0, 1), (1, 0), (1, 1))
+# spring families as corner pairs: top, bottom, left, right, diagonal TR-BL, diagonal TL-BR
+FAMILIES = ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2), (0, 3))
+# the cell sides in evogym's reference order (top, right, bottom, left), as oriented surface
+# edges a -> b over the corners TL=0, TR=1, BL=2, BR=3 (clockwise around the voxel)
+SIDES = ((0, 1), (1, 3), (3, 2), (2, 0))
+# directions from a vertex: right, left, up (row - 1, y + 0.1), down
+DIRS = ((0, 1), (0, -1), (-1, 0), (1, 0))
+# cells around a vertex (TL, TR, BL, BR of it) and the two directions of their side edges at
+# the vertex: the vertex is the cell's BR, BL, TR, TL corner
+AROUND = ((-1, -1), (-1, 0), (0, -1), (0, 0))
+AROUND_CORNER = (3, 2, 1, 0)
+AROUND_DIRS = ((1, 2), (0, 2), (1, 3), (0, 3))
+
+
+class Static:
+    """Numpy arrays as one hashable static value (compile-time constants of a world)."""
+
+    def __init__(self, **arrays):
+        self.arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+        h = hashlib.sha256()
+        for k in sorted(self.arrays):
+            v = self.arrays[k]
+            h.update(k.encode() + str(v.dtype).encode() + str(v.shape).encode() + v.tobytes())
+        self._key = h.hexdigest()
+
+    def __getattr__(self, name):
+        try:
+            return self.__dict__["arrays"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, Static) and other._key == self._key
+
+
+@struct.dataclass
+class Lattice:
+    """One body on the capacity lattice. S = 2 (H+1)(W+1) point slots, flat index
+    slot * (H+1)(W+1) + row * (W+1) + col; voxels (H, W), row 0 = top."""
+    point_of_slot: jnp.ndarray   # (S,) int32 robot point (evogym order) held by the slot, 0 if none
+    slot_of_point: jnp.ndarray   # (Rp,) int32 slot of each robot point, 0 for padding
+    slot_mask: jnp.ndarray       # (S,) bool real robot point
+    sel: jnp.ndarray             # (4, H, W) bool corner k (TL, TR, BL, BR) of the voxel is in slot 1
+    corner_slot: jnp.ndarray     # (4, H*W) int32 flat slot of each voxel corner
+    spring_edge: jnp.ndarray     # (6, H, W) int32 evogym spring index of each family member
+    stiff: jnp.ndarray           # (6, H, W) float64 k, 0 where no spring
+    rest: jnp.ndarray            # (6, H, W) float64 L0 (0.1 where no spring)
+    spring_mask: jnp.ndarray     # (6, H, W) bool
+    rigid: jnp.ndarray           # (H, W) bool RIGID voxel (Gauss-Seidel pass)
+    gs_rest: jnp.ndarray         # (4, H, W) float64 L0 of the voxel's sides, top right bottom left
+    surface: jnp.ndarray         # (H, W) bool surface cell (takes part in contacts)
+    side_code: jnp.ndarray       # (H*W,) int32 bit s: side s (top right bottom left) is a surface edge
+    point_code: jnp.ndarray      # (S,) int32 bits 0-3 direction d has a side edge, 4-7 the point is
+    #                              that edge's a end, 8-11 cell AROUND[c] is a surface cell with
+    #                              this point as its corner
+    dir_slot: jnp.ndarray        # (4, S) int32 flat slot at the other end of direction d's edge
+    not_corner: jnp.ndarray      # (S, H*W) bool the point is not one of the cell's four points
+    n_surface: jnp.ndarray       # () int32 robot surface cells
+    terrain: Static = struct.field(pytree_node=False)   # pinned terrain grid (see _terrain)
+
+
+def _fail(msg):
+    return None, msg
+
+
+def robot_lattice(mesh, robot_size):
+    """Per-body lattice arrays of a robot mesh (local indices = global: the robot is first)."""
+    H, W = robot_size
+    V = (H + 1) * (W + 1)
+    cells = mesh.cells
+    n_pts = len(mesh.points)
+    vert = {}
+    for c in cells:
+        for k, (dr, dc) in enumerate(CORNERS):
+            p = (c.tl, c.tr, c.bl, c.br)[k]
+            vert.setdefault(p, (c.y + dr, c.x + dc))
+    slot_of = np.zeros(n_pts, np.int64)
+    at_vertex = {}
+    for p in range(n_pts):
+        at_vertex.setdefault(vert[p], []).append(p)
+    for v, ps in at_vertex.items():
+        if len(ps) > 2:
+            return _fail(f"{len(ps)} points at lattice vertex {v} (custom connections)")
+        for s, p in enumerate(ps):
+            slot_of[p] = s * V + v[0] * (W + 1) + v[1]
+    S = 2 * V
+    point_of_slot = np.zeros(S, np.int64)
+    slot_mask = np.zeros(S, bool)
+    point_of_slot[slot_of] = np.arange(n_pts)
+    slot_mask[slot_of] = True
+
+    sel = np.zeros((4, H, W), bool)
+    corner_slot = np.zeros((4, H * W), np.int64)
+    for c in cells:
+        for k, p in enumerate((c.tl, c.tr, c.bl, c.br)):
+            sel[k, c.y, c.x] = slot_of[p] >= V
+            corner_slot[k, c.y * W + c.x] = slot_of[p]
+    for y in range(H):               # empty voxels: slot 0 of their corner vertices
+        for x in range(W):
+            if not any(c.y == y and c.x == x for c in cells):
+                for k, (dr, dc) in enumerate(CORNERS):
+                    corner_slot[k, y * W + x] = (y + dr) * (W + 1) + x + dc
+
+    n_e = len(mesh.edge_a)
+    pair_edge = {}
+    for e in range(n_e):
+        pair_edge.setdefault(frozenset((int(mesh.edge_a[e]), int(mesh.edge_b[e]))), []).append(e)
+    if any(len(v) > 1 for v in pair_edge.values()):
+        return _fail("two springs join the same two points")
+    spring_edge = np.zeros((6, H, W), np.int64)
+    spring_mask = np.zeros((6, H, W), bool)
+    stiff = np.zeros((6, H, W))
+    rest = np.full((6, H, W), C.CELL)
+    taken = set()
+    for c in cells:
+        pts = (c.tl, c.tr, c.bl, c.br)
+        for f, (i, j) in enumerate(FAMILIES):
+            es = pair_edge.get(frozenset((pts[i], pts[j])))
+            if es is None or es[0] in taken:
+                continue
+            e = es[0]
+            taken.add(e)
+            spring_edge[f, c.y, c.x] = e
+            spring_mask[f, c.y, c.x] = True
+            stiff[f, c.y, c.x] = mesh.stiff[e]
+            rest[f, c.y, c.x] = mesh.rest[e]
+    if len(taken) != n_e:
+        return _fail("a spring is not a voxel side or diagonal")
+
+    rigid = np.zeros((H, W), bool)
+    gs_rest = np.full((4, H, W), C.CELL)
+    surface = np.zeros((H, W), bool)
+    side_code = np.zeros(H * W, np.int64)
+    surf_cells = {id(cells[i]) for i in mesh.surface}
+    for c in cells:
+        rigid[c.y, c.x] = c.kind == C.RIGID
+        sides = (c.et, c.er, c.eb, c.el)
+        gs_rest[:, c.y, c.x] = [mesh.rest[e] for e in sides]
+        if id(c) in surf_cells:
+            surface[c.y, c.x] = True
+            side_code[c.y * W + c.x] = sum(int(mesh.on_surface[e]) << s for s, e in enumerate(sides))
+
+    # side edges seen from each point: direction, far slot, orientation
+    point_code = np.zeros(S, np.int64)
+    dir_slot = np.tile(np.arange(S), (4, 1))
+    side_edges = set()
+    for c in cells:
+        side_edges.update((c.et, c.er, c.eb, c.el))
+    for e in side_edges:
+        a, b = int(mesh.edge_a[e]), int(mesh.edge_b[e])
+        for p, q, p_is_a in ((a, b, 1), (b, a, 0)):
+            dv = (vert[q][0] - vert[p][0], vert[q][1] - vert[p][1])
+            d = DIRS.index(dv)
+            sp = slot_of[p]
+            if point_code[sp] >> d & 1:
+                return _fail("two side edges leave a point in one direction")
+            point_code[sp] |= (1 << d) | (p_is_a << (4 + d))
+            dir_slot[d, sp] = slot_of[q]
+    for c in cells:
+        if id(c) not in surf_cells:
+            continue
+        for a_, (dr, dc) in enumerate(AROUND):
+            k = AROUND_CORNER[a_]
+            p = (c.tl, c.tr, c.bl, c.br)[k]
+            point_code[slot_of[p]] |= 1 << (8 + a_)
+            # the cell's two sides at p must be the point's edges in AROUND_DIRS
+            for d in AROUND_DIRS[a_]:
+                if not point_code[slot_of[p]] >> d & 1:
+                    return _fail("a surface cell's side is missing at its corner")
+
+    not_corner = np.ones((S, H * W), bool)
+    for i in range(H * W):
+        not_corner[corner_slot[:, i], i] = False
+
+    i32 = lambda a: jnp.asarray(a, jnp.int32)
+    return dict(point_of_slot=i32(point_of_slot), slot_mask=jnp.asarray(slot_mask),
+                sel=jnp.asarray(sel), corner_slot=i32(corner_slot),
+                spring_edge=i32(spring_edge), stiff=jnp.asarray(stiff), rest=jnp.asarray(rest),
+                spring_mask=jnp.asarray(spring_mask), rigid=jnp.asarray(rigid),
+                gs_rest=jnp.asarray(gs_rest), surface=jnp.asarray(surface),
+                side_code=i32(side_code), point_code=i32(point_code), dir_slot=i32(dir_slot),
+                not_corner=jnp.asarray(not_corner), n_surface=i32(len(mesh.surface)),
+                _slot_of=slot_of), None
+
+
+def terrain_grid(objs, meshes):
+    """Static grid of the pinned terrain surface cells, or (None, reason).
+
+    Cells are addressed by the world grid coordinates (gx, gy) of their bottom-left corner,
+    shifted by (ox, oy) so that every index used at run time is inside the tables:
+      xs (Gw + 1,), ys (Gh + 1,): the exact coordinates of the grid lines (from the points);
+      cell (Gh, Gw) int: bit 0 a surface cell, bits 1-4 its sides top right bottom left are
+      surface edges;
+      vert (Gh + 1, Gw + 1) int: bits 0-3 the surface cells TL, TR, BL, BR of the vertex,
+      bits 4-7 the vertex's point is the a end of its side edge in direction d.
+    """
+    cells, pts = [], {}
+    for o, m in zip(objs, meshes):
+        if not m.fixed.all():
+            return _fail(f"object {o.name!r} has free points")
+        h = o.structure.shape[0]
+        surf = set(m.surface)
+        for ci, c in enumerate(m.cells):
+            gx, gy = o.pos[0] + c.x, o.pos[1] + (h - 1 - c.y)
+            for p, (vx, vy) in ((c.tl, (gx, gy + 1)), (c.tr, (gx + 1, gy + 1)),
+                                (c.bl, (gx, gy)), (c.br, (gx + 1, gy))):
+                pts.setdefault((vx, vy), set()).add(tuple(m.points[p]))
+            if ci in surf:
+                sides = (c.et, c.er, c.eb, c.el)
+                cells.append((gx, gy, [bool(m.on_surface[e]) for e in sides], c, m))
+    if not cells:
+        return _fail("no terrain")
+    gxs = [v[0] for v in pts]
+    gys = [v[1] for v in pts]
+    pad = 4
+    ox, oy = min(gxs) - pad, min(gys) - pad
+    Gw, Gh = max(gxs) - ox + pad, max(gys) - oy + pad
+    xs = (np.arange(Gw + 1) + ox) * C.CELL
+    ys = (np.arange(Gh + 1) + oy) * C.CELL
+    xbits, ybits = {}, {}
+    for (vx, vy), ps in pts.items():
+        for px, py in ps:
+            if xbits.setdefault(vx, px) != px or ybits.setdefault(vy, py) != py:
+                return _fail("terrain grid lines differ in their last bits between objects")
+    for vx, px in xbits.items():
+        xs[vx - ox] = px
+    for vy, py in ybits.items():
+        ys[vy - oy] = py
+    cell = np.zeros((Gh, Gw), np.int64)
+    vert = np.zeros((Gh + 1, Gw + 1), np.int64)
+    for gx, gy, sides, c, m in cells:
+        i, j = gy - oy, gx - ox
+        if cell[i, j]:
+            return _fail("two terrain surface cells at one grid cell")
+        cell[i, j] = 1 | sum(int(s) << (1 + k) for k, s in enumerate(sides))
+        # the cell is TL, TR, BL, BR of its vertices BR, BL, TR, TL
+        for a_, (vi, vj) in enumerate(((i, j + 1), (i, j), (i + 1, j + 1), (i + 1, j))):
+            vert[vi, vj] |= 1 << a_
+        # orientation of the cell's sides, seen from each end vertex
+        vtx = {c.tl: (i + 1, j), c.tr: (i + 1, j + 1), c.bl: (i, j), c.br: (i, j + 1)}
+        for e in (c.et, c.er, c.eb, c.el):
+            a, b = int(m.edge_a[e]), int(m.edge_b[e])
+            va, vb = vtx[a], vtx[b]
+            d = {(0, 1): 0, (0, -1): 1, (1, 0): 2, (-1, 0): 3}[(vb[0] - va[0], vb[1] - va[1])]
+            vert[va] |= 1 << (4 + d)          # a -> b leaves va in direction d; b's side is 0
+    return Static(xs=xs, ys=ys, cell=cell, vert=vert, origin=np.array([ox, oy])), None
