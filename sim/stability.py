@@ -1,0 +1,43 @@
+"""evogym's instability test, including what it does with NaN positions (spec §3.8).
+
+evogym ends a step as "unstable" when, at some substep, more ordered pairs of the robot's
+non-neighbouring surface cells have overlapping bounding boxes than the robot has surface
+cells. The boxes are those refreshed from the positions at the start of the substep.
+
+evogym's overlap test rejects a pair only when a comparison such as `min_a > max_b` is true.
+A comparison with NaN is false, so a box holding NaN overlaps every other box: a robot whose
+points went NaN (a NaN action makes the actuated springs' rest lengths NaN; the NaN reaches
+every robot point through the springs within a few substeps) counts every one of its
+non-neighbour pairs and is declared unstable, unless it is so small that this count cannot
+exceed its surface cells (e.g. a 2x2 or 1x3 body). Those bodies run on with NaN positions,
+which then show in the snapshot, the observation and the reward, as in evogym.
+
+The contact code counts the pairs with overlapping finite boxes (`self_count`, its comparisons
+are false for NaN); `unstable` adds the pairs with a NaN box and applies evogym's threshold.
+A cell's box is taken as NaN when any of its corners has a NaN coordinate. evogym's Eigen
+min/max keep a NaN only when it sits in the first corner they reduce, so while NaN is still
+spreading through a robot the two can differ on the substep at which the test fires; once
+the robot is entirely NaN (and in every case recorded from evogym) they agree. That substep
+is not visible: the snapshot stays at the previous step either way, and every later step of a
+NaN robot is unstable at its first substep. inf is not NaN: boxes with inf corners compare
+as evogym's do.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .types import Model
+
+
+def unstable(model: Model, pos: jax.Array, self_count: jax.Array) -> jax.Array:
+    """() bool: evogym's instability flag of a substep whose boxes come from `pos` (N, 2)
+    (the positions at the start of the substep), given `self_count`, the ordered robot cell
+    pairs that count for the test (`model.robot_self`) whose finite boxes overlap."""
+    h, w = model.robot_size
+    cells = h * w                                  # the robot's cell slots come first
+    pairs = cells * (cells - 1)                    # and so do its ordered cell pairs
+    nan_box = jnp.any(jnp.isnan(pos[model.cell_pts[:cells]]), axis=(1, 2))
+    x, y = model.pair_x[:pairs], model.pair_y[:pairs]
+    nan_pairs = jnp.sum(model.robot_self[:pairs] & (nan_box[x] | nan_box[y]))
+    return self_count + nan_pairs > model.n_robot_surface
