@@ -1,0 +1,128 @@
+"""jaxvox.analysis on hand-made run folders whose numbers are worked out by hand below."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from handmade import JUMP_FRESH, JUMP_INHERITED, make_run
+from jaxvox import analysis as an
+
+
+# population 4, 2 elites: robots trained after each generation 4, 6, 8, 10.
+# best fitness so far after each generation, per arm and seed (generation 0 shared per seed)
+BEST = {
+    "baseline": {0: [1.0, 1.0, 2.0, 3.0], 1: [0.5, 1.5, 2.0, 2.5]},
+    "lamarck": {0: [1.0, 3.0, 3.5, 4.0], 1: [0.5, 2.0, 3.0, 3.0]},
+    "lamarck-cx": {0: [1.0, 2.0, 2.5, 3.0], 1: [0.5, 1.0, 2.5, 3.0]},
+}
+ARM = {"baseline": ("baseline", 0.0), "lamarck": ("lamarck", 0.0),
+       "lamarck-cx": ("lamarck", 0.5)}
+
+
+def make_grid(root: Path, task="Carrier-v0", ppo_updates=600, best=BEST) -> dict:
+    robots = {}
+    for arm, seeds in best.items():
+        for seed, curve in seeds.items():
+            p = root / f"{task}-{arm}-s{seed}"
+            robots[(arm, seed)] = make_run(p, curve, task=task, method=ARM[arm][0],
+                                           crossover_rate=ARM[arm][1], seed=seed,
+                                           ppo_updates=ppo_updates)
+    return robots
+
+
+def rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_numbers_match_the_hand_computation(tmp_path):
+    robots = make_grid(tmp_path)
+    out = tmp_path / "analysis"
+    res = an.analyse(sorted(tmp_path.glob("Carrier-v0-*")), out)
+    (name, s), = res["settings"]
+    assert name == "Carrier-v0" and list(s["arms"]) == ["lamarck-cx", "lamarck", "baseline"]
+    base, lam, cx = (s["arms"][a] for a in ("baseline", "lamarck", "lamarck-cx"))
+    assert base["curve"]["x"].tolist() == [4, 6, 8, 10]
+    assert base["curve"]["mean"].tolist() == [0.75, 1.25, 2.0, 2.75]
+    assert lam["curve"]["mean"].tolist() == [0.75, 2.5, 3.25, 3.5]
+    # target: the baseline's final mean 2.75, which its mean curve reaches at 10 robots;
+    # lamarck's mean curve reaches it at 8 robots (3.25), lamarck-cx's at 10 (3.0)
+    assert base["reach"]["target"] == 2.75 and base["reach"]["n_baseline"] == 10
+    assert lam["reach"]["n_arm"] == 8 and lam["reach"]["reduction_pct"] == pytest.approx(20.0)
+    assert cx["reach"]["n_arm"] == 10 and cx["reach"]["reduction_pct"] == pytest.approx(0.0)
+    # per seed: seed 0 target 3.0 (baseline at 10; lamarck at 6: 40%), seed 1 target 2.5
+    # (baseline at 10; lamarck at 8: 20%): mean 30%, sd 14.14
+    ps = lam["reach"]["per_seed"]
+    assert (ps[0]["n_arm"], ps[0]["n_baseline"], ps[1]["n_arm"]) == (6, 10, 8)
+    assert lam["reach"]["per_seed_reduction"]["mean"] == pytest.approx(30.0)
+    assert lam["reach"]["per_seed_reduction"]["sd"] == pytest.approx(np.sqrt(200.0))
+    # final best: baseline 3.0 / 2.5, lamarck 4.0 / 3.0: +27.27%; lamarck-cx 3.0 / 3.0: +9.09%
+    assert base["final"]["mean"] == 2.75 and base["final"]["sd"] == pytest.approx(0.5 / 2 ** 0.5)
+    assert lam["final_gain_pct"] == pytest.approx(100 * 0.75 / 2.75)
+    assert cx["final_gain_pct"] == pytest.approx(100 * 0.25 / 2.75)
+    # jump-start: each child's first evaluation is its fitness - 0.5 (inherited) or - 2.0
+    for arm, d, jump, kind in (("lamarck", lam, JUMP_INHERITED, "inherited"),
+                               ("baseline", base, JUMP_FRESH, "fresh")):
+        kids = [r["fitness"] for s_ in (0, 1) for (g, _), r in robots[(arm, s_)].items() if g]
+        assert list(d["jumpstart"]) == [kind] and d["jumpstart"][kind]["children"] == 12
+        assert d["jumpstart"][kind]["first_eval"]["mean"] == pytest.approx(np.mean(kids) - jump)
+        assert d["jumpstart"][kind]["first_eval_updates"] == [0]
+        assert d["jumpstart"][kind]["curve"]["update"] == [0, 2, 4]
+        assert d["jumpstart"][kind]["curve"]["mean"][2] == pytest.approx(np.mean(kids))
+
+    # the files: tables as CSV and Markdown, figures as PNG, every claim testable here
+    red = {r["arm"]: r for r in rows(out / "robots_to_reach.csv")}
+    assert float(red["lamarck"]["reduction_pct"]) == pytest.approx(20.0)
+    assert red["lamarck"]["robots_to_reach"] == "8" and red["baseline"]["robots_to_reach"] == "10"
+    assert float(red["lamarck"]["paper_reduction_pct"]) == 42.0
+    assert "| Carrier-v0 | lamarck | 2.75 | 8 | 10 | 10 | 20 | 42 | 30 |" in \
+        (out / "robots_to_reach.md").read_text()
+    fin = {r["arm"]: r for r in rows(out / "final_fitness.csv")}
+    assert float(fin["lamarck"]["mean"]) == 3.5 and fin["lamarck"]["seeds"] == "2"
+    assert len(rows(out / "fitness_curves.csv")) == 12
+    for fig in ("fitness_Carrier-v0.png", "jumpstart_Carrier-v0.png"):
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    claims = rows(out / "claims.csv")
+    assert len(claims) == 5 and all(c["testable"] == "yes" for c in claims), claims
+    assert "20.0%" in claims[0]["measured"]
+    summary = (out / "README.md").read_text()
+    assert "![fitness_Carrier-v0](fitness_Carrier-v0.png)" in summary
+    assert json.loads((out / "analysis.json").read_text())[0][0] == "Carrier-v0"
+
+
+def test_claims_the_protocol_cannot_test(tmp_path):
+    # BridgeWalker-v0, 3 PPO updates, one seed, and generation 0 already as good as the end
+    flat = {a: {0: [2.0, 2.0, 2.0, 2.0] if a == "baseline" else c[0]} for a, c in BEST.items()}
+    flat["lamarck"][0] = [2.0, 3.0, 3.0, 3.0]
+    flat["lamarck-cx"][0] = [2.0, 2.0, 2.5, 2.5]
+    make_grid(tmp_path, task="BridgeWalker-v0", ppo_updates=3, best=flat)
+    res = an.analyse([tmp_path / f"BridgeWalker-v0-{a}-s0" for a in BEST])
+    claims = res["settings"][0][1]["claims"]
+    assert not any(c["testable"] for c in claims)
+    why = " ".join(c["why_not"] for c in claims)
+    for reason in ("3 PPO updates per robot", "one seed per arm",
+                   "generation 0 (shared by the arms) already reaches",
+                   "solved by the baseline"):
+        assert reason in why, (reason, why)
+    # robots to reach: every arm at generation 0 (4 robots), a 0% reduction
+    reach = res["settings"][0][1]["arms"]["lamarck"]["reach"]
+    assert (reach["n_arm"], reach["n_baseline"], reach["reduction_pct"]) == (4, 4, 0.0)
+
+
+def test_not_reached_and_cli(tmp_path, capsys):
+    worse = {"baseline": {0: [1.0, 2.0, 3.0, 4.0]}, "lamarck": {0: [1.0, 1.5, 2.0, 3.5]}}
+    make_grid(tmp_path, best=worse)
+    out = tmp_path / "out"
+    assert an.main([*map(str, sorted(tmp_path.glob("Carrier-*"))), "--out", str(out),
+                    "--no-figures"]) == 0
+    printed = capsys.readouterr().out
+    red = {r["arm"]: r for r in rows(out / "robots_to_reach.csv")}
+    assert red["lamarck"]["robots_to_reach"] == "" and red["lamarck"]["reduction_pct"] == ""
+    assert "| Carrier-v0 | lamarck | 4 | - | 10 |" in printed
+    assert not list(out.glob("*.png"))
+    assert an.main([str(tmp_path / "nope")]) == 2
+    assert "neither a run folder" in capsys.readouterr().err
