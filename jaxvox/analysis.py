@@ -424,7 +424,8 @@ def fitness_figure(name: str, res: dict):
     for a, d in res["arms"].items():
         c = d["curve"]
         n = len(c["seeds"])
-        ax.step(c["x"], c["mean"], where="post", label=f"{a} ({n} seed{'s' * (n > 1)})")
+        ax.step(c["x"], c["mean"], where="post", marker="o", ms=3,
+                label=f"{a} ({n} seed{'s' * (n > 1)})")
         if n > 1:
             ax.fill_between(c["x"], c["min"], c["max"], step="post", alpha=0.2)
     base = res["arms"].get("baseline")

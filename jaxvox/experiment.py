@@ -1,0 +1,519 @@
+"""The co-design experiment: arms x seeds x tasks, each a `jaxvox.evolve` run folder.
+
+    python -m jaxvox.experiment --protocol tiny --out runs/exp-tiny          # a test-sized grid
+    python -m jaxvox.experiment --protocol paper --tasks BridgeWalker-v0 --out runs/paper
+    python -m jaxvox.experiment --resume runs/paper        # continue after a kill (even -9)
+    python -m jaxvox.experiment --protocol cpu10h --dry-run          # the grid and its cost
+
+The arms are the paper's three (Harada & Iba, GECCO '24): `lamarck-cx` (inheritance, crossover
+rate 0.5), `lamarck` (inheritance, mutation only) and `baseline` (evogym's GA x PPO, fresh
+controllers). Every (task, seed, arm) is an ordinary run folder of `python -m jaxvox.evolve`,
+made from evolve's own command line (the manifest keeps each run's evolve arguments, so any
+run can be continued or redone by hand) and run one after another in this process.
+
+Generation 0 does not depend on the arm (the same seed samples the same bodies and trains them
+with the same keys), so, as in the paper's protocol (spec §3.5), the arms of one (task, seed)
+share it: the first arm trains it, the others start from a copy of its `gen_00` and continue
+with evolve's `--resume` (`--no-share-gen0`: every run trains its own; the test checks that
+both give the same folder).
+
+Resumable as a whole: a finished run is skipped, an unfinished one continues with evolve's
+resume (from its last generation, or from its training checkpoint), a missing one starts.
+`experiment.json` in the experiment folder is the manifest (protocol, arms, the runs with
+their evolve arguments, status and wall time); the analysis (`jaxvox.analysis`) is written to
+`analysis/` once every run is finished.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import runfolder as rf
+from .runfolder import RunFolderError
+
+MANIFEST = "experiment.json"
+LOG = "experiment.log"
+FORMAT = 1
+
+#: arm name -> (evolve --method, --crossover-rate)
+ARMS = {
+    "lamarck-cx": ("lamarck", 0.5),
+    "lamarck": ("lamarck", 0.0),
+    "baseline": ("baseline", 0.0),
+}
+#: The paper's tasks (its section 4.2), in the order the issue asks for them.
+PAPER_TASKS = ("BridgeWalker-v0", "Carrier-v0", "Carrier-v1", "BidirectionalWalker-v0",
+               "ObstacleTraverser-v1", "Pusher-v0")
+#: config fields that generation 0 does not depend on (arms differing only here share it)
+GEN0_FREE = frozenset({"method", "crossover_rate", "mutation_rate", "elite_rate_high",
+                       "elite_rate_low", "share_hv", "inherit_obs_stats", "budget"})
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """The settings of every run of an experiment (what differs between runs: task, arm, seed)."""
+    name: str
+    about: str
+    population: int
+    budgets: tuple             # ((task, robots trained), ...); a task not listed gets `budget`
+    budget: int
+    ppo_updates: int
+    eval_interval: int
+    seeds: tuple
+    tasks: tuple
+    ppo_envs: int = 4
+    ppo_steps: int = 128
+    episode_steps: int | None = None
+    elite_rate_low: float = 0.0
+    for_results: bool = True   # False: a plumbing test, not a test of any claim
+
+    def budget_of(self, task: str) -> int:
+        return dict(self.budgets).get(task, self.budget)
+
+    def robot_updates(self, task: str, arms: int, share_gen0: bool = True) -> int:
+        """PPO robot-updates of one seed's arms of `task` (generation 0 once if shared)."""
+        b = self.budget_of(task)
+        robots = arms * b - (arms - 1) * self.population * share_gen0
+        return robots * self.ppo_updates
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["budgets"] = dict(self.budgets)
+        d["seeds"], d["tasks"] = list(self.seeds), list(self.tasks)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Protocol":
+        d = dict(d)
+        d["budgets"] = tuple(sorted(d["budgets"].items()))
+        d["seeds"], d["tasks"] = tuple(d["seeds"]), tuple(d["tasks"])
+        return cls(**d)
+
+
+def _paper_budgets():
+    from .evolve import PAPER_BUDGETS
+    return tuple(sorted((t, PAPER_BUDGETS[t]) for t in PAPER_TASKS))
+
+
+PROTOCOLS = {
+    "tiny": Protocol(
+        "tiny", "plumbing test only (controllers do not learn in 3 updates): population 3, "
+        "5 robots per run, 3 PPO updates of 2 envs x 16 steps, 20-step episodes, evaluation "
+        "every 2 updates, seed 0, Walker-v0",
+        population=3, budgets=(), budget=5, ppo_updates=3, eval_interval=2, seeds=(0,),
+        tasks=("Walker-v0",), ppo_envs=2, ppo_steps=16, episode_steps=20, for_results=False),
+    "cpu10h": Protocol(
+        "cpu10h", "a grid meant to fit ~10 h of the 2-core CPU once the engine trains at "
+        "<= 0.34 s per robot-update (105,000 robot-updates; the engine of 2026-12-15 took "
+        "0.62 s on Walker-v0, i.e. ~18 h): population 10, 30 robots per run, 500 PPO "
+        "updates of 4 envs x 128 steps, the task's episodes, evaluation every 25 updates, "
+        "seeds 0-2, BridgeWalker-v0",
+        population=10, budgets=(), budget=30, ppo_updates=500, eval_interval=25,
+        seeds=(0, 1, 2), tasks=("BridgeWalker-v0",)),
+    "paper": Protocol(
+        "paper", "the paper's (section 4.2): population 25, its budget per task "
+        "(BridgeWalker-v0 250, Carrier-v0 500, Carrier-v1 330, BidirectionalWalker-v0, "
+        "ObstacleTraverser-v1 and Pusher-v0 750), 1000 PPO updates of 4 envs x 128 steps, "
+        "evaluation every 50 updates, seeds 0-2, the six tasks",
+        population=25, budgets=_paper_budgets(), budget=250, ppo_updates=1000,
+        eval_interval=50, seeds=(0, 1, 2), tasks=PAPER_TASKS),
+}
+
+
+def customise(p: Protocol, tasks=None, seeds=None, population=None, budget=None,
+              ppo_updates=None, eval_interval=None) -> Protocol:
+    """`p` with a sub-grid (tasks, seeds) or changed sizes; sizes change the name."""
+    changes, named = {}, []
+    if tasks:
+        changes["tasks"] = tuple(tasks)
+    if seeds:
+        changes["seeds"] = tuple(int(s) for s in seeds)
+    for field, v in (("population", population), ("ppo_updates", ppo_updates),
+                     ("eval_interval", eval_interval)):
+        if v is not None and v != getattr(p, field):
+            changes[field] = v
+            named.append(f"{field}={v}")
+    if budget is not None:
+        changes["budget"], changes["budgets"] = budget, ()
+        named.append(f"budget={budget}")
+    if named:
+        changes["name"] = f"{p.name}+{','.join(named)}"
+        changes["about"] = p.about + f" (changed: {', '.join(named)})"
+        if (ppo_updates or p.ppo_updates) < 500:
+            changes["for_results"] = False
+    return dataclasses.replace(p, **changes)
+
+
+# ---------------------------------------------------------------------------------------------
+# the grid
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    task: str
+    arm: str
+    seed: int
+    folder: str                 # relative to the experiment folder
+    evolve_args: tuple          # `python -m jaxvox.evolve` arguments (without --out)
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}/{self.arm}/s{self.seed}"
+
+
+def run_name(task: str, arm: str, seed: int) -> str:
+    return f"{task}-{arm}-s{seed}"
+
+
+def evolve_args(p: Protocol, task: str, arm: str, seed: int) -> list[str]:
+    method, cx = ARMS[arm]
+    a = ["--task", task, "--method", method, "--crossover-rate", repr(cx),
+         "--population", str(p.population), "--budget", str(p.budget_of(task)),
+         "--ppo-updates", str(p.ppo_updates), "--ppo-envs", str(p.ppo_envs),
+         "--ppo-steps", str(p.ppo_steps), "--eval-interval", str(p.eval_interval),
+         "--elite-rate-low", repr(p.elite_rate_low), "--seed", str(seed)]
+    if p.episode_steps is not None:
+        a += ["--episode-steps", str(p.episode_steps)]
+    return a
+
+
+def grid(p: Protocol, arms) -> list[RunSpec]:
+    """Every run, in the order they are run: task, then seed, then arm."""
+    return [RunSpec(t, a, s, run_name(t, a, s), tuple(evolve_args(p, t, a, s)))
+            for t in p.tasks for s in p.seeds for a in arms]
+
+
+def config_of(spec: RunSpec):
+    """The EvolveConfig evolve's own command line makes of the run's arguments."""
+    from . import evolve
+    cfg = evolve.config_from_args(evolve.parser().parse_args(list(spec.evolve_args)))
+    cfg.validate()
+    return cfg
+
+
+def saved_config(run: Path):
+    from .evolve import EvolveConfig
+    path = Path(run) / rf.CONFIG
+    return EvolveConfig.from_json(rf.read_json(path), path)
+
+
+def trained(run: Path) -> int:
+    """Robots trained in the finished generations of a run folder (0 if none)."""
+    gens = rf.finished_generations(run)
+    if not gens:
+        return 0
+    return int(rf.read_json(rf.gen_dir(run, gens[-1]) / rf.GENERATION)["n_trained"])
+
+
+def state(run: Path, cfg) -> str:
+    """"new" (no run there), "partial" or "done" (its budget trained); RunFolderError if the
+    folder holds another run or something else."""
+    run = Path(run)
+    if not run.exists() or not any(run.iterdir()):
+        return "new"
+    if not (run / rf.CONFIG).exists():
+        raise RunFolderError(f"{run} exists, is not empty and holds no run (no "
+                             f"{rf.CONFIG}); move it away")
+    if saved_config(run) != cfg:
+        raise RunFolderError(f"{run} holds a run with other settings than this experiment's "
+                             f"(compare its {rf.CONFIG} with the manifest)")
+    return "done" if trained(run) >= cfg.budget else "partial"
+
+
+def gen0_matches(a, b) -> bool:
+    da, db = a.to_json(), b.to_json()
+    return all(da[k] == db[k] for k in da if k not in GEN0_FREE)
+
+
+def seed_gen0(donor: Path, run: Path, cfg) -> None:
+    """Make `run` a run folder of `cfg` whose generation 0 is a copy of `donor`'s (built
+    beside it and renamed into place: a kill leaves either no run or the whole copy)."""
+    tmp = run.with_name(run.name + ".seeding")
+    if tmp.exists():
+        shutil.rmtree(tmp)                 # left by a killed copy of ours
+    tmp.mkdir(parents=True)
+    rf.write_json(tmp / rf.CONFIG, cfg.to_json())
+    shutil.copytree(rf.gen_dir(donor, 0), rf.gen_dir(tmp, 0),
+                    ignore=shutil.ignore_patterns("*.tmp"))
+    rec = rf.read_json(rf.gen_dir(tmp, 0) / rf.GENERATION)
+    rf.write_fitness_csv(tmp, [rec])
+    if run.exists():
+        run.rmdir()                        # empty (checked by state())
+    os.replace(tmp, run)
+
+
+# ---------------------------------------------------------------------------------------------
+# the manifest
+# ---------------------------------------------------------------------------------------------
+
+
+def _now() -> str:
+    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def _commit() -> str | None:
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                           capture_output=True, text=True, timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def new_manifest(p: Protocol, arms, share_gen0: bool, argv) -> dict:
+    runs = [{"key": s.key, "task": s.task, "arm": s.arm, "seed": s.seed, "folder": s.folder,
+             "evolve_args": list(s.evolve_args), "robot_updates": 0, "status": "pending",
+             "gen0_from": None, "sessions": []} for s in grid(p, arms)]
+    return {"kind": "jaxvox.experiment", "format": FORMAT, "protocol": p.to_json(),
+            "arms": {a: {"method": ARMS[a][0], "crossover_rate": ARMS[a][1]} for a in arms},
+            "share_gen0": share_gen0, "created": _now(), "jaxvox_commit": _commit(),
+            "command": ["python", "-m", "jaxvox.experiment", *argv], "runs": runs}
+
+
+def read_manifest(exp: Path) -> dict:
+    m = rf.read_json(Path(exp) / MANIFEST)
+    if not isinstance(m, dict) or m.get("kind") != "jaxvox.experiment":
+        raise RunFolderError(f"{Path(exp) / MANIFEST} is not a jaxvox.experiment manifest")
+    if m.get("format") != FORMAT:
+        raise RunFolderError(f"{Path(exp) / MANIFEST}: format {m.get('format')} is not {FORMAT}")
+    return m
+
+
+def specs_of(m: dict) -> list[RunSpec]:
+    return [RunSpec(r["task"], r["arm"], r["seed"], r["folder"], tuple(r["evolve_args"]))
+            for r in m["runs"]]
+
+
+def _last_write(run: Path) -> float | None:
+    times = [f.stat().st_mtime for f in Path(run).rglob("*") if f.is_file()]
+    return max(times) if times else None
+
+
+def _close_killed_sessions(m: dict, exp: Path) -> None:
+    """Sessions a kill left open get their end from the run folder's last write."""
+    for r in m["runs"]:
+        for s in r["sessions"]:
+            if s.get("end") is None:
+                last = _last_write(exp / r["folder"])
+                s["end"] = None if last is None else _dt.datetime.fromtimestamp(
+                    last).astimezone().isoformat(timespec="seconds")
+                s["wall_s"] = None if last is None else max(0.0, last - s["t0"])
+                s["killed"] = True
+
+
+def wall_s(r: dict) -> float:
+    return sum(s.get("wall_s") or 0.0 for s in r["sessions"])
+
+
+# ---------------------------------------------------------------------------------------------
+# running
+# ---------------------------------------------------------------------------------------------
+
+
+class _Tee:
+    """stdout to the terminal and to the experiment's log file."""
+
+    def __init__(self, *streams):
+        self.streams = streams
+
+    def write(self, s):
+        for st in self.streams:
+            st.write(s)
+            st.flush()
+        return len(s)
+
+    def flush(self):
+        for st in self.streams:
+            st.flush()
+
+
+def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,
+                   progress: bool = True, analyse: bool = True) -> int:
+    """Run every unfinished run of manifest `m` in folder `exp`; 0 when all are done."""
+    from . import evolve
+    exp = Path(exp)
+    _close_killed_sessions(m, exp)
+    rf.write_json(exp / MANIFEST, m)
+    specs = specs_of(m)
+    cfgs = [config_of(s) for s in specs]
+    common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
+    if not progress:
+        common.append("--no-progress")
+    by_key = {r["key"]: r for r in m["runs"]}
+    rate = []                    # (robot-updates trained, seconds) of this session's runs
+    for k, (spec, cfg) in enumerate(zip(specs, cfgs)):
+        rec = by_key[spec.key]
+        out = exp / spec.folder
+        st = state(out, cfg)
+        rec["robot_updates"] = cfg.budget * cfg.ppo_updates
+        if st == "done" and (out / "best.gif").exists():
+            print(f"[{k + 1}/{len(specs)}] {spec.key}: finished, skipped")
+            rec["status"] = "done"
+            continue
+        if st == "new" and m["share_gen0"]:
+            donor = next((o for o, c in zip(specs[:k], cfgs[:k])
+                          if c.task == cfg.task and c.seed == cfg.seed and gen0_matches(c, cfg)
+                          and (exp / o.folder / "gen_00" / rf.GENERATION).exists()), None)
+            if donor is not None:
+                seed_gen0(exp / donor.folder, out, cfg)
+                rec["gen0_from"] = donor.key
+                st = "partial"
+                print(f"[{k + 1}/{len(specs)}] {spec.key}: generation 0 copied from "
+                      f"{donor.key}")
+        rf.fault(f"experiment-run-{k}")
+        argv = (["--resume", str(out)] if st != "new"
+                else [*spec.evolve_args, "--out", str(out)]) + common
+        print(f"[{k + 1}/{len(specs)}] {spec.key}: "
+              f"{'resuming' if st != 'new' else 'starting'} "
+              f"python -m jaxvox.evolve {' '.join(argv)}")
+        t0, before = time.time(), trained(out)
+        rec["status"] = "running"
+        rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices})
+        rf.write_json(exp / MANIFEST, m)
+        rc = evolve.main(argv)
+        sess = rec["sessions"][-1]
+        sess.update(end=_now(), wall_s=time.time() - t0, rc=rc)
+        rec["status"] = "done" if rc == 0 and trained(out) >= cfg.budget else "stopped"
+        rf.write_json(exp / MANIFEST, m)
+        if rc != 0:
+            print(f"{spec.key}: jaxvox.evolve ended with code {rc}; the experiment stops "
+                  f"(continue with python -m jaxvox.experiment --resume {exp})")
+            return rc
+        rate.append(((trained(out) - before) * cfg.ppo_updates, sess["wall_s"]))
+        left = sum(max(c.budget - trained(exp / s.folder), 0) * c.ppo_updates
+                   for s, c in zip(specs[k + 1:], cfgs[k + 1:]))
+        ru, secs = map(sum, zip(*rate))
+        per = secs / max(ru, 1)
+        print(f"[{k + 1}/{len(specs)}] {spec.key}: done in {sess['wall_s']:.0f} s; "
+              f"{per:.3f} s per robot-update in this session, at which the at most {left} "
+              f"robot-updates left take {left * per / 3600:.1f} h")
+    print(f"all {len(specs)} runs finished")
+    if analyse:
+        from . import analysis
+        try:
+            res = analysis.analyse([exp / s.folder for s in specs], exp / "analysis")
+        except ImportError as e:                 # matplotlib is optional for headless use
+            print(f"analysis skipped ({e}); run python -m jaxvox.analysis {exp}")
+        else:
+            print(f"analysis written to {exp / 'analysis'} ({len(res['files'])} files); the "
+                  f"report: python -m jaxvox.report {exp}")
+    return 0
+
+
+def describe(p: Protocol, arms, share_gen0: bool) -> str:
+    arm_s = ", ".join(f"{a} (--method {ARMS[a][0]} --crossover-rate {ARMS[a][1]})"
+                      for a in arms)
+    lines = [f"protocol {p.name}: {p.about}", f"arms: {arm_s}",
+             f"{len(p.tasks)} task(s) x {len(p.seeds)} seed(s) x {len(arms)} arm(s) = "
+             f"{len(p.tasks) * len(p.seeds) * len(arms)} runs"
+             + (" (generation 0 shared by the arms of a task and seed)" if share_gen0 else "")]
+    total = 0
+    for t in p.tasks:
+        ru = p.robot_updates(t, len(arms), share_gen0) * len(p.seeds)
+        total += ru
+        lines.append(f"  {t}: {p.budget_of(t)} robots per run, {ru:,} robot-updates "
+                     f"({ru * p.ppo_envs * p.ppo_steps:,} env steps)")
+    lines.append(f"total {total:,} robot-updates"
+                 + ("" if p.for_results else "; not meant for results (fewer than 500 PPO "
+                                              "updates per robot)"))
+    return "\n".join(lines)
+
+
+def parser() -> argparse.ArgumentParser:
+    prot = "\n".join(f"  {k}: {v.about}" for k, v in PROTOCOLS.items())
+    p = argparse.ArgumentParser(
+        prog="python -m jaxvox.experiment",
+        description="Run the co-design experiment: arms (lamarck-cx: inheritance + crossover "
+                    "0.5; lamarck: inheritance; baseline: evogym's GA x PPO) x seeds x tasks, "
+                    "each a resumable python -m jaxvox.evolve run folder, one after another; "
+                    "then the analysis (python -m jaxvox.analysis).",
+        epilog=f"protocols:\n{prot}\n\nPPO updates of 4 envs x 128 steps (512 env steps) "
+               f"unless stated. A robot-update is one PPO update of one robot.",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = p.add_argument
+    a("--protocol", choices=sorted(PROTOCOLS), default="tiny", help="the grid's settings")
+    a("--tasks", nargs="+", default=None, help="only these tasks (default: the protocol's)")
+    a("--seeds", nargs="+", type=int, default=None, help="only these seeds")
+    a("--arms", nargs="+", choices=list(ARMS), default=None, help="only these arms")
+    a("--population", type=int, default=None, help="change the protocol's population")
+    a("--budget", type=int, default=None, help="robots per run, every task (changes it)")
+    a("--ppo-updates", type=int, default=None, help="change the PPO updates per robot")
+    a("--eval-interval", type=int, default=None, help="change the evaluation interval")
+    a("--no-share-gen0", action="store_true",
+      help="every run trains its own generation 0 (default: the arms share it)")
+    a("--out", default=None, help="experiment folder (default runs/exp-PROTOCOL)")
+    a("--resume", metavar="EXP", default=None,
+      help="continue the experiment in EXP (its experiment.json decides the grid)")
+    a("--dry-run", action="store_true", help="print the grid and its cost, run nothing")
+    a("--no-analysis", action="store_true", help="do not run the analysis at the end")
+    a("--devices", type=int, default=0, help="passed to jaxvox.evolve (0: every core)")
+    a("--checkpoint-minutes", type=float, default=10.0, help="passed to jaxvox.evolve")
+    a("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv=None) -> int:
+    from .evolve import ConfigError
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ns = parser().parse_args(argv)
+    try:
+        if ns.resume is not None:
+            exp = Path(ns.resume)
+            m = read_manifest(exp)
+            p = Protocol.from_json(m["protocol"])
+            arms = list(m["arms"])
+        else:
+            p = customise(PROTOCOLS[ns.protocol], ns.tasks, ns.seeds, ns.population,
+                          ns.budget, ns.ppo_updates, ns.eval_interval)
+            arms = ns.arms or list(ARMS)
+            from .tasks import TASK_NAMES
+            bad = [t for t in p.tasks if t not in TASK_NAMES]
+            if bad:
+                print(f"error: unknown task(s) {', '.join(bad)}", file=sys.stderr)
+                return 2
+            exp = Path(ns.out or f"runs/exp-{p.name}")
+            m = new_manifest(p, arms, not ns.no_share_gen0, argv)
+            for s in specs_of(m):
+                config_of(s)                     # evolve refuses bad settings here
+            if (exp / MANIFEST).exists():
+                old = read_manifest(exp)
+                if old["protocol"] != m["protocol"] or old["arms"] != m["arms"] or \
+                        old["share_gen0"] != m["share_gen0"]:
+                    print(f"error: {exp} holds another experiment; continue it with --resume "
+                          f"{exp} or choose another --out", file=sys.stderr)
+                    return 2
+                m = old
+        print(describe(p, arms, m["share_gen0"]))
+        if ns.dry_run:
+            for s in specs_of(m):
+                print(f"  {s.folder}: python -m jaxvox.evolve {' '.join(s.evolve_args)}")
+            return 0
+        exp.mkdir(parents=True, exist_ok=True)
+        print(f"experiment folder: {exp}")
+        with open(exp / LOG, "a") as logf:
+            out, sys.stdout = sys.stdout, _Tee(sys.stdout, logf)
+            try:
+                print(f"--- {_now()}: python -m jaxvox.experiment {' '.join(argv)}")
+                return run_experiment(exp, m, ns.devices, ns.checkpoint_minutes,
+                                      not ns.no_progress, not ns.no_analysis)
+            finally:
+                sys.stdout = out
+    except (RunFolderError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted; continue with --resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,275 @@
+"""python -m jaxvox.experiment: protocols, the grid, generation 0 shared by the arms, resume
+after a kill, skipping finished runs.
+
+Most tests replace `jaxvox.evolve.main` by a stand-in GA that writes run folders of evolve's
+layout in no time (the runner only ever calls evolve's command line, and reads run folders);
+one test runs the real tiny protocol end to end (a kill, a resume, the analysis, the report).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from handmade import curve_rows
+from jaxvox import evolve
+from jaxvox import experiment as ex
+from jaxvox import runfolder as rf
+from jaxvox import structure as S
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class Killed(BaseException):
+    """Stands in for kill -9: nothing after the raise runs."""
+
+
+def folder_files(run: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(run)): f.read_bytes() for f in sorted(run.rglob("*"))
+            if f.is_file() and f.suffix not in (".png", ".gif")}
+
+
+class FakeEvolve:
+    """evolve.main's contract on the folder: --out makes a run (refusing a used folder),
+    --resume continues one from its finished generations; a generation is committed by its
+    generation.json; best.gif at the end. Fitness: generation 0 depends on the seed only."""
+
+    def __init__(self, kill=None):
+        self.calls: list[tuple[str, str]] = []
+        self.kill = kill                       # (run folder name, generation) to die in
+
+    def __call__(self, argv):
+        ns = evolve.parser().parse_args(argv)
+        if ns.resume:
+            out = Path(ns.resume)
+            cfg = ex.saved_config(out)
+        else:
+            cfg, out = evolve.config_from_args(ns), Path(ns.out)
+            if out.exists() and any(out.iterdir()):
+                return 2
+            out.mkdir(parents=True, exist_ok=True)
+            rf.write_json(out / rf.CONFIG, cfg.to_json())
+        self.calls.append((out.name, "resume" if ns.resume else "new"))
+        sched = S.generation_schedule(cfg.budget, cfg.population, cfg.elite_rate_high,
+                                      cfg.elite_rate_low)
+        recs = [rf.read_json(rf.gen_dir(out, g) / rf.GENERATION)
+                for g in rf.finished_generations(out)]
+        for g in range(len(recs), len(sched.cumulative)):
+            n_prev = recs[-1]["n_trained"] if recs else 0
+            n_new = sched.cumulative[g] - n_prev
+            if g == 0:
+                slots, pop = list(range(cfg.population)), [None] * cfg.population
+            else:
+                pop = [tuple(s) for s in recs[-1]["slots"]]
+                fit = recs[-1]["fitness"]
+                slots = sorted(sorted(range(cfg.population), key=lambda i: fit[i])[:n_new])
+            fitness = list(recs[-1]["fitness"]) if recs else [None] * cfg.population
+            for slot in slots:
+                lam = cfg.method == "lamarck"
+                f = 0.1 * cfg.seed + 0.01 * slot + (g * (1.0 + lam + cfg.crossover_rate)
+                                                    if g else 0.0)
+                body = S.sample_body(np.random.default_rng([cfg.seed, g, slot]))
+                info = {"gen": g, "id": slot, "body": body,
+                        "operator": "sample" if g == 0 else "mutation",
+                        "parents": [] if g == 0 else [list(pop[(slot + 1) % len(pop)])],
+                        "cut": None, "inherited": bool(g and lam), "trained": True,
+                        "fitness": f, "best_update": 4}
+                rf.save_robot(out, info, None, curve_rows(f, info["inherited"]))
+                if self.kill == (out.name, g):
+                    raise Killed                   # after its first robot was written
+                pop[slot], fitness[slot] = (g, slot), f
+            rec = {"gen": g, "n_trained": sched.cumulative[g], "slots": [list(p) for p in pop],
+                   "survivors": [], "born": slots, "fitness": fitness}
+            rf.write_json(rf.gen_dir(out, g) / rf.GENERATION, rec)
+            recs.append(rec)
+            rf.write_fitness_csv(out, recs)
+        (out / "best.gif").write_bytes(b"GIF89a fake")
+        return 0
+
+
+def test_protocols_are_the_papers_and_stated():
+    p = ex.PROTOCOLS["paper"]
+    want = {"BridgeWalker-v0": 250, "Carrier-v0": 500, "Carrier-v1": 330,
+            "BidirectionalWalker-v0": 750, "ObstacleTraverser-v1": 750, "Pusher-v0": 750}
+    assert set(p.tasks) == set(want) and p.tasks[0] == "BridgeWalker-v0"
+    specs = ex.grid(p, list(ex.ARMS))
+    assert len(specs) == 6 * 3 * 3
+    for s in specs:
+        cfg = ex.config_of(s)
+        assert (cfg.task, cfg.population, cfg.budget, cfg.ppo_updates, cfg.eval_interval,
+                cfg.ppo_envs, cfg.ppo_steps) == (s.task, 25, want[s.task], 1000, 50, 4, 128)
+        assert (cfg.method, cfg.crossover_rate) == ex.ARMS[s.arm]
+    assert {s.seed for s in specs} == {0, 1, 2}
+    assert ex.config_of(specs[0]).crossover_rate == 0.5 and specs[0].arm == "lamarck-cx"
+    for name in ("paper", "cpu10h"):
+        assert ex.PROTOCOLS[name].for_results and ex.PROTOCOLS[name].ppo_updates >= 500
+    assert not ex.PROTOCOLS["tiny"].for_results
+    short = ex.customise(ex.PROTOCOLS["cpu10h"], ppo_updates=100)
+    assert short.name == "cpu10h+ppo_updates=100" and not short.for_results
+    assert ex.customise(ex.PROTOCOLS["paper"], tasks=["Carrier-v0"]).name == "paper"
+    # robot-updates: BridgeWalker-v0, 3 arms sharing generation 0: (250 + 2 x 225) x 1000
+    assert p.robot_updates("BridgeWalker-v0", 3) == 700_000
+    assert p.robot_updates("BridgeWalker-v0", 3, share_gen0=False) == 750_000
+    help_ = ex.parser().format_help()
+    for text in ("cpu10h: ", "population 10, 30 robots per run, 500 PPO", "paper: ",
+                 "Carrier-v1 330", "tiny: "):
+        assert text in help_, text
+
+
+def test_grid_kill_resume_skip(tmp_path, monkeypatch, capsys):
+    exp = tmp_path / "exp"
+    fake = FakeEvolve(kill=("Walker-v0-lamarck-s0", 1))
+    monkeypatch.setattr(evolve, "main", fake)
+    args = ["--protocol", "tiny", "--seeds", "0", "1", "--out", str(exp), "--no-progress"]
+    with pytest.raises(Killed):
+        ex.main(args)
+    # run 1 died in its generation 1: generation 0 copied from run 0, nothing else finished
+    assert fake.calls == [("Walker-v0-lamarck-cx-s0", "new"), ("Walker-v0-lamarck-s0", "resume")]
+    m = json.loads((exp / ex.MANIFEST).read_text())
+    assert [r["status"] for r in m["runs"][:3]] == ["done", "running", "pending"]
+    assert m["runs"][1]["gen0_from"] == "Walker-v0/lamarck-cx/s0"
+    assert m["protocol"]["name"] == "tiny" and m["protocol"]["seeds"] == [0, 1]
+    assert m["runs"][1]["evolve_args"][:6] == ["--task", "Walker-v0", "--method", "lamarck",
+                                               "--crossover-rate", "0.0"]
+    lam = exp / "Walker-v0-lamarck-s0"
+    assert rf.finished_generations(lam) == [0]
+    assert list((lam / "gen_01").glob("id_*/info.json"))          # half written, as a kill
+    first = folder_files(exp / "Walker-v0-lamarck-cx-s0")
+    stamp = (exp / "Walker-v0-lamarck-cx-s0" / "best.gif").stat().st_mtime_ns
+    (exp / "Walker-v0-baseline-s0.seeding").mkdir()                 # a killed copy's leftover
+    (exp / "Walker-v0-baseline-s0.seeding" / "junk").write_text("x")
+    capsys.readouterr()
+
+    fake.calls.clear()
+    fake.kill = None
+    assert ex.main(["--resume", str(exp)]) == 0
+    printed = capsys.readouterr().out
+    assert fake.calls == [("Walker-v0-lamarck-s0", "resume"), ("Walker-v0-baseline-s0", "resume"),
+                          ("Walker-v0-lamarck-cx-s1", "new"), ("Walker-v0-lamarck-s1", "resume"),
+                          ("Walker-v0-baseline-s1", "resume")]
+    assert "[1/6] Walker-v0/lamarck-cx/s0: finished, skipped" in printed
+    assert folder_files(exp / "Walker-v0-lamarck-cx-s0") == first
+    assert (exp / "Walker-v0-lamarck-cx-s0" / "best.gif").stat().st_mtime_ns == stamp
+    assert not list(exp.glob("*.seeding"))
+    m = json.loads((exp / ex.MANIFEST).read_text())
+    assert all(r["status"] == "done" for r in m["runs"])
+    killed = m["runs"][1]["sessions"]
+    assert len(killed) == 2 and killed[0]["killed"] and killed[1]["rc"] == 0
+    # every arm of a seed holds the same generation 0, byte for byte; each its own config
+    for seed in (0, 1):
+        runs = [exp / f"Walker-v0-{a}-s{seed}" for a in ex.ARMS]
+        g0 = [{k: v for k, v in folder_files(r).items() if k.startswith("gen_00")} for r in runs]
+        assert g0[0] and g0[0] == g0[1] == g0[2]
+        assert [json.loads((r / "config.json").read_text())["method"] for r in runs] == \
+            ["lamarck", "lamarck", "baseline"]
+        assert all(ex.trained(r) == 5 for r in runs)
+    assert g0[0] != {k: v for k, v in folder_files(exp / "Walker-v0-baseline-s0").items()
+                     if k.startswith("gen_00")}                       # seeds differ
+    # the analysis was written, and says that tiny tests no claim
+    claims = (exp / "analysis" / "claims.md").read_text()
+    assert "3 PPO updates per robot" in claims and "| yes |" not in claims
+    assert (exp / "analysis" / "fitness_Walker-v0.png").exists()
+    assert "--- " in (exp / ex.LOG).read_text()
+    # the experiment's report: the runs table, the analysis, one section per run
+    from jaxvox import report as rp
+    html = rp.report(exp, render=False).read_text()
+    assert html.count("<tr><td><a href=") == 6 and html.count('<section class="run"') == 6
+    assert 'id="fig6-Walker-v0"' in html and 'id="fig7-Walker-v0"' in html
+    assert 'id="Walker-v0-lamarck-s1-fitness-plot"' in html and 'id="robots_to_reach"' in html
+
+    # a third time: everything is skipped
+    fake.calls.clear()
+    assert ex.main(["--resume", str(exp), "--no-analysis"]) == 0
+    assert fake.calls == []
+    assert capsys.readouterr().out.count("finished, skipped") == 6
+
+
+def test_unshared_gen0_gives_the_same_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(evolve, "main", FakeEvolve())
+    shared, own = tmp_path / "shared", tmp_path / "own"
+    base = ["--protocol", "tiny", "--no-progress", "--no-analysis"]
+    assert ex.main(base + ["--out", str(shared)]) == 0
+    assert ex.main(base + ["--out", str(own), "--no-share-gen0"]) == 0
+    m = json.loads((own / ex.MANIFEST).read_text())
+    assert [r["gen0_from"] for r in m["runs"]] == [None, None, None]
+    for a in ex.ARMS:
+        assert folder_files(shared / f"Walker-v0-{a}-s0") == folder_files(own / f"Walker-v0-{a}-s0")
+
+
+def test_refuses_what_it_cannot_continue(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(evolve, "main", FakeEvolve())
+    exp = tmp_path / "exp"
+    assert ex.main(["--protocol", "tiny", "--out", str(exp), "--arms", "baseline",
+                    "--no-analysis"]) == 0
+    capsys.readouterr()
+    assert ex.main(["--protocol", "tiny", "--out", str(exp), "--no-analysis"]) == 2
+    assert "holds another experiment" in capsys.readouterr().err
+    # the same command again continues (nothing to do)
+    assert ex.main(["--protocol", "tiny", "--out", str(exp), "--arms", "baseline",
+                    "--no-analysis"]) == 0
+    # a run folder that holds another run is named, and left alone
+    run = exp / "Walker-v0-baseline-s0"
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["mutation_rate"] = 0.2
+    (run / "config.json").write_text(json.dumps(cfg))
+    before = folder_files(run)
+    assert ex.main(["--resume", str(exp)]) == 2
+    err = capsys.readouterr().err
+    assert str(run) in err and "other settings" in err
+    assert folder_files(run) == before
+    assert ex.main(["--protocol", "tiny", "--tasks", "Walker-v9", "--dry-run"]) == 2
+    assert ex.main(["--protocol", "tiny", "--population", "2", "--dry-run"]) == 2
+    assert "population must be at least 3" in capsys.readouterr().err
+    assert ex.main(["--resume", str(tmp_path / "none")]) == 2
+    assert "experiment.json" in capsys.readouterr().err
+    assert ex.main(["--protocol", "cpu10h", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "9 runs" in out and "105,000 robot-updates" in out
+    assert "--task BridgeWalker-v0 --method lamarck --crossover-rate 0.5 --population 10 " \
+           "--budget 30 --ppo-updates 500" in out
+
+
+@pytest.mark.xdist_group("experiment-real")
+def test_tiny_protocol_for_real(tmp_path):
+    """The real thing, smallest: the tiny grid with two arms, killed (kill -9) as the second
+    run starts, resumed; then the report of the experiment."""
+    exp = tmp_path / "exp"
+    env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"),
+               JAXVOX_KILL_AT="experiment-run-1")
+    cmd = [sys.executable, "-m", "jaxvox.experiment", "--protocol", "tiny", "--arms",
+           "lamarck", "baseline", "--out", str(exp), "--no-progress"]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
+    assert p.returncode == -9, p.stdout + p.stderr
+    assert "generation 0 copied from Walker-v0/lamarck/s0" in p.stdout
+    env.pop("JAXVOX_KILL_AT")
+    p = subprocess.run([sys.executable, "-m", "jaxvox.experiment", "--resume", str(exp),
+                        "--no-progress"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=1500)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "[1/2] Walker-v0/lamarck/s0: finished, skipped" in p.stdout
+    assert "resuming python -m jaxvox.evolve --resume" in p.stdout
+    assert "resuming" in p.stdout and "1 generation(s) done" in p.stdout
+    lam, base = exp / "Walker-v0-lamarck-s0", exp / "Walker-v0-baseline-s0"
+    for run in (lam, base):
+        assert ex.trained(run) == 5 and (run / "best.gif").exists()
+    g0 = lambda r: {k: v for k, v in folder_files(r).items() if k.startswith("gen_00")}  # noqa
+    assert g0(lam) == g0(base)
+    info = json.loads((base / "gen_01" / "id_00" / "info.json").read_text()) \
+        if (base / "gen_01" / "id_00").exists() else \
+        json.loads(next((base / "gen_01").glob("id_*/info.json")).read_text())
+    assert not info["inherited"]
+    kid = json.loads(next((lam / "gen_01").glob("id_*/info.json")).read_text())
+    assert kid["inherited"] and kid["trained"]
+    assert (exp / "analysis" / "robots_to_reach.md").exists()
+    p = subprocess.run([sys.executable, "-m", "jaxvox.report", str(exp), "--no-render"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    html = (exp / "report.html").read_text()
+    assert html.count('id="fig6-Walker-v0"') == 1 and 'id="claims"' in html
+    assert html.count("data:image/gif") == 2         # each run's best.gif
