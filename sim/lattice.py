@@ -20,6 +20,7 @@ from jax import lax
 from jax.custom_batching import custom_vmap
 
 from . import constants as C
+from . import stability
 from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 
 K_SELF, K_POINT, K_VERTEX = 8, 16, 16     # contact records per env (robot self, robot point
@@ -65,18 +66,6 @@ def _family_to_corners(fx):
 
 # --------------------------------------------------------------------------- narrow phase
 
-def _intersect(a1x, a1y, b1x, b1y, a2x, a2y, b2x, b2y):
-    d1x, d1y = b1x - a1x, b1y - a1y
-    d2x, d2y = b2x - a2x, b2y - a2y
-    det = -d1x * d2y + d2x * d1y
-    parallel = jnp.abs(det) < 0.0001
-    safe = jnp.where(parallel, 1.0, det)
-    xd, yd = a2x - a1x, a2y - a1y
-    t = (-d2y * xd + d2x * yd) / safe
-    s = (-d1y * xd + d1x * yd) / safe
-    return ~parallel & (0.0 <= t) & (t <= 1) & (0.0 <= s) & (s <= 1)
-
-
 def _normalized(x, y):
     n = jnp.sqrt(x * x + y * y)
     ok = n > 0
@@ -85,83 +74,97 @@ def _normalized(x, y):
 
 
 def _inside(px, py, R):
-    """evogym's point-in-quad test (boundary counts); R = corners TL, TR, BL, BR (x, y)."""
-    (tlx, tly), (trx, try_), (blx, bly), (brx, bry) = [(x - px, y - py) for x, y in R]
+    """evogym's point-in-quad test (boundary counts); R = (x, y) of corners TL, TR, BL, BR."""
+    (tlx, tly), (trx, try_), (blx, bly), (brx, bry) = [(R[0][k] - px, R[1][k] - py)
+                                                       for k in range(4)]
     cr = lambda ax, ay, bx, by: ax * by - ay * bx
     a, b, c = cr(tlx, tly, trx, try_), cr(trx, try_, brx, bry), cr(brx, bry, tlx, tly)
     d, e = cr(tlx, tly, blx, bly), cr(blx, bly, brx, bry)
     return ((c * a >= 0.0) & (c * b >= 0.0)) | ((c * d >= 0.0) & (c * e >= 0.0))
 
 
+_SIDE_A = np.array([a for a, _ in SIDES])            # corner at each side's a end
+_SIDE_B = np.array([b for _, b in SIDES])
+_D1 = np.array([d for d, _ in AROUND_DIRS])           # the two side directions of each main
+_D2 = np.array([d for _, d in AROUND_DIRS])           # cell around the point
+
+
+def _bit(code, k):
+    """Bits k (numpy array of bit positions, leading axis) of int codes (...) -> bool."""
+    k = k.reshape(k.shape + (1,) * code.ndim)
+    return (code[None] >> k) & 1 == 1
+
+
 def _resolve(p, vp, q, code, R, RV, sides, weight, need_p=True, need_ref=True):
     """evogym's resolve_point for a point p and every main cell around it, against one ref cell.
 
-    p, vp: (x, y) arrays; q: 4 far ends (x, y) of the point's side edges in DIRS order; code:
-    point bits (lattice_build.Lattice.point_code layout: edges, a-end flags, main cells);
-    R, RV: the ref cell's corners TL, TR, BL, BR and their vel_true; sides: bit s = side s
-    (top right bottom left) is a surface edge; weight: how often evogym resolves the record.
-    Returns the force on p and on the ref corners (4 pairs), all weighted.
+    Records are (K, B) arrays. p, vp: (x, y); q: far ends (qx, qy) of the point's side edges,
+    (4 directions (DIRS), K, B) each; code: point bits (Lattice.point_code layout: a-end flags
+    of the edges, main cells around the point); R, RV: (x, y) of the ref cell's corners TL, TR,
+    BL, BR and their vel_true, (4, K, B) each; sides: bit s = ref side s (top right bottom left)
+    is a surface edge; weight: how often evogym resolves the record (0 = not at all).
+    Returns the force on p (x, y) and on the ref corners ((4, K, B) x, y), weighted.
     """
     px, py = p
-    cross = {}
-    for d in range(4):
-        qx, qy = q[d]
-        is_a = (code >> (4 + d)) & 1 == 1
-        a1x, a1y = jnp.where(is_a, px, qx), jnp.where(is_a, py, qy)
-        b1x, b1y = jnp.where(is_a, qx, px), jnp.where(is_a, qy, py)
-        for s, (i, j) in enumerate(SIDES):
-            cross[d, s] = _intersect(a1x, a1y, b1x, b1y, R[i][0], R[i][1], R[j][0], R[j][1])
-    dist = []
-    for s, (i, j) in enumerate(SIDES):
-        bx, by = R[j][0] - R[i][0], R[j][1] - R[i][1]
-        L = jnp.sqrt(bx * bx + by * by)
-        sx, sy = px - R[i][0], py - R[i][1]
-        short = L < 0.000001
-        dist.append(jnp.where(short, 1000.0, jnp.abs(bx * sy - sx * by) / jnp.where(short, 1.0, L)))
-    count = [0.0] * 4
-    for c, (d1, d2) in enumerate(AROUND_DIRS):
-        main = (code >> (8 + c)) & 1 == 1
-        cand = [main & ((sides >> s) & 1 == 1) & (cross[d1, s] | cross[d2, s]) for s in range(4)]
-        best = jnp.zeros(main.shape, jnp.int32)
-        bd = jnp.where(cand[0], dist[0], jnp.inf)
-        for s in range(1, 4):
-            better = cand[s] & (dist[s] < bd)
-            best = jnp.where(better, s, best)
-            bd = jnp.where(better, dist[s], bd)
-        found = cand[0] | cand[1] | cand[2] | cand[3]
-        for s in range(4):
-            count[s] = count[s] + jnp.where(found & (best == s), weight, 0.0)
-    fp = (0.0, 0.0)
-    fr = [(0.0, 0.0)] * 4
-    for s, (i, j) in enumerate(SIDES):
-        (ax, ay), (bx, by) = R[i], R[j]
-        nx, ny = _normalized(-(by - ay), bx - ax)
-        md = dist[s]
-        fnx = nx * C.K_CONTACT * (C.BASE_OFFSET + md)
-        fny = ny * C.K_CONTACT * (C.BASE_OFFSET + md)
-        ux, uy = _normalized(nx, ny)
+    qx, qy = q
+    is_a = _bit(code, np.arange(4, 8))                                   # (4 dirs, K, B)
+    a1x, a1y = jnp.where(is_a, px, qx), jnp.where(is_a, py, qy)
+    b1x, b1y = jnp.where(is_a, qx, px), jnp.where(is_a, qy, py)
+    ax, ay = R[0][_SIDE_A], R[1][_SIDE_A]                                # (4 sides, K, B)
+    bx, by = R[0][_SIDE_B], R[1][_SIDE_B]
+    # segment test of every direction against every side: (4 dirs, 4 sides, K, B); the range
+    # tests 0 <= t, s <= 1 are done on numerators and det without dividing
+    d1x, d1y = (b1x - a1x)[:, None], (b1y - a1y)[:, None]
+    d2x, d2y = (bx - ax)[None], (by - ay)[None]
+    det = -d1x * d2y + d2x * d1y
+    xd, yd = ax[None] - a1x[:, None], ay[None] - a1y[:, None]
+    nt = -d2y * xd + d2x * yd
+    ns = -d1y * xd + d1x * yd
+    sg = jnp.where(det < 0, -1.0, 1.0)
+    nt, ns, ad = nt * sg, ns * sg, det * sg
+    cross = (ad >= 0.0001) & (nt >= 0) & (nt <= ad) & (ns >= 0) & (ns <= ad)
+    # distance of p to each side's line
+    ex, ey = bx - ax, by - ay
+    L = jnp.sqrt(ex * ex + ey * ey)
+    short = L < 0.000001
+    dist = jnp.where(short, 1000.0,
+                     jnp.abs(ex * (py - ay) - (px - ax) * ey) / jnp.where(short, 1.0, L))
+    # each main cell picks the nearest crossed surface side (first in side order on ties)
+    main = _bit(code, np.arange(8, 12))[:, None]                         # (4 cells, 1, K, B)
+    surf = _bit(sides, np.arange(4))[None]                               # (1, 4 sides, K, B)
+    cand = main & surf & (cross[_D1] | cross[_D2])                       # (4 cells, 4 sides, ...)
+    best = jnp.argmin(jnp.where(cand, dist[None], jnp.inf), axis=1)      # (4 cells, K, B)
+    found = jnp.any(cand, axis=1)
+    count = jnp.sum(jnp.where(found[:, None] & (best[:, None] == np.arange(4)[None, :, None, None]),
+                              weight[None, None], 0.0), axis=0)         # (4 sides, K, B)
+    # the contact of each side (evogym's penalty, damping and friction), weighted by count
+    nx, ny = _normalized(-ey, ex)
+    fnx = nx * C.K_CONTACT * (C.BASE_OFFSET + dist)
+    fny = ny * C.K_CONTACT * (C.BASE_OFFSET + dist)
+    ux, uy = _normalized(nx, ny)
+    tx, ty = -uy, ux
+    proj = tx * vp[0] + ty * vp[1]
+    fmag = jnp.sqrt(fnx * fnx + fny * fny)
+    flip = proj < 0
+    proj = jnp.where(flip, -proj, proj)
+    tx, ty = jnp.where(flip, -tx, tx), jnp.where(flip, -ty, ty)
+    th = jnp.tanh(proj / jnp.where(count > 0, C.MU_D * fmag, 1.0))
+    ffx = C.K_FRICTION * tx * (-1) * C.MU_D * fmag * th
+    ffy = C.K_FRICTION * ty * (-1) * C.MU_D * fmag * th
+    fp, fr = None, None
+    if need_p:
         dp = ux * vp[0] + uy * vp[1]
-        tx, ty = -uy, ux
-        proj = tx * vp[0] + ty * vp[1]
-        fmag = jnp.sqrt(fnx * fnx + fny * fny)
-        flip = proj < 0
-        proj = jnp.where(flip, -proj, proj)
-        tx, ty = jnp.where(flip, -tx, tx), jnp.where(flip, -ty, ty)
-        on = count[s] > 0
-        if need_p or need_ref:
-            th = jnp.tanh(proj / jnp.where(on, C.MU_D * fmag, 1.0))
-            ffx = C.K_FRICTION * tx * (-1) * C.MU_D * fmag * th
-            ffy = C.K_FRICTION * ty * (-1) * C.MU_D * fmag * th
-        w = count[s]
-        if need_p:
-            fp = (fp[0] + w * (fnx + ux * -1 * dp * C.C_DAMP + ffx),
-                  fp[1] + w * (fny + uy * -1 * dp * C.C_DAMP + ffy))
-        if need_ref:
-            for k in (i, j):
-                dv = ux * RV[k][0] + uy * RV[k][1]
-                gx = -(fnx / 2 + ux * dv * C.C_DAMP / 2 + ffx / 2)
-                gy = -(fny / 2 + uy * dv * C.C_DAMP / 2 + ffy / 2)
-                fr[k] = (fr[k][0] + w * gx, fr[k][1] + w * gy)
+        fp = (jnp.sum(count * (fnx + ux * -1 * dp * C.C_DAMP + ffx), axis=0),
+              jnp.sum(count * (fny + uy * -1 * dp * C.C_DAMP + ffy), axis=0))
+    if need_ref:
+        def end(k):          # terms of each side's end corners k (4 sides, K, B)
+            dv = ux * RV[0][k] + uy * RV[1][k]
+            return (-count * (fnx / 2 + ux * dv * C.C_DAMP / 2 + ffx / 2),
+                    -count * (fny / 2 + uy * dv * C.C_DAMP / 2 + ffy / 2))
+        (gax, gay), (gbx, gby) = end(_SIDE_A), end(_SIDE_B)
+        # corner c is the a end of side SIDE_OF_A[c] and the b end of side SIDE_OF_B[c]
+        oa, ob = np.argsort(_SIDE_A), np.argsort(_SIDE_B)
+        fr = (gax[oa] + gbx[ob], gay[oa] + gby[ob])
     return fp, fr
 
 
@@ -170,30 +173,39 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, need_p=True, need_ref=True):
 def _compact(mask, K):
     """mask (S, B) -> up to K row indices per column (K, B), their validity, and overflow (B,).
 
-    Rows are packed 64 to a word and taken lowest bit first: about 2S + 6K operations per
-    column instead of a cumulative sum and K passes over S."""
+    Rows are packed 64 to a word; record k is the k-th set bit overall, found by counting
+    bits: a few (K, words) and (K,) operations, no pass per record."""
     S, B = mask.shape
     nw = -(-S // 64)
     m = jnp.pad(mask, ((0, nw * 64 - S), (0, 0))).reshape(nw, 64, B)
     bits = jnp.left_shift(jnp.uint64(1), jnp.arange(64, dtype=jnp.uint64))[None, :, None]
     words = jnp.sum(jnp.where(m, bits, jnp.uint64(0)), axis=1, dtype=jnp.uint64)   # (nw, B)
-    count = jnp.sum(lax.population_count(words).astype(jnp.int32), axis=0)
-    rows = jnp.arange(nw, dtype=jnp.int32)[:, None]
-    idx, ok = [], []
-    for _ in range(K):
-        w = jnp.argmax(words != 0, axis=0).astype(jnp.int32)          # first non-empty word
-        wd = jnp.take_along_axis(words, w[None], axis=0)[0]
-        low = wd & (~wd + jnp.uint64(1))
-        j = (jnp.uint64(63) - lax.clz(low)).astype(jnp.int32) & 63
-        ok.append(wd != 0)
-        idx.append(jnp.minimum(w * 64 + j, S - 1))
-        words = jnp.where(rows == w[None], words & ~low, words)
-    return jnp.stack(idx), jnp.stack(ok), count > K
+    pc = lax.population_count(words).astype(jnp.int32)
+    before = jnp.cumsum(pc, axis=0) - pc                                  # bits in earlier words
+    k = jnp.arange(K, dtype=jnp.int32)[:, None]
+    w = jnp.sum((before + pc)[None] <= k[:, None], axis=1).astype(jnp.int32)   # (K, B)
+    w = jnp.minimum(w, nw - 1)
+    word = jnp.take_along_axis(words, w, axis=0)
+    r = k - jnp.take_along_axis(before, w, axis=0)                        # rank inside the word
+    pos = jnp.zeros_like(w)
+    for width in (32, 16, 8, 4, 2, 1):                                    # r-th set bit of word
+        low = (word >> pos.astype(jnp.uint64)) & jnp.uint64((1 << width) - 1)
+        c = lax.population_count(low).astype(jnp.int32)
+        up = r >= c
+        pos = jnp.where(up, pos + width, pos)
+        r = jnp.where(up, r - c, r)
+    total = jnp.sum(pc, axis=0)
+    return jnp.minimum(w * 64 + pos, S - 1), k < total[None], total > K
 
 
 def _take(a, idx):
     """a (S, B), idx (K, B) -> (K, B): per-column gather."""
     return jnp.take_along_axis(a, idx, axis=0)
+
+
+def _take_rows(a, idx):
+    """a (F, S, B), idx (K, B) -> (F, K, B): the same per-column gather for every feature."""
+    return jnp.take_along_axis(a, jnp.broadcast_to(idx[None], (a.shape[0],) + idx.shape), axis=1)
 
 
 def _scatter_add(acc, idx, val):
@@ -228,27 +240,28 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
     ii, jj = _far_pairs(H, W)
     ov = ((minx[ii] <= maxx[jj]) & (maxx[ii] >= minx[jj]) & (miny[ii] <= maxy[jj])
           & (maxy[ii] >= miny[jj]) & surf[ii] & surf[jj])
-    self_count = 2 * jnp.sum(ov, axis=0)
+    nan = jnp.isnan(minx) | jnp.isnan(maxx) | jnp.isnan(miny) | jnp.isnan(maxy)   # (HW, B)
+    nan_ov = stability.nan_pairs(nan[ii], nan[jj], surf[ii] & surf[jj])   # NaN boxes overlap all
+    self_count = 2 * (jnp.sum(ov, axis=0) + nan_ov)
 
     def record_point(j):
         """Gathered data of robot point slots j (K, B): position, vel_true, far ends, code."""
-        p = (_take(X, j), _take(Y, j))
-        vp = (_take(VX, j), _take(VY, j))
-        ds = [_take(lat.dir_slot[d], j) for d in range(4)]
-        q = [(_take(X, s), _take(Y, s)) for s in ds]
-        return p, vp, q, _take(code, j)
+        x, y, vx_, vy_ = _take_rows(jnp.stack([X, Y, VX, VY]), j)
+        far = _take_rows(lat.dir_slot, j)                                 # (4, K, B)
+        K = j.shape[0]
+        qx = _take(X, far.reshape(4 * K, B)).reshape(4, K, B)
+        qy = _take(Y, far.reshape(4 * K, B)).reshape(4, K, B)
+        return (x, y), (vx_, vy_), (qx, qy), _take(code, j)
 
     def record_cell(i):
-        """Corners and corner vel_true of robot cells i (K, B), in TL TR BL BR order."""
-        R = [(_take(Cx[k], i), _take(Cy[k], i)) for k in range(4)]
-        RV = [(_take(Cvx[k], i), _take(Cvy[k], i)) for k in range(4)]
-        return R, RV
+        """Corners and corner vel_true of robot cells i (K, B), (4, K, B) each, TL TR BL BR."""
+        g = _take_rows(jnp.concatenate([Cx, Cy, Cvx, Cvy]), i)
+        return (g[0:4], g[4:8]), (g[8:12], g[12:16])
 
     def scatter_cell(FX, FY, i, fr, ok):
-        for k in range(4):
-            s = _take(lat.corner_slot[k], i)
-            FX = _scatter_add(FX, s, jnp.where(ok, fr[k][0], 0.0))
-            FY = _scatter_add(FY, s, jnp.where(ok, fr[k][1], 0.0))
+        s = _take_rows(lat.corner_slot, i).reshape(-1, B)                 # (4K, B)
+        FX = _scatter_add(FX, s, jnp.where(ok, fr[0], 0.0).reshape(-1, B))
+        FY = _scatter_add(FY, s, jnp.where(ok, fr[1], 0.0).reshape(-1, B))
         return FX, FY
 
     # (A) a robot point inside another robot cell (evogym resolves it twice: weight 2)
@@ -278,24 +291,24 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
     cell_tab = jnp.asarray(T.cell.reshape(-1))
     vx = jnp.clip(jnp.floor(X / C.CELL + 0.5).astype(jnp.int32) - ox, 1, Gw - 1)     # nearest vertex
     vy = jnp.clip(jnp.floor(Y / C.CELL + 0.5).astype(jnp.int32) - oy, 1, Gh - 1)
-    cands = []
+    gxs = (xs[vx - 1], xs[vx], xs[vx + 1])
+    gys = (ys[vy - 1], ys[vy], ys[vy + 1])
+    cands, feats = [], []
     for dj, di in ((-1, -1), (0, -1), (-1, 0), (0, 0)):
-        gx, gy = vx + dj, vy + di
-        cc = cell_tab[gy * Gw + gx]
-        x0, x1, y0, y1 = xs[gx], xs[gx + 1], ys[gy], ys[gy + 1]
+        cc = cell_tab[(vy + di) * Gw + vx + dj]
+        x0, x1, y0, y1 = gxs[1 + dj], gxs[2 + dj], gys[1 + di], gys[2 + di]
         inb = ((cc & 1) == 1) & (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
-        cands.append((inb & has_main & lat.slot_mask, x0, x1, y0, y1, cc >> 1))
-    tmask = jnp.concatenate([c[0] for c in cands])                                    # (4S, B)
-    idx, ok, over = _compact(tmask, K_POINT)
+        cands.append(inb & has_main & lat.slot_mask)
+        feats.append(jnp.stack([x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]))
+    idx, ok, over = _compact(jnp.concatenate(cands), K_POINT)
     overflow |= over
     j = idx % S
-    pick = lambda k: _take(jnp.concatenate([c[k] for c in cands]), idx)
-    x0, x1, y0, y1, sides = pick(1), pick(2), pick(3), pick(4), pick(5)
+    x0, x1, y0, y1, sides = _take_rows(jnp.concatenate(feats, axis=1), idx)
     p, vp, q, pc = record_point(j)
-    R = [(x0, y1), (x1, y1), (x0, y0), (x1, y0)]
-    zero = jnp.zeros_like(x0)
-    fp, _ = _resolve(p, vp, q, pc, R, [(zero, zero)] * 4, sides, jnp.where(ok, 1.0, 0.0),
-                     need_ref=False)
+    R = (jnp.stack([x0, x1, x0, x1]), jnp.stack([y1, y1, y0, y0]))
+    zero = jnp.zeros_like(R[0])
+    fp, _ = _resolve(p, vp, q, pc, R, (zero, zero), sides.astype(jnp.int32),
+                     jnp.where(ok, 1.0, 0.0), need_ref=False)
     FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
     FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
 
@@ -306,26 +319,24 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
     uy0 = jnp.clip(jnp.ceil(miny / C.CELL - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
     span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
     overflow |= jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
-    vc, vpos = [], []
+    vmask, vfeat = [], []
     for di in (0, 1):
         for dj in (0, 1):
             gx, gy = ux0 + dj, uy0 + di
             v = vert_tab[gy * Vw + gx]
             px, py = xs[gx], ys[gy]
             inb = (px >= minx) & (px <= maxx) & (py >= miny) & (py <= maxy)
-            vc.append(jnp.where(inb & surf & ((v & 15) != 0), v, 0))
-            vpos.append((gx, gy))
-    vmask = jnp.concatenate([v != 0 for v in vc])                                     # (4HW, B)
-    idx, ok, over = _compact(vmask, K_VERTEX)
+            vmask.append(inb & surf & ((v & 15) != 0))
+            vfeat.append(jnp.stack([gx, gy, v]))
+    idx, ok, over = _compact(jnp.concatenate(vmask), K_VERTEX)
     overflow |= over
     i = idx % (H * W)
-    gx = _take(jnp.concatenate([g for g, _ in vpos]), idx)
-    gy = _take(jnp.concatenate([g for _, g in vpos]), idx)
-    vcode = _take(jnp.concatenate(vc), idx)
+    gx, gy, vcode = _take_rows(jnp.concatenate(vfeat, axis=1), idx)
     R, RV = record_cell(i)
     p = (xs[gx], ys[gy])
     ok = ok & _inside(p[0], p[1], R)
-    q = [(xs[gx + 1], ys[gy]), (xs[gx - 1], ys[gy]), (xs[gx], ys[gy + 1]), (xs[gx], ys[gy - 1])]
+    q = (jnp.stack([xs[gx + 1], xs[gx - 1], xs[gx], xs[gx]]),
+         jnp.stack([ys[gy], ys[gy], ys[gy + 1], ys[gy - 1]]))
     # terrain vertex code -> point code layout: a-end flags to bits 4-7, cells to bits 8-11
     pcode = ((vcode >> 4) & 15) << 4 | (vcode & 15) << 8
     zero = jnp.zeros_like(p[0])

@@ -13,7 +13,9 @@ exceed its surface cells (e.g. a 2x2 or 1x3 body). Those bodies run on with NaN 
 which then show in the snapshot, the observation and the reward, as in evogym.
 
 The contact code counts the pairs with overlapping finite boxes (`self_count`, its comparisons
-are false for NaN); `unstable` adds the pairs with a NaN box and applies evogym's threshold.
+are false for NaN); `nan_pairs` counts the pairs with a NaN box, and `unstable` adds the two and
+applies evogym's threshold (in the Model's layout; the lattice engine calls `nan_pairs` on its
+own).
 A cell's box is taken as NaN when any of its corners has a NaN coordinate. evogym's Eigen
 min/max keep a NaN only when it sits in the first corner they reduce, so while NaN is still
 spreading through a robot the two can differ on the substep at which the test fires; once
@@ -30,6 +32,17 @@ import jax.numpy as jnp
 from .types import Model
 
 
+def nan_pairs(nan_a: jax.Array, nan_b: jax.Array, counted: jax.Array) -> jax.Array:
+    """The pairs evogym's test counts as overlapping because a box holds NaN.
+
+    nan_a, nan_b: (P, ...) bool, the box of each pair's first / second cell holds NaN;
+    counted: (P, ...) bool, the pair counts for the test (surface cells, not grid neighbours).
+    Returns the number of such pairs, summed over the first axis. Add it to the count of
+    pairs whose (finite) boxes overlap before comparing with the robot's surface cells.
+    """
+    return jnp.sum(counted & (nan_a | nan_b), axis=0)
+
+
 def unstable(model: Model, pos: jax.Array, self_count: jax.Array) -> jax.Array:
     """() bool: evogym's instability flag of a substep whose boxes come from `pos` (N, 2)
     (the positions at the start of the substep), given `self_count`, the ordered robot cell
@@ -39,5 +52,5 @@ def unstable(model: Model, pos: jax.Array, self_count: jax.Array) -> jax.Array:
     pairs = cells * (cells - 1)                    # and so do its ordered cell pairs
     nan_box = jnp.any(jnp.isnan(pos[model.cell_pts[:cells]]), axis=(1, 2))
     x, y = model.pair_x[:pairs], model.pair_y[:pairs]
-    nan_pairs = jnp.sum(model.robot_self[:pairs] & (nan_box[x] | nan_box[y]))
-    return self_count + nan_pairs > model.n_robot_surface
+    extra = nan_pairs(nan_box[x], nan_box[y], model.robot_self[:pairs])
+    return self_count + extra > model.n_robot_surface
