@@ -488,9 +488,9 @@ def setting_names(keys: list[tuple]) -> dict[tuple, str]:
 def analyse(paths, out: Path | None = None, figures: bool = True) -> dict:
     """Analyse run folders (or experiment folders); write tables, figures and analysis.json
     to `out` when given. Returns {"settings": [(name, result)], "tables", "files"}."""
-    runs = [load_run(p) for p in expand(paths)]
+    runs = [r for r in map(load_run, expand(paths)) if len(r.x)]   # not yet started: left out
     if not runs:
-        raise RunFolderError("no run folders to analyse")
+        raise RunFolderError("no run folder with a finished generation to analyse")
     groups = group(runs)
     names = setting_names(list(groups))
     results = [(names[k], analyse_setting(rs)) for k, rs in groups.items()]

@@ -116,12 +116,17 @@ def test_claims_the_protocol_cannot_test(tmp_path):
 def test_not_reached_and_cli(tmp_path, capsys):
     worse = {"baseline": {0: [1.0, 2.0, 3.0, 4.0]}, "lamarck": {0: [1.0, 1.5, 2.0, 3.5]}}
     make_grid(tmp_path, best=worse)
+    started = tmp_path / "Carrier-v0-lamarck-s1"       # a run with no finished generation yet
+    started.mkdir()
+    (started / "config.json").write_text((tmp_path / "Carrier-v0-lamarck-s0" / "config.json")
+                                         .read_text().replace('"seed": 0', '"seed": 1'))
     out = tmp_path / "out"
     assert an.main([*map(str, sorted(tmp_path.glob("Carrier-*"))), "--out", str(out),
                     "--no-figures"]) == 0
     printed = capsys.readouterr().out
     red = {r["arm"]: r for r in rows(out / "robots_to_reach.csv")}
     assert red["lamarck"]["robots_to_reach"] == "" and red["lamarck"]["reduction_pct"] == ""
+    assert [r["seeds"] for r in rows(out / "final_fitness.csv")] == ["1", "1"]
     assert "| Carrier-v0 | lamarck | 4 | - | 10 |" in printed
     assert not list(out.glob("*.png"))
     assert an.main([str(tmp_path / "nope")]) == 2

@@ -3,7 +3,8 @@ after a kill, skipping finished runs.
 
 Most tests replace `jaxvox.evolve.main` by a stand-in GA that writes run folders of evolve's
 layout in no time (the runner only ever calls evolve's command line, and reads run folders);
-one test runs the real tiny protocol end to end (a kill, a resume, the analysis, the report).
+one test (JAXVOX_SLOW_TESTS=1) runs the real tiny protocol end to end (a kill, a resume, the
+analysis, the report).
 """
 from __future__ import annotations
 
@@ -235,10 +236,16 @@ def test_refuses_what_it_cannot_continue(tmp_path, monkeypatch, capsys):
            "--budget 30 --ppo-updates 500" in out
 
 
+@pytest.mark.skipif(os.environ.get("JAXVOX_SLOW_TESTS") != "1",
+                    reason="trains for real (two tiny runs compile the PPO programs: 8.4 CPU "
+                           "minutes measured); set JAXVOX_SLOW_TESTS=1")
 @pytest.mark.xdist_group("experiment-real")
 def test_tiny_protocol_for_real(tmp_path):
     """The real thing, smallest: the tiny grid with two arms, killed (kill -9) as the second
-    run starts, resumed; then the report of the experiment."""
+    run starts, resumed; then the report of the experiment. The rest of this file checks the
+    runner against a stand-in evolve; this checks that the real evolve continues a run whose
+    generation 0 the runner copied (that such a run ends byte-identical to one that trained its
+    own generation 0 was measured once, 25 of 25 files, and follows from evolve's resume)."""
     exp = tmp_path / "exp"
     env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"),
                JAXVOX_KILL_AT="experiment-run-1")
