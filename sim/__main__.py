@@ -1,10 +1,13 @@
-"""`python -m sim`: simulate one robot on Walker-v0 and print what happened.
+"""`python -m sim`: simulate one robot on Walker-v0 and print what happened; `check`: replay
+the golden evogym 2.0.0 trajectories and say whether exact mode is bit-identical here.
 
     python -m sim [--world Walker-v0] [--steps 200] [--mode fast|exact] [--seed 0]
+    python -m sim check [--mode both|exact|fast]      # exit status 1 if exact mode differs
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -16,7 +19,20 @@ START = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "BidirectionalWalker-v0
          "ObstacleTraverser-v1": (2, 4), "Carrier-v0": (1, 1), "Carrier-v1": (1, 4), "Pusher-v0": (1, 1)}
 
 
+def check(argv):
+    from . import check as C
+    ap = argparse.ArgumentParser(prog="python -m sim check", description=C.__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mode", default="both", choices=("both",) + sim.MODES)
+    args = ap.parse_args(argv)
+    modes = ("exact", "fast") if args.mode == "both" else (args.mode,)
+    return C.run(modes)
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["check"]:
+        return check(argv[1:])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--world", default="Walker-v0", choices=sorted(START))
     ap.add_argument("--steps", type=int, default=200, help="env steps of 30 substeps each")
@@ -38,4 +54,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
