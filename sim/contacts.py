@@ -398,13 +398,15 @@ def contact_forces_fast(model: Model, pos, vel_true):
         main, corner, ref, weight = main[keep], corner[keep], ref[keep], weight[keep]
     active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = resolve_points(
         model, pos, vel_true, main, ref, corner, inside, False)
-    wt = jnp.where(active, weight, 0.0)
+    # a select, not a product by a zero weight: an inactive slot's terms may be NaN (a NaN
+    # body) and NaN * 0 would carry them into the points it names
+    wt = lambda t: jnp.where(active, t * weight, 0.0)                         # noqa: E731
     idx_all = jnp.concatenate([p, a, b])
     # one scatter per coordinate: with an (S, 2) operand XLA's CPU loop runs the fused contact
     # arithmetic element by element over the minor axis of 2 (measured: ~40% slower)
     CF = jnp.stack([jnp.zeros(pos.shape[0]).at[idx_all].add(jnp.concatenate(
-        [(tp1[:, k] + tp2[:, k]) * wt, (ta1[:, k] + ta2[:, k]) * wt,
-         (tb1[:, k] + tb2[:, k]) * wt])) for k in (0, 1)], axis=-1)
+        [wt(tp1[:, k] + tp2[:, k]), wt(ta1[:, k] + ta2[:, k]),
+         wt(tb1[:, k] + tb2[:, k])])) for k in (0, 1)], axis=-1)
     nr = model.robot_size[0] * model.robot_size[1]
     nr = nr * (nr - 1)
     px, py = model.pair_x[:nr], model.pair_y[:nr]

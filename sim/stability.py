@@ -6,7 +6,7 @@ cells. The boxes are those refreshed from the positions at the start of the subs
 
 evogym's overlap test rejects a pair only when a comparison such as `min_a > max_b` is true.
 A comparison with NaN is false, so a box holding NaN overlaps every other box: a robot whose
-points went NaN (a NaN action makes the actuated springs' rest lengths NaN; the NaN reaches
+points went NaN (a NaN action makes the actuated springs' target lengths NaN; the NaN reaches
 every robot point through the springs within a few substeps) counts every one of its
 non-neighbour pairs and is declared unstable, unless it is so small that this count cannot
 exceed its surface cells (e.g. a 2x2 or 1x3 body). Those bodies run on with NaN positions,
@@ -16,13 +16,15 @@ The contact code counts the pairs with overlapping finite boxes (`self_count`, i
 are false for NaN); `nan_pairs` counts the pairs with a NaN box, and `unstable` adds the two and
 applies evogym's threshold (in the Model's layout; the lattice engine calls `nan_pairs` on its
 own).
-A cell's box is taken as NaN when any of its corners has a NaN coordinate. evogym's Eigen
-min/max keep a NaN only when it sits in the first corner they reduce, so while NaN is still
-spreading through a robot the two can differ on the substep at which the test fires; once
-the robot is entirely NaN (and in every case recorded from evogym) they agree. That substep
-is not visible: the snapshot stays at the previous step either way, and every later step of a
-NaN robot is unstable at its first substep. inf is not NaN: boxes with inf corners compare
-as evogym's do.
+
+A cell's box is taken as NaN when any of its corners has a NaN coordinate. evogym's boxes
+come from Eigen's min/max, which (as we read them) keep a NaN only from the first corner they
+reduce, and its tree traversal prunes on inner-node boxes that may have dropped a NaN child;
+so while NaN is still spreading through a robot the two can differ on the substep at which the
+test fires. Once the robot is entirely NaN they count the same pairs. That substep is not
+visible: the snapshot stays at the previous step either way, and every later step of a NaN
+robot is unstable at its first substep; every case recorded from evogym agrees
+(tests/test_bad_states.py). inf is not NaN: boxes with inf corners compare as evogym's do.
 """
 from __future__ import annotations
 

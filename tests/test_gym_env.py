@@ -283,3 +283,59 @@ def test_vector_env_same_step_autoreset():
     assert np.max(np.abs(obs - o0)) <= 1e-12        # reset in the same step
     obs, rew, term, trunc, info = venv.step(acts[3])
     assert not trunc.any() and "final_obs" not in info
+
+
+# --- a NaN action (evogym: unstable, -3, terminated, the previous observation) --------------------
+
+NAN_AT, NAN_T = 3, 6
+
+
+@pytest.fixture(scope="module")
+def nan_recorded(evogym):
+    """evogym through a NaN action at step NAN_AT (stepping on after it) and the same actions
+    without it, on the 25-actuator body of the vector tests."""
+    clean = C.sine_actions(25, NAN_T, 10.0, 0)
+    nan = clean.copy()
+    nan[NAN_AT] = np.nan
+    cases = [dict(task="Walker-v0", body=C.ALL_H_ACT, actions=a, through=True)
+             for a in (nan, clean)]
+    return (nan, clean), evogym.record(cases)
+
+
+def test_nan_action_matches_evogym(nan_recorded):
+    (acts, _), (rec, _) = nan_recorded
+    assert rec["unstable_flags"][NAN_AT:].all() and not rec["unstable_flags"][:NAN_AT].any()
+    env = gymnasium.make("jaxvox/Walker-v0", body=C.ALL_H_ACT)
+    obs, _ = env.reset(seed=0)
+    got = dict(obs=[obs], rew=[], term=[], bad=[])
+    for a in acts:                        # on past the termination, as evogym allows
+        obs, r, term, trunc, info = env.step(a)
+        for k, v in zip(("obs", "rew", "term", "bad"), (obs, r, term, info["unstable"])):
+            got[k].append(v)
+    got = {k: np.asarray(v) for k, v in got.items()}
+    assert np.all(np.isfinite(got["obs"]))
+    assert np.max(np.abs(got["obs"] - rec["obs"])) <= TOL
+    assert np.max(np.abs(got["rew"] - rec["rewards"])) <= TOL
+    assert np.array_equal(got["term"], rec["terminated"])
+    assert np.array_equal(got["bad"], rec["unstable_flags"])
+    np.testing.assert_array_equal(got["rew"][NAN_AT:], -3.0)
+
+
+def test_vector_env_nan_action_matches_evogym(nan_recorded):
+    """Env 0 gets the NaN action, env 1 not: env 0 is evogym's unstable step, then reset by
+    NEXT_STEP autoreset (evogym's reset observation, reward 0); env 1 never notices."""
+    (nan, clean), (rec_nan, rec_clean) = nan_recorded
+    venv = gym_env.JaxvoxVectorEnv("Walker-v0", bodies=[C.ALL_H_ACT, C.ALL_H_ACT])
+    obs, _ = venv.reset(seed=0)
+    assert np.max(np.abs(obs - rec_clean["obs"][0])) <= TOL
+    for t in range(NAN_AT + 2):
+        obs, rew, term, trunc, info = venv.step(np.stack([nan[t], clean[t]]))
+        assert np.max(np.abs(obs[1] - rec_clean["obs"][t + 1])) <= TOL, t
+        assert abs(rew[1] - rec_clean["rewards"][t]) <= TOL and not term[1], t
+        if t <= NAN_AT:
+            assert np.max(np.abs(obs[0] - rec_nan["obs"][t + 1])) <= TOL, t
+            assert rew[0] == pytest.approx(rec_nan["rewards"][t], abs=TOL), t
+            assert term[0] == rec_nan["terminated"][t] and info["unstable"][0] == (t == NAN_AT)
+        else:                                                      # the autoreset step
+            assert np.max(np.abs(obs[0] - rec_nan["obs"][0])) <= TOL
+            assert rew[0] == 0.0 and not term[0] and not info["unstable"][0]

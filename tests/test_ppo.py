@@ -266,3 +266,26 @@ def test_pieces_equal_one_program(tiny_train):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(w))
     with pytest.raises(ValueError, match="does not fit"):
         pieces.from_arrays(arrays, keys[:1], ppo.make_bodies(TINY, [WALKER_BODY]))
+
+
+@pytest.mark.xdist_group("ppo-tiny-train")   # one compilation of tiny_train
+def test_an_unstable_body_leaves_its_batch_alone(tiny_train):
+    """A body that evogym finds unstable at every step (NaN targets on its actuated springs:
+    what a NaN action does, here through NaN rest lengths so that the compiled program is the
+    same) beside a normal one: the normal body trains to the same bits as beside a healthy
+    body, and the unstable one trains on finite numbers, every episode one step of -3."""
+    keys = jax.random.split(jax.random.key(3), 2)
+    good = ppo.make_bodies(TINY, [WALKER_BODY, SMALL_BODY])
+    m = good.env.model
+    rest = jnp.where((jnp.arange(2)[:, None] == 1) & (m.act_count > 0), jnp.nan, m.rest)
+    bad = good.replace(env=good.env.replace(model=m.replace(rest=rest)))
+    r_good, r_bad = tiny_train(keys, good), tiny_train(keys, bad)
+    pick = lambda r, i: jax.tree.map(lambda x: np.asarray(x[i]), (   # noqa: E731
+        r.final_params, r.final_obs_stats, r.eval_returns, r.fitness, r.metrics))
+    jax.tree.map(np.testing.assert_array_equal, pick(r_bad, 0), pick(r_good, 0))
+    mine = pick(r_bad, 1)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(mine))
+    np.testing.assert_array_equal(np.asarray(r_bad.eval_returns[1]), -3.0)
+    # 2 envs x 8 steps per update, every step ends an episode
+    np.testing.assert_array_equal(np.asarray(r_bad.metrics.episodes[1]), [16, 32, 48])
+    assert not np.array_equal(np.asarray(r_good.eval_returns[1]), -3.0)

@@ -30,7 +30,12 @@ BidirectionalWalker-v0 uses them: its goals are drawn from ``random`` in ``__ini
 
 ``EvoSim.step`` is wrapped on the instance to record its return value (True = unstable, §3.8 of
 the physics spec). A rollout stops after the first unstable step, or (task level) after the first
-step with ``terminated`` or ``truncated``; ``steps`` says how many env steps were done.
+step with ``terminated`` or ``truncated``; ``steps`` says how many env steps were done. With
+``"through": true`` in the case it runs all its actions instead (``unstable_step`` etc. are then
+the first such steps). ``"translate": [[t, dx, dy, name], ...]`` calls
+``sim.translate_object(dx, dy, name)`` just before env step t (it moves the object's current
+points by (dx, dy) metres and re-saves the snapshot at the current time, spec §5); the recorded
+``pos``/``vel``/``obs`` entry before step t is the one from before the move.
 
 Result (OUT.npz)
 ----------------
@@ -125,8 +130,13 @@ def record_case(i, meta, arrays):
     obs, rewards, terms, truncs = [np.asarray(obs0, dtype=np.float64)], [], [], []
     goal_index = [int(getattr(u, "current_goal", 0))]
     unstable_step = terminated_step = truncated_step = -1
+    through = bool(meta.get("through", False))
+    moves = meta.get("translate") or []
     steps = 0
     for k in range(actions.shape[0]):
+        for t, dx, dy, name in moves:
+            if int(t) == k:
+                sim.translate_object(float(dx), float(dy), str(name))
         a = actions[k].copy()
         if task_level:
             o, r, term, trunc, _ = env.step(a)
@@ -145,14 +155,13 @@ def record_case(i, meta, arrays):
         pos.append(p)
         vel.append(v)
         steps = k + 1
-        if flags[-1]:
+        if flags[-1] and unstable_step < 0:
             unstable_step = k
-            break
-        if task_level and terms[-1]:
+        if task_level and terms[-1] and terminated_step < 0:
             terminated_step = k
-            break
-        if task_level and truncs[-1]:
+        if task_level and truncs[-1] and truncated_step < 0:
             truncated_step = k
+        if not through and (unstable_step >= 0 or terminated_step >= 0 or truncated_step >= 0):
             break
 
     names = _load_order(u.world)

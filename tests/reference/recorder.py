@@ -20,7 +20,10 @@ A case is a dict::
      "actions": (T, n_act) float array,   # n_act = number of type-3/4 voxels
      "connections": (2, k) int array,     # optional; default evogym's full connectivity
      "task_level": True,                  # optional; False drives env.unwrapped.sim directly
-     "seed": 0}                           # optional; seeds `random`/`np.random` before gym.make
+     "seed": 0,                           # optional; seeds `random`/`np.random` before gym.make
+     "through": False,                    # optional; True: go on after unstable/terminated
+     "translate": [(t, dx, dy, name)]}    # optional; sim.translate_object(dx, dy, name) (metres)
+                                          # before env step t (NaN and inf allowed)
 
 Each result dict holds the case's metadata (``task, task_level, seed, steps, unstable,
 unstable_step, terminated_step, truncated_step, robot_pos, objects, n_points, n_robot_points,
@@ -47,7 +50,8 @@ DEFAULT_CACHE_DIR = HERE / "cache"
 
 
 def _canonical_case(i: int, case: dict) -> tuple[dict, dict[str, np.ndarray]]:
-    unknown = set(case) - {"task", "body", "actions", "connections", "task_level", "seed"}
+    unknown = set(case) - {"task", "body", "actions", "connections", "task_level", "seed",
+                           "through", "translate"}
     if unknown:
         raise ValueError(f"case {i}: unknown keys {sorted(unknown)}")
     body = np.ascontiguousarray(np.asarray(case["body"]), dtype=np.int64)
@@ -65,6 +69,11 @@ def _canonical_case(i: int, case: dict) -> tuple[dict, dict[str, np.ndarray]]:
         "seed": int(case.get("seed", 0) or 0),
         "has_connections": case.get("connections") is not None,
     }
+    if case.get("through"):
+        meta["through"] = True
+    if case.get("translate"):
+        moves = [[int(t), float(dx), float(dy), str(name)] for t, dx, dy, name in case["translate"]]
+        meta["translate"] = moves
     arrays = {f"case{i}_body": body, f"case{i}_actions": actions}
     if meta["has_connections"]:
         conns = np.ascontiguousarray(np.asarray(case["connections"]), dtype=np.int64)
