@@ -1,5 +1,11 @@
 """Where fast mode's time goes: one env step (30 substeps) with stages switched off.
 
+Worlds on the lattice engine (`model.lattice`, e.g. Walker-v0, ObstacleTraverser-v1) are
+profiled through `sim.lattice.advance(..., stages=...)`: each contact kind (robot self, robot
+point in terrain, terrain vertex in robot), both projections, and springs + RK4 alone. Worlds
+with free objects (BridgeWalker-v0, Carrier-v0) still run the earlier fast path, profiled as
+below.
+
     python benchmarks/step_profile.py                       # Walker-v0, batches 16,64,256
     python benchmarks/step_profile.py --task Carrier-v0 --batch-sizes 64
 
@@ -27,6 +33,28 @@ ROBOT_POS = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "ObstacleTraverser-
 VARIANTS = {"full": {}, "no_contacts": {"contacts": False}, "no_rigid": {"rigid": False},
             "no_edges": {"edges": False},
             "springs_rk4_only": {"contacts": False, "rigid": False, "edges": False}}
+
+
+LATTICE_VARIANTS = {"full": None, "no_self": ("self",), "no_terrain_points": ("terrain_points",),
+                    "no_terrain_vertices": ("terrain_vertices",),
+                    "no_contacts": ("self", "terrain_points", "terrain_vertices"),
+                    "no_edges": ("edges",), "no_rigid": ("rigid",),
+                    "springs_rk4_only": ("self", "terrain_points", "terrain_vertices", "edges",
+                                         "rigid")}
+
+
+def make_lattice_step(off=None):
+    import jax
+
+    from sim import constants as C
+    from sim import lattice as L
+
+    stages = tuple(s for s in L.STAGES if s not in (off or ()))
+
+    def run(model, state, goals):
+        return L.advance(model, state, goals, C.SUBSTEPS, stages)[0]
+
+    return jax.jit(jax.vmap(run))
 
 
 def make_step(contacts=True, rigid=True, edges=True):
@@ -94,7 +122,12 @@ def main(argv=None) -> int:
            "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
            "time": time.strftime("%Y-%m-%d %H:%M:%S"), "loadavg_before": os.getloadavg(),
            "note": a.note, "batches": {}}
-    steps = {k: make_step(**kw) for k, kw in VARIANTS.items()}
+    on_lattice = models[0].lattice is not None
+    out["engine"] = "lattice" if on_lattice else "earlier fast path"
+    if on_lattice:
+        steps = {k: make_lattice_step(off) for k, off in LATTICE_VARIANTS.items()}
+    else:
+        steps = {k: make_step(**kw) for k, kw in VARIANTS.items()}
     for B in [int(b) for b in a.batch_sizes.split(",")]:
         batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % 64] for i in range(B)])
         st = jax.jit(jax.vmap(warm))(batch)
@@ -102,19 +135,27 @@ def main(argv=None) -> int:
         act = jax.vmap(lambda m, s: D._rigid_terms(m, D._local(m, s.pos[m.mov_idx]),
                                                   jnp.arange(m.gs_edge.shape[0]))[0])(batch, st)
         row = {"violated_rigid_edges_per_body": np.asarray(act.sum(-1)).tolist()}
+        compile_s = {}
         for name, f in steps.items():
+            t = time.perf_counter()
+            f = f.lower(batch, st, goals).compile()
+            compile_s[name] = time.perf_counter() - t
             jax.block_until_ready(f(batch, st, goals))
             t = time.perf_counter()
             for _ in range(a.repeats):
                 jax.block_until_ready(f(batch, st, goals))
             dt = (time.perf_counter() - t) / a.repeats
-            row[name] = {"ms_per_env_step": dt * 1e3, "env_steps_per_s": B / dt}
+            row[name] = {"ms_per_env_step": dt * 1e3, "env_steps_per_s": B / dt,
+                         "compile_s": compile_s[name]}
             print(f"{a.task} B={B:<5} {name:17s} {dt * 1e3:9.1f} ms per batched env step  "
                   f"{B / dt:9.1f} env steps/s", flush=True)
         full = row["full"]["ms_per_env_step"]
-        shares = {k: 1 - row[v]["ms_per_env_step"] / full for k, v in
-                  (("contacts", "no_contacts"), ("rigid_projection", "no_rigid"),
-                   ("edge_projection", "no_edges"))}
+        parts = (("contacts", "no_contacts"), ("rigid_projection", "no_rigid"),
+                 ("edge_projection", "no_edges"))
+        if on_lattice:
+            parts += (("self_contacts", "no_self"), ("terrain_points", "no_terrain_points"),
+                      ("terrain_vertices", "no_terrain_vertices"))
+        shares = {k: 1 - row[v]["ms_per_env_step"] / full for k, v in parts}
         shares["springs_rk4"] = row["springs_rk4_only"]["ms_per_env_step"] / full
         row["share_estimate"] = shares
         print("  shares of the full step: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()),

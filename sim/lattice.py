@@ -25,6 +25,8 @@ from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 
 K_SELF, K_POINT, K_VERTEX = 8, 16, 16     # contact records per env (robot self, robot point
 #                                           in terrain cell, terrain vertex in robot cell)
+# the stages of a substep; benchmarks/step_profile.py switches some off to measure their share
+STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
 
 
 # --------------------------------------------------------------------------- lattice helpers
@@ -216,10 +218,9 @@ def _scatter_add(acc, idx, val):
 
 # --------------------------------------------------------------------------- contacts
 
-def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
+def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,)."""
     S, B = X.shape
-    T = lat.terrain
     sel = lat.sel
     X4, Y4 = X.reshape(2, H + 1, W + 1, B), Y.reshape(2, H + 1, W + 1, B)
     cx, cy = _corners(X4, sel, H, W), _corners(Y4, sel, H, W)
@@ -281,10 +282,23 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
         FX, FY = scatter_cell(FX, FY, i, fr, ok)
         return FX, FY, over
 
-    FX, FY, over = lax.cond(jnp.any(hit), self_contacts, lambda a, b: (a, b, overflow), FX, FY)
-    overflow |= over
+    if "self" in stages:
+        FX, FY, over = lax.cond(jnp.any(hit), self_contacts, lambda a, b: (a, b, overflow), FX, FY)
+        overflow |= over
+    if "terrain_points" in stages:
+        FX, FY, over = _terrain_points(lat, X, Y, VX, VY, FX, FY, has_main, record_point)
+        overflow |= over
+    if "terrain_vertices" in stages:
+        FX, FY, over = _terrain_vertices(lat, minx, maxx, miny, maxy, surf, FX, FY, record_cell,
+                                         scatter_cell, H, W)
+        overflow |= over
+    return FX, FY, self_count, overflow
 
-    # (B) a robot point inside a pinned terrain cell (the terrain's forces are dropped)
+
+def _terrain_points(lat, X, Y, VX, VY, FX, FY, has_main, record_point):
+    """(B) a robot point inside a pinned terrain cell (the terrain's forces are dropped)."""
+    S, B = X.shape
+    T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
@@ -301,7 +315,6 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
         cands.append(inb & has_main & lat.slot_mask)
         feats.append(jnp.stack([x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]))
     idx, ok, over = _compact(jnp.concatenate(cands), K_POINT)
-    overflow |= over
     j = idx % S
     x0, x1, y0, y1, sides = _take_rows(jnp.concatenate(feats, axis=1), idx)
     p, vp, q, pc = record_point(j)
@@ -311,14 +324,21 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
                      jnp.where(ok, 1.0, 0.0), need_ref=False)
     FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
     FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
+    return FX, FY, over
 
-    # (C) a terrain vertex inside a robot cell (forces on the robot cell's side)
+
+def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, FX, FY, record_cell, scatter_cell, H, W):
+    """(C) a terrain vertex inside a robot cell (forces on the robot cell's side)."""
+    T = lat.terrain
+    ox, oy = T.origin
+    Gh, Gw = T.cell.shape
+    xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     vert_tab = jnp.asarray(T.vert.reshape(-1))
     Vw = Gw + 1
     ux0 = jnp.clip(jnp.ceil(minx / C.CELL - 1e-6).astype(jnp.int32) - ox, 1, Gw - 2)
     uy0 = jnp.clip(jnp.ceil(miny / C.CELL - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
     span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
-    overflow |= jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
+    overflow = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
     vmask, vfeat = [], []
     for di in (0, 1):
         for dj in (0, 1):
@@ -329,7 +349,6 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
             vmask.append(inb & surf & ((v & 15) != 0))
             vfeat.append(jnp.stack([gx, gy, v]))
     idx, ok, over = _compact(jnp.concatenate(vmask), K_VERTEX)
-    overflow |= over
     i = idx % (H * W)
     gx, gy, vcode = _take_rows(jnp.concatenate(vfeat, axis=1), idx)
     R, RV = record_cell(i)
@@ -343,7 +362,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W):
     _, fr = _resolve(p, (zero, zero), q, pcode, R, RV, _take(lat.side_code, i),
                      jnp.where(ok, 1.0, 0.0), need_p=False)
     FX, FY = scatter_cell(FX, FY, i, fr, ok)
-    return FX, FY, self_count, overflow
+    return FX, FY, overflow | over
 
 
 @functools.lru_cache(maxsize=None)
@@ -453,11 +472,11 @@ def _project_rigid(lat, X4, Y4, H, W):
     return lax.cond(jnp.any(bad), run, lambda XY: XY, (X4, Y4))
 
 
-def _substep(lat, carry, goals, H, W):
+def _substep(lat, carry, goals, H, W, stages=STAGES):
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     S, B = X.shape
     shape4 = (2, H + 1, W + 1, B)
-    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W)
+    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, stages)
     X4, Y4 = X.reshape(shape4), Y.reshape(shape4)
     VX4, VY4 = VX.reshape(shape4), VY.reshape(shape4)
     CFX, CFY = CFX.reshape(shape4), CFY.reshape(shape4)
@@ -481,9 +500,11 @@ def _substep(lat, carry, goals, H, W):
     upd = lambda z, k1, k2, k3, k4: jnp.where(m, z + (((k1 + 2 * k2) + 2 * k3) + k4) / 6.0, z)
     NX, NY = upd(X4, k1x, k2x, k3x, k4x), upd(Y4, k1y, k2y, k3y, k4y)
     NVX, NVY = upd(VX4, a1x, a2x, a3x, a4x), upd(VY4, a1y, a2y, a3y, a4y)
-    PX, PY = _project_edges(lat, NX, NY, H, W)
-    PX, PY = jnp.where(m, PX, NX), jnp.where(m, PY, NY)
-    PX, PY = _project_rigid(lat, PX, PY, H, W)
+    PX, PY = NX, NY
+    if "edges" in stages:
+        PX, PY = _project_edges(lat, PX, PY, H, W)
+    if "rigid" in stages:
+        PX, PY = _project_rigid(lat, PX, PY, H, W)
     PX, PY = jnp.where(m, PX, NX), jnp.where(m, PY, NY)
     flat = lambda a: a.reshape(S, B)
     PX, PY, NVX, NVY = flat(PX), flat(PY), flat(NVX), flat(NVY)
@@ -494,7 +515,7 @@ def _substep(lat, carry, goals, H, W):
     return out + (bad | now_bad, overflow | (over & ~bad))
 
 
-def _run(lat: Lattice, P, V, VT, goals, n_sub):
+def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     """The batched core: robot blocks P, V, VT (Rp, 2, B) in evogym order, goals (6, H, W, B)
     -> new P, V, VT, unstable (B,), overflow (B,)."""
     H, W = lat.sel.shape[1:3]
@@ -504,7 +525,7 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub):
     X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(V[:, 0]), to_lat(V[:, 1])
     VTX, VTY = to_lat(VT[:, 0]), to_lat(VT[:, 1])
     carry = (X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
-    body = lambda c, _: (_substep(lat, c, goals, H, W), None)
+    body = lambda c, _: (_substep(lat, c, goals, H, W, stages), None)
     carry, _ = lax.scan(body, carry, None, length=n_sub)
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     Rp = P.shape[0]
@@ -530,10 +551,10 @@ def _unfold(y, n):
 
 
 @functools.lru_cache(maxsize=None)
-def _core(n_sub: int):
+def _core(n_sub: int, stages: tuple):
     @custom_vmap
     def core(lat, P, V, VT, goals):
-        return _run(lat, P, V, VT, goals, n_sub)
+        return _run(lat, P, V, VT, goals, n_sub, stages)
 
     @core.def_vmap
     def _core_vmap(axis_size, in_batched, lat, P, V, VT, goals):
@@ -551,13 +572,14 @@ def lattice_goals(model, goals):
     return jnp.where(lat.spring_mask, goals[lat.spring_edge], lat.rest)
 
 
-def advance(model, state, goals, n_sub):
+def advance(model, state, goals, n_sub, stages=STAGES):
     """`n_sub` substeps from `state` (goals in spring order) -> (pos, vel, vel_true, unstable,
-    overflow) of the whole point set in evogym's order."""
+    overflow) of the whole point set in evogym's order. `stages`: a subset of STAGES (all by
+    default; fewer only to measure what a stage costs)."""
     Rp = model.robot_point_capacity
     ex = lambda a: a[:Rp, :, None]
     lat = jax.tree.map(lambda a: a[..., None], model.lattice)
-    P, V, VT, bad, over = _core(n_sub)(lat, ex(state.pos), ex(state.vel), ex(state.vel_true),
+    P, V, VT, bad, over = _core(n_sub, tuple(stages))(lat, ex(state.pos), ex(state.vel), ex(state.vel_true),
                                        lattice_goals(model, goals)[..., None])
     put = lambda full, blk: full.at[:Rp].set(blk[..., 0])
     return put(state.pos, P), put(state.vel, V), put(state.vel_true, VT), bad[0], over[0]
