@@ -35,8 +35,11 @@ import pytest
 
 import jaxvox
 import sim
+from jaxvox import gym_env
 from sim import stability
 from tests.reference import cases as C
+
+pytestmark = pytest.mark.xdist_group("gym-env")     # shares compiled steps with test_gym_env
 
 TOL = 1e-9          # voxels (positions), observation and reward units
 VEL_TOL = 1e-6      # voxels / s
@@ -92,17 +95,11 @@ def recorded(evogym):
     return dict(zip(names, evogym.record([CASES[n] for n in names])))
 
 
-_FNS = {}
-
-
 def _fns(task, mode):
-    """(env, jitted reset, jitted step) of `task` in `mode`, compiled once per module."""
-    if (task, mode) not in _FNS:
-        env = jaxvox.make(task, mode)
-        opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" else None
-        _FNS[(task, mode)] = (env, jax.jit(env.reset, compiler_options=opts),
-                              jax.jit(env.step, compiler_options=opts))
-    return _FNS[(task, mode)]
+    """(env, jitted reset, jitted step): the gymnasium env's cached programs, so that this file
+    and tests/test_gym_env.py (same xdist group) compile each (task, mode) once."""
+    reset, step = gym_env._single_fns(task, mode)
+    return jaxvox.make(task, mode), reset, step
 
 
 def _rows(model, name):
@@ -125,7 +122,7 @@ def run_jaxvox(case, mode):
     env, reset, step = _fns(case["task"], mode)
     params = env.params(case["body"])
     keep = np.asarray(params.model.point_mask)
-    obs, st = reset(jax.random.PRNGKey(0), params)
+    _, obs, st = reset(jax.random.PRNGKey(0), params)
     snap = lambda s: (np.asarray(s.snap_pos)[keep].T / 0.1, np.asarray(s.snap_vel)[keep].T / 0.1)
     out = {k: [] for k in ("obs", "pos", "vel", "rewards", "terminated", "unstable_flags")}
 
@@ -140,12 +137,11 @@ def run_jaxvox(case, mode):
         for t, dx, dy, name in case.get("translate", []):
             if t == k:
                 st = st.replace(sim=translate(params.model, st.sim, dx, dy, name))
-        obs, st, r, term, _, info = step(jax.random.PRNGKey(0), st,
-                                         jnp.asarray(env.pad_action(a, params)), params)
+        obs, st, r, term, bad, _ = step(st, jnp.asarray(env.pad_action(a, params)), params)
         put(obs, st)
         out["rewards"].append(float(r))
         out["terminated"].append(bool(term))
-        out["unstable_flags"].append(bool(info["unstable"]))
+        out["unstable_flags"].append(bool(bad))
     return {k: np.asarray(v) for k, v in out.items()}
 
 

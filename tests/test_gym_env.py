@@ -25,7 +25,9 @@ import jaxvox
 from jaxvox import gym_env, render
 from tests.reference import cases as C
 
-pytestmark = pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning"),
+              # one worker: its tests (and tests/test_bad_states.py) share compiled steps
+              pytest.mark.xdist_group("gym-env")]
 
 T_STEPS = 60
 TOL = 1e-9
