@@ -106,6 +106,17 @@ U_SHAPE = np.array([
     [1, 1, 1, 1, 1],
 ], dtype=np.int64)
 
+# A ring: one-voxel walls around a 3x3 hole (4-connected, no corner-only contact), whose inner
+# walls can touch each other. Used by the fast-mode fidelity cases (tests/reference/fidelity.py);
+# kept out of EDGE_BODIES so that the other tests' case sets stay as they are.
+RING = np.array([
+    [3, 3, 3, 3, 3],
+    [4, 0, 0, 0, 4],
+    [4, 0, 0, 0, 4],
+    [4, 0, 0, 0, 4],
+    [3, 3, 3, 3, 3],
+], dtype=np.int64)
+
 EDGE_BODIES = {
     "rigid_one_act": RIGID_ONE_ACT,
     "soft_acts": SOFT_ACTS,

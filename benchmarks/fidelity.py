@@ -1,0 +1,137 @@
+"""Chaos-aware fidelity of fast mode over evogym's 32 tasks (the slow run of issue 16).
+
+    python benchmarks/fidelity.py                              # all 32 tasks
+    python benchmarks/fidelity.py --tasks Walker-v0,Carrier-v0 --sampled 2
+    python benchmarks/fidelity.py --markdown results/fidelity-cpu-<stamp>.json   # table only
+
+The protocol of `tests/test_fast_fidelity.py` (`tests/reference/fidelity.py`), on every task:
+per task the first `--sampled` evogym-sampled bodies of the task's seeds and the edge shapes
+(corner_touch, u_shape, one_column, ring), seeded uniform random actions, 100 env steps;
+evogym 2.0.0 recorded at simulator level in its Python 3.10 venv (cached under
+tests/reference/cache/). Per body: exact mode's divergence from evogym (0: bit-identical), the
+largest divergence of 3 exact rollouts with every action moved by one ulp, fast mode's
+divergence and their ratio (voxel units, every point, over the 100 steps), the verdict (fast
+within 10x the nudged divergence or 1e-9), the largest divergence of `--state-nudged` exact
+rollouts started from initial positions moved by one ulp (reported, not judged: evogym's
+sensitivity also where actions cannot reach, e.g. a loose package the robot never touches),
+and the one-substep relative errors of fast mode against exact mode from the exact states
+before every step (positions, velocities, contact forces).
+
+Writes `benchmarks/results/fidelity-<backend>-<stamp>.json` (config, machine, timings, one row
+per body) as each task finishes and prints the markdown table of docs/tasks.md ("Fast-mode
+fidelity"). Expected run time on the shared 2-core CPU (one process, load 8-10): 5-7 CPU
+min per task with the defaults (two compiled programs per world, 7 exact rollouts of 100
+steps per body), about 3-4 h for all 32 (Traverser-v0's 27 blocks alone ~20 min).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import platform
+import sys
+import time
+import types
+from functools import partial
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = Path(__file__).resolve().parent / "results"
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+
+from tests.reference import cases as C  # noqa: E402
+from tests.reference import fidelity as F  # noqa: E402
+from tests.reference import recorder  # noqa: E402
+from tests.reference.evogym_venv import ensure_venv  # noqa: E402
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", default=",".join(C.ALL_TASKS), help="comma-separated task ids")
+    ap.add_argument("--sampled", type=int, default=2, help="evogym-sampled bodies per task")
+    ap.add_argument("--nudged", type=int, default=F.N_NUDGED,
+                    help="exact rollouts with every action moved by one ulp (the yardstick)")
+    ap.add_argument("--state-nudged", type=int, default=3,
+                    help="exact rollouts from initial positions moved by one ulp (reported only)")
+    ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
+    ap.add_argument("--markdown", default=None, help="print the table of this JSON and exit")
+    return ap.parse_args(argv)
+
+
+def _e(x) -> str:
+    return "0" if x == 0 else f"{x:.1e}"
+
+
+def _sn(r) -> str:
+    return "" if r.get("state_nudged_div") is None else _e(r["state_nudged_div"])
+
+
+def markdown(rows) -> str:
+    """One line per body: divergences (voxel units), ratio, verdict, one-substep errors."""
+    out = ["| task | body | fast | exact, actions 1 ulp | ratio | within | exact, start 1 ulp "
+           "| substep pos | substep vel | substep force (contact states) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ok = "yes" if r["passes"] else f"**no** (step {r['first_step_over']})"
+        if r["exact_div"] != 0 or r["overflow"]:
+            ok += f", exact {_e(r['exact_div'])}" + (", overflow" if r["overflow"] else "")
+        out.append(f"| {r['task']} | {r['body']} | {_e(r['fast_div'])} | {_e(r['nudged_div'])} "
+                   f"| {r['ratio']:.2g} | {ok} | {_sn(r)} | {_e(r['substep_pos'])} "
+                   f"| {_e(r['substep_vel'])} "
+                   f"| {_e(r['substep_force'])} ({r['contact_states']}) |")
+    return "\n".join(out)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(Path(args.markdown).read_text())["rows"]))
+        return
+    tasks = [t for t in args.tasks.split(",") if t]
+    unknown = set(tasks) - set(C.ALL_TASKS)
+    if unknown:
+        sys.exit(f"unknown tasks: {sorted(unknown)}")
+    py = ensure_venv()
+    evogym = types.SimpleNamespace(record=partial(recorder.record, python=py),
+                                   sample_bodies=partial(recorder.sample_bodies, python=py))
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    backend = jax.default_backend()
+    out = Path(args.out) if args.out else RESULTS / f"fidelity-{backend}-{stamp}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = {
+        "command": " ".join([sys.executable] + sys.argv), "date": stamp, "backend": backend,
+        "device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.machine(),
+        "processor": platform.processor(), "load_average_start": os.getloadavg(),
+        "config": {"tasks": tasks, "sampled": args.sampled, "edges": list(F.EDGE_NAMES),
+                   "steps": F.T_ROLL, "nudged": args.nudged, "state_nudged": args.state_nudged,
+                   "yardstick": F.YARDSTICK,
+                   "floor": F.FLOOR, "substep_rtol": F.SUBSTEP_RTOL},
+        "seconds": {}, "rows": [],
+    }
+    t_all = time.time()
+    for task in tasks:
+        t0 = time.time()
+        bodies = F.named_bodies(task, evogym.sample_bodies(F.sample_seeds(task, args.sampled)))
+        cpu = {}
+        rows = F.measure(task, bodies, F.record(evogym, task, bodies), args.nudged,
+                         args.state_nudged, seconds=cpu)
+        result["rows"] += rows
+        result["seconds"][task] = {"wall": round(time.time() - t0, 1), **cpu}
+        for r in rows:
+            print(F.row_text(r), flush=True)
+        print(f"{task}: {result['seconds'][task]} (wall s; CPU s per program)", flush=True)
+        result["load_average_end"] = os.getloadavg()
+        result["seconds"]["total"] = round(time.time() - t_all, 1)
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        os.replace(tmp, out)
+    print(markdown(result["rows"]))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
