@@ -29,7 +29,7 @@ Walker-v0 (terrain only) and Carrier-v0 (a loose package); this file alone: 4 mi
 (55 min wall on 2 workers at load ~10); `benchmarks/fidelity.py` runs all 32 tasks
 (docs/tasks.md, "Fast-mode fidelity").
 
-Known to fail (not marked: not a fast-mode defect, see docs/tasks.md): Carrier-v0 with
+Marked xfail (strict; YARDSTICK_BLIND, see docs/tasks.md): Carrier-v0 with
 one_column, fast 0.16 voxels against 2.6e-10 for the nudged exact rollouts, from step 32: the
 package misses the one-voxel column, lands flat on the ground, and evogym's contact rounding
 decides its sideways kick; actions never reach it, so their nudges cannot measure that.
@@ -72,7 +72,22 @@ def _marks(task):
 
 
 BY_TASK = [pytest.param(t, marks=_marks(t)) for t in C.PAPER_TASKS]
-BY_BODY = [pytest.param(t, b, marks=_marks(t)) for t in C.PAPER_TASKS
+# The one case the action-nudge yardstick cannot judge (measured 0.16 voxels against a bound of
+# 2.6e-9, from step 32): the package never touches the robot, so no action nudge reaches it,
+# and its flat landing is decided by rounding (exact mode from positions moved one ulp leaves
+# evogym by 4e-3..4e-2 at that step). strict: it must keep failing, so a change is noticed.
+YARDSTICK_BLIND = {("Carrier-v0", "one_column"): "untouched package's flat landing: action "
+                   "nudges never reach it (docs/tasks.md, Fast-mode fidelity)"}
+
+
+def _body_marks(t, b):
+    marks = list(_marks(t))
+    if (t, b) in YARDSTICK_BLIND:
+        marks.append(pytest.mark.xfail(reason=YARDSTICK_BLIND[t, b], strict=True))
+    return marks
+
+
+BY_BODY = [pytest.param(t, b, marks=_body_marks(t, b)) for t in C.PAPER_TASKS
            for b in F.body_names(t, K_SAMPLED)]
 
 
