@@ -12,7 +12,7 @@ made from evolve's own command line (the manifest keeps each run's evolve argume
 run can be continued or redone by hand) and run one after another in this process.
 
 Generation 0 does not depend on the arm (the same seed samples the same bodies and trains them
-with the same keys), so, as in the paper's protocol (spec §3.5), the arms of one (task, seed)
+with the same keys), so, as in the paper's protocol, the arms of one (task, seed)
 share it: the first arm trains it, the others start from a copy of its `gen_00` and continue
 with evolve's `--resume` (`--no-share-gen0`: every run trains its own; the test checks that
 both give the same folder).
@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
-import json
 import os
 import shutil
 import subprocess

@@ -1,4 +1,4 @@
-"""evogym's instability test, including what it does with NaN positions (spec §3.8).
+"""evogym's instability test, including what it does with NaN positions.
 
 evogym ends a step as "unstable" when, at some substep, more ordered pairs of the robot's
 non-neighbouring surface cells have overlapping bounding boxes than the robot has surface

@@ -65,6 +65,7 @@ import sim
 import sim.relocate
 import sim.world
 from tests.reference import cases as C
+from tests.reference.recorder import episode_params
 from tests.test_tasks import to_layout
 
 TASKS = C.OTHER_TASKS
@@ -121,21 +122,8 @@ def recorded(evogym):
     return get
 
 
-def _episode(task, res) -> dict:
-    """`Env.params` keywords that replay evogym's episode draw (Catcher-v0's offset)."""
-    if task != "Catcher-v0":
-        return {}
-    names = [n for n, _ in res["objects"]]
-    counts = [c for _, c in res["objects"]]
-    k = names.index("package")
-    start = sum(counts[:k])
-    pkg = res["pos"][0][:, start:start + counts[k]]          # voxel units
-    x0, y0 = int(round(pkg[0].min())), int(round(pkg[1].min()))
-    return {"offset": (x0 - 21, y0 - 41)}
-
-
 def _params(env, case, res):
-    return env.params(case["body"], goals=res["goals"], **_episode(case["task"], res))
+    return env.params(case["body"], goals=res["goals"], **episode_params(case["task"], res))
 
 
 _REPLAY = {}
@@ -404,7 +392,7 @@ def test_rollouts_exact_match_evogym(recorded, task):
     exact = jaxvox.rollouts(task, [c["body"] for c, _ in pairs],
                             [c["actions"][:T_STEPS] for c, _ in pairs], mode="exact",
                             goals=[r["goals"] for _, r in pairs],
-                            episodes=[_episode(task, r) for _, r in pairs])
+                            episodes=[episode_params(task, r) for _, r in pairs])
     for k, ((case, res), ex) in enumerate(zip(pairs, exact)):
         where = f"{task} case {k}"
         assert not ex.overflow, f"{where}: contact capacity overflow"
@@ -427,7 +415,7 @@ def test_rollouts_fast_match_evogym(recorded, task):
     fast = jaxvox.rollouts(task, [c["body"] for c, _ in pairs],
                            [c["actions"][:T_FAST] for c, _ in pairs],
                            goals=[r["goals"] for _, r in pairs],
-                           episodes=[_episode(task, r) for _, r in pairs])
+                           episodes=[episode_params(task, r) for _, r in pairs])
     worst, where_worst = 0.0, ""
     for k, ((case, res), fa) in enumerate(zip(pairs, fast)):
         where = f"{task} case {k}"

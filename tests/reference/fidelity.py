@@ -42,6 +42,7 @@ import sim.constants
 import sim.dynamics
 import sim.exactmath
 from tests.reference import cases as C
+from tests.reference.recorder import episode_params
 
 T_ROLL = 100                           # env steps per rollout
 N_NUDGED = 3                           # exact rollouts with every action moved by one ulp
@@ -100,22 +101,10 @@ def record(evogym, task: str, bodies) -> list[dict]:
     return evogym.record(cases)
 
 
-def _episode(task, res) -> dict:
-    """Catcher-v0's package offset, read back from evogym's initial snapshot."""
-    if task != "Catcher-v0":
-        return {}
-    names = [n for n, _ in res["objects"]]
-    counts = [c for _, c in res["objects"]]
-    k = names.index("package")
-    start = sum(counts[:k])
-    pkg = res["pos"][0][:, start:start + counts[k]]
-    return {"offset": (int(round(pkg[0].min())) - 21, int(round(pkg[1].min())) - 41)}
-
-
 def model_of(task: str, body, res) -> sim.Model:
     """The padded simulator model of evogym's episode (the task's world and start cell)."""
     env = jaxvox.make(task)
-    params = env.params(body, **_episode(task, res))
+    params = env.params(body, **episode_params(task, res))
     return env.model(params, env.reset(_KEY, params)[1].task)
 
 

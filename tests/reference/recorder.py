@@ -173,3 +173,17 @@ def sample_bodies(seeds: Iterable[int], shape=(5, 5), cache_dir=None, python=Non
     if with_connections:
         return [(b, out[f"connections{i}"]) for i, b in enumerate(bodies)]
     return bodies
+
+
+def episode_params(task: str, res: dict) -> dict:
+    """`Env.params` keywords that replay evogym's episode draw of a recorded case (Catcher-v0:
+    the package offset, read back from the initial snapshot; other tasks draw nothing)."""
+    if task != "Catcher-v0":
+        return {}
+    names = [n for n, _ in res["objects"]]
+    counts = [c for _, c in res["objects"]]
+    k = names.index("package")
+    start = sum(counts[:k])
+    pkg = res["pos"][0][:, start:start + counts[k]]          # voxel units
+    x0, y0 = int(round(pkg[0].min())), int(round(pkg[1].min()))
+    return {"offset": (x0 - 21, y0 - 41)}
