@@ -97,7 +97,7 @@ def _bit(code, k):
     return (code[None] >> k) & 1 == 1
 
 
-def _resolve(p, vp, q, code, R, RV, sides, weight, need_p=True, need_ref=True):
+def _resolve(p, vp, q, code, R, RV, sides, weight, p_part=slice(None), ref_part=slice(None)):
     """evogym's resolve_point for a point p and every main cell around it, against one ref cell.
 
     Records are (K, B) arrays. p, vp: (x, y); q: far ends (qx, qy) of the point's side edges,
@@ -105,7 +105,8 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, need_p=True, need_ref=True):
     of the edges, main cells around the point); R, RV: (x, y) of the ref cell's corners TL, TR,
     BL, BR and their vel_true, (4, K, B) each; sides: bit s = ref side s (top right bottom left)
     is a surface edge; weight: how often evogym resolves the record (0 = not at all).
-    Returns the force on p (x, y) and on the ref corners ((4, K, B) x, y), weighted.
+    Returns the force on p (x, y) of the records `p_part` and on the ref corners
+    ((4, k, B) x, y) of the records `ref_part` (slices of K), weighted; None for an empty part.
     """
     px, py = p
     qx, qy = q
@@ -153,16 +154,23 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, need_p=True, need_ref=True):
     th = jnp.tanh(proj / jnp.where(count > 0, C.MU_D * fmag, 1.0))
     ffx = C.K_FRICTION * tx * (-1) * C.MU_D * fmag * th
     ffy = C.K_FRICTION * ty * (-1) * C.MU_D * fmag * th
+    K = count.shape[1]
     fp, fr = None, None
-    if need_p:
-        dp = ux * vp[0] + uy * vp[1]
-        fp = (jnp.sum(count * (fnx + ux * -1 * dp * C.C_DAMP + ffx), axis=0),
-              jnp.sum(count * (fny + uy * -1 * dp * C.C_DAMP + ffy), axis=0))
-    if need_ref:
-        def end(k):          # terms of each side's end corners k (4 sides, K, B)
-            dv = ux * RV[0][k] + uy * RV[1][k]
-            return (-count * (fnx / 2 + ux * dv * C.C_DAMP / 2 + ffx / 2),
-                    -count * (fny / 2 + uy * dv * C.C_DAMP / 2 + ffy / 2))
+    if range(K)[p_part]:
+        c, nx_, ny_, ux_, uy_ = (a[:, p_part] for a in (count, fnx, fny, ux, uy))
+        fx_, fy_ = ffx[:, p_part], ffy[:, p_part]
+        dp = ux_ * vp[0][p_part] + uy_ * vp[1][p_part]
+        fp = (jnp.sum(c * (nx_ + ux_ * -1 * dp * C.C_DAMP + fx_), axis=0),
+              jnp.sum(c * (ny_ + uy_ * -1 * dp * C.C_DAMP + fy_), axis=0))
+    if range(K)[ref_part]:
+        c, nx_, ny_, ux_, uy_ = (a[:, ref_part] for a in (count, fnx, fny, ux, uy))
+        fx_, fy_ = ffx[:, ref_part], ffy[:, ref_part]
+        rvx, rvy = RV[0][:, ref_part], RV[1][:, ref_part]
+
+        def end(k):          # terms of each side's end corners k (4 sides, k, B)
+            dv = ux_ * rvx[k] + uy_ * rvy[k]
+            return (-c * (nx_ / 2 + ux_ * dv * C.C_DAMP / 2 + fx_ / 2),
+                    -c * (ny_ / 2 + uy_ * dv * C.C_DAMP / 2 + fy_ / 2))
         (gax, gay), (gbx, gby) = end(_SIDE_A), end(_SIDE_B)
         # corner c is the a end of side SIDE_OF_A[c] and the b end of side SIDE_OF_B[c]
         oa, ob = np.argsort(_SIDE_A), np.argsort(_SIDE_B)
@@ -285,18 +293,32 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES):
     if "self" in stages:
         FX, FY, over = lax.cond(jnp.any(hit), self_contacts, lambda a, b: (a, b, overflow), FX, FY)
         overflow |= over
+    # (B) and (C): one narrow phase over both kinds' records, (B)'s first
+    recs = []
     if "terrain_points" in stages:
-        FX, FY, over = _terrain_points(lat, X, Y, VX, VY, FX, FY, has_main, record_point)
-        overflow |= over
+        recs.append(_terrain_points(lat, X, Y, has_main, record_point))
     if "terrain_vertices" in stages:
-        FX, FY, over = _terrain_vertices(lat, minx, maxx, miny, maxy, surf, FX, FY, record_cell,
-                                         scatter_cell, H, W)
-        overflow |= over
+        recs.append(_terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W))
+    if recs:
+        kb = recs[0]["ok"].shape[0] if "terrain_points" in stages else 0
+        cat = lambda *a: jnp.concatenate(a, axis=-2)
+        fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
+        args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
+        fp, fr = _resolve(*args, p_part=slice(0, kb), ref_part=slice(kb, None))
+        for r in recs:
+            overflow |= r["over"]
+        if "terrain_points" in stages:
+            j, ok = recs[0]["j"], recs[0]["ok"]
+            FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
+            FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
+        if "terrain_vertices" in stages:
+            FX, FY = scatter_cell(FX, FY, recs[-1]["i"], fr, recs[-1]["ok"])
     return FX, FY, self_count, overflow
 
 
-def _terrain_points(lat, X, Y, VX, VY, FX, FY, has_main, record_point):
-    """(B) a robot point inside a pinned terrain cell (the terrain's forces are dropped)."""
+def _terrain_points(lat, X, Y, has_main, record_point):
+    """(B) records of a robot point inside a pinned terrain cell (the terrain's forces are
+    dropped): a dict of `_resolve`'s arguments, the point slots `j`, validity and overflow."""
     S, B = X.shape
     T = lat.terrain
     ox, oy = T.origin
@@ -320,15 +342,13 @@ def _terrain_points(lat, X, Y, VX, VY, FX, FY, has_main, record_point):
     p, vp, q, pc = record_point(j)
     R = (jnp.stack([x0, x1, x0, x1]), jnp.stack([y1, y1, y0, y0]))
     zero = jnp.zeros_like(R[0])
-    fp, _ = _resolve(p, vp, q, pc, R, (zero, zero), sides.astype(jnp.int32),
-                     jnp.where(ok, 1.0, 0.0), need_ref=False)
-    FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
-    FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
-    return FX, FY, over
+    return dict(p=p, vp=vp, q=q, code=pc, R=R, RV=(zero, zero), sides=sides.astype(jnp.int32),
+                weight=jnp.where(ok, 1.0, 0.0), j=j, ok=ok, over=over)
 
 
-def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, FX, FY, record_cell, scatter_cell, H, W):
-    """(C) a terrain vertex inside a robot cell (forces on the robot cell's side)."""
+def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W):
+    """(C) records of a terrain vertex inside a robot cell (forces on the robot cell's side):
+    a dict of `_resolve`'s arguments, the cells `i`, validity and overflow."""
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -359,10 +379,8 @@ def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, FX, FY, record_cell, sc
     # terrain vertex code -> point code layout: a-end flags to bits 4-7, cells to bits 8-11
     pcode = ((vcode >> 4) & 15) << 4 | (vcode & 15) << 8
     zero = jnp.zeros_like(p[0])
-    _, fr = _resolve(p, (zero, zero), q, pcode, R, RV, _take(lat.side_code, i),
-                     jnp.where(ok, 1.0, 0.0), need_p=False)
-    FX, FY = scatter_cell(FX, FY, i, fr, ok)
-    return FX, FY, overflow | over
+    return dict(p=p, vp=(zero, zero), q=q, code=pcode, R=R, RV=RV, sides=_take(lat.side_code, i),
+                weight=jnp.where(ok, 1.0, 0.0), i=i, ok=ok, over=overflow | over)
 
 
 @functools.lru_cache(maxsize=None)
@@ -472,6 +490,34 @@ def _project_rigid(lat, X4, Y4, H, W):
     return lax.cond(jnp.any(bad), run, lambda XY: XY, (X4, Y4))
 
 
+_RK4_C = (0.0, 0.5, 0.5, 1.0)     # where each stage evaluates (fraction of the previous one)
+_RK4_W = (1.0, 2.0, 2.0, 1.0)     # its weight in the sum
+
+
+def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
+    """Classic RK4 over the slots as a 4-stage loop (one slope evaluation in the program):
+    stage i evaluates at (X + k_{i-1} c_i, V + a_{i-1} c_i) and adds w_i (k_i, a_i); the sum
+    is ((k1 + 2 k2) + 2 k3) + k4, as in exact mode. Padding slots keep their values."""
+    h = C.DT
+    cs, ws = jnp.asarray(_RK4_C), jnp.asarray(_RK4_W)
+
+    def stage(i, c):
+        kx, ky, ax, ay, sx, sy, svx, svy = c
+        ci = cs[i]
+        ux, uy = VX4 + ax * ci, VY4 + ay * ci
+        nkx, nky = ux * h, uy * h
+        fx, fy = _slope(lat, X4 + kx * ci, Y4 + ky * ci, ux, uy, rest_eq, CFX, CFY, H, W)
+        nax, nay = fx * h, fy * h
+        w = ws[i]
+        return (nkx, nky, nax, nay, sx + nkx * w, sy + nky * w, svx + nax * w, svy + nay * w)
+
+    z = jnp.zeros_like(X4)
+    out = lax.fori_loop(0, 4, stage, (z,) * 8)
+    m = lat.slot_mask.reshape(X4.shape)
+    upd = lambda a, acc: jnp.where(m, a + acc / 6.0, a)
+    return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
+
+
 def _substep(lat, carry, goals, H, W, stages=STAGES):
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     S, B = X.shape
@@ -482,24 +528,8 @@ def _substep(lat, carry, goals, H, W, stages=STAGES):
     CFX, CFY = CFX.reshape(shape4), CFY.reshape(shape4)
     _, _, d = _lengths(lat, X4, Y4, H, W)
     rest_eq = d + (goals - d) * C.ACT_RATE
-    h = C.DT
-    f = lambda P, Q, U, V: _slope(lat, P, Q, U, V, rest_eq, CFX, CFY, H, W)
-    k1x, k1y = VX4 * h, VY4 * h
-    a1x, a1y = f(X4, Y4, VX4, VY4)
-    a1x, a1y = a1x * h, a1y * h
-    k2x, k2y = (VX4 + a1x * 0.5) * h, (VY4 + a1y * 0.5) * h
-    a2x, a2y = f(X4 + k1x * 0.5, Y4 + k1y * 0.5, VX4 + a1x * 0.5, VY4 + a1y * 0.5)
-    a2x, a2y = a2x * h, a2y * h
-    k3x, k3y = (VX4 + a2x * 0.5) * h, (VY4 + a2y * 0.5) * h
-    a3x, a3y = f(X4 + k2x * 0.5, Y4 + k2y * 0.5, VX4 + a2x * 0.5, VY4 + a2y * 0.5)
-    a3x, a3y = a3x * h, a3y * h
-    k4x, k4y = (VX4 + a3x) * h, (VY4 + a3y) * h
-    a4x, a4y = f(X4 + k3x, Y4 + k3y, VX4 + a3x, VY4 + a3y)
-    a4x, a4y = a4x * h, a4y * h
+    NX, NY, NVX, NVY = _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W)
     m = lat.slot_mask.reshape(shape4)
-    upd = lambda z, k1, k2, k3, k4: jnp.where(m, z + (((k1 + 2 * k2) + 2 * k3) + k4) / 6.0, z)
-    NX, NY = upd(X4, k1x, k2x, k3x, k4x), upd(Y4, k1y, k2y, k3y, k4y)
-    NVX, NVY = upd(VX4, a1x, a2x, a3x, a4x), upd(VY4, a1y, a2y, a3y, a4y)
     PX, PY = NX, NY
     if "edges" in stages:
         PX, PY = _project_edges(lat, PX, PY, H, W)

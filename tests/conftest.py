@@ -1,4 +1,5 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures, and one XLA compilation cache for the whole run."""
+import os
 import sys
 import types
 from functools import partial
@@ -9,6 +10,16 @@ import pytest
 _ROOT = Path(__file__).resolve().parent.parent
 if str(_ROOT) not in sys.path:  # make `tests.reference` importable under plain `pytest` too
     sys.path.insert(0, str(_ROOT))
+
+# Fast-mode programs take tens of seconds to compile on a 2-core CPU, and many tests compile the
+# same one (same world, same shapes). JAX's persistent cache, set here through the environment
+# before jax is imported, shares them between the xdist workers, later runs and the `python -m
+# jaxvox...` subprocesses the tests start. The key covers the program, compiler options and JAX
+# version, so a hit is the same executable. Set JAX_COMPILATION_CACHE_DIR="" to switch it off.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path.home() / ".cache" / "jaxvox" / "xla-cache-tests"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 
 
 @pytest.fixture(scope="session")

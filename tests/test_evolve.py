@@ -32,7 +32,8 @@ def xla_cache(tmp_path_factory):
 
 def evolve(args, cache, kill_at=None, check=True):
     env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(cache))
-    env.pop("JAXVOX_KILL_AT", None)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)     # the suite's shared cache (conftest): the
+    env.pop("JAXVOX_KILL_AT", None)                 # tests here count this run's own entries
     if kill_at:
         env["JAXVOX_KILL_AT"] = kill_at
     p = subprocess.run([sys.executable, "-m", "jaxvox.evolve", *args], cwd=ROOT, env=env,
