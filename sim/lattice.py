@@ -23,8 +23,11 @@ from . import constants as C
 from . import stability
 from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 
-K_SELF, K_POINT, K_VERTEX = 8, 16, 16     # contact records per env (robot self, robot point
-#                                           in terrain cell, terrain vertex in robot cell)
+SELF_MARGIN = 0.3 * C.CELL     # (A) candidates are looked for once per env step within this
+#                                margin (a point moves about 0.006 m in an env step when walking)
+K_CHUNK = 4     # contact records resolved per env and pass; passes repeat until every env's
+#                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
+#                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each)
 # the stages of a substep; benchmarks/step_profile.py switches some off to measure their share
 STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
 
@@ -180,19 +183,25 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, p_part=slice(None), ref_part=
 
 # --------------------------------------------------------------------------- compaction
 
-def _compact(mask, K):
-    """mask (S, B) -> up to K row indices per column (K, B), their validity, and overflow (B,).
-
-    Rows are packed 64 to a word; record k is the k-th set bit overall, found by counting
-    bits: a few (K, words) and (K,) operations, no pass per record."""
+def _set_bits(mask):
+    """mask (S, B) -> its rows packed 64 to a word: the words, their set-bit counts, the set
+    bits in earlier words ((nw, B) each) and the number of set rows per column (B,)."""
     S, B = mask.shape
     nw = -(-S // 64)
     m = jnp.pad(mask, ((0, nw * 64 - S), (0, 0))).reshape(nw, 64, B)
     bits = jnp.left_shift(jnp.uint64(1), jnp.arange(64, dtype=jnp.uint64))[None, :, None]
     words = jnp.sum(jnp.where(m, bits, jnp.uint64(0)), axis=1, dtype=jnp.uint64)   # (nw, B)
     pc = lax.population_count(words).astype(jnp.int32)
-    before = jnp.cumsum(pc, axis=0) - pc                                  # bits in earlier words
-    k = jnp.arange(K, dtype=jnp.int32)[:, None]
+    before = jnp.cumsum(pc, axis=0) - pc
+    return words, pc, before, jnp.sum(pc, axis=0)
+
+
+def _kth(packed, k, S):
+    """Row of the k-th set bit of each column (k: (K, 1) int32) -> (K, B) indices (clamped to
+    S - 1 where there is none) and whether it exists. Found by counting bits: a few (K, words)
+    operations and a 6-step search inside the word, no pass per record."""
+    words, pc, before, total = packed
+    nw = words.shape[0]
     w = jnp.sum((before + pc)[None] <= k[:, None], axis=1).astype(jnp.int32)   # (K, B)
     w = jnp.minimum(w, nw - 1)
     word = jnp.take_along_axis(words, w, axis=0)
@@ -204,8 +213,18 @@ def _compact(mask, K):
         up = r >= c
         pos = jnp.where(up, pos + width, pos)
         r = jnp.where(up, r - c, r)
-    total = jnp.sum(pc, axis=0)
-    return jnp.minimum(w * 64 + pos, S - 1), k < total[None], total > K
+    return jnp.minimum(w * 64 + pos, S - 1), k < total[None]
+
+
+def _chunk(i):
+    """Record numbers of pass i: (K_CHUNK, 1)."""
+    return i * K_CHUNK + jnp.arange(K_CHUNK, dtype=jnp.int32)[:, None]
+
+
+def _passes(*totals):
+    """Passes of K_CHUNK records that resolve every env's records (the batch's largest count)."""
+    most = functools.reduce(jnp.maximum, [jnp.max(t) for t in totals])
+    return (most + K_CHUNK - 1) // K_CHUNK
 
 
 def _take(a, idx):
@@ -226,8 +245,37 @@ def _scatter_add(acc, idx, val):
 
 # --------------------------------------------------------------------------- contacts
 
-def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES):
-    """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,)."""
+def _self_hits(lat, X, Y, box, surf, has_main, pad=0.0):
+    """(A) candidates: robot point slot j inside the box of surface cell i (grown by `pad` on
+    every side) that it is not a corner of: (S, HW, B)."""
+    minx, maxx, miny, maxy = box
+    return ((X[:, None] >= minx[None] - pad) & (X[:, None] <= maxx[None] + pad)
+            & (Y[:, None] >= miny[None] - pad) & (Y[:, None] <= maxy[None] + pad)
+            & lat.not_corner & surf[None] & has_main[:, None] & lat.slot_mask[:, None])
+
+
+def _boxes(lat, X, Y, H, W):
+    """Bounding boxes (minx, maxx, miny, maxy), (HW, B) each, of the robot cells."""
+    B = X.shape[-1]
+    X4, Y4 = X.reshape(2, H + 1, W + 1, B), Y.reshape(2, H + 1, W + 1, B)
+    Cx = jnp.stack([a.reshape(H * W, B) for a in _corners(X4, lat.sel, H, W)])
+    Cy = jnp.stack([a.reshape(H * W, B) for a in _corners(Y4, lat.sel, H, W)])
+    return Cx.min(axis=0), Cx.max(axis=0), Cy.min(axis=0), Cy.max(axis=0)
+
+
+def _self_near(lat, X, Y, H, W):
+    """At the start of an env step: does any env of the batch have a (A) candidate within
+    SELF_MARGIN? If not, and no point moves more than half the margin, no substep of the step
+    can have one (a box grows by at most the half margin, the point moves at most as much)."""
+    B = X.shape[-1]
+    surf = lat.surface.reshape(H * W, B)
+    has_main = (lat.point_code >> 8) != 0
+    return jnp.any(_self_hits(lat, X, Y, _boxes(lat, X, Y, H, W), surf, has_main, SELF_MARGIN))
+
+
+def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
+    """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
+    `near`: (X, Y at the env step's start, `_self_near` then), to skip the dense (A) test."""
     S, B = X.shape
     sel = lat.sel
     X4, Y4 = X.reshape(2, H + 1, W + 1, B), Y.reshape(2, H + 1, W + 1, B)
@@ -246,12 +294,13 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES):
     overflow = jnp.zeros((B,), bool)
 
     # robot self-overlap count (evogym's instability test): non-neighbour surface cell pairs
-    ii, jj = _far_pairs(H, W)
-    ov = ((minx[ii] <= maxx[jj]) & (maxx[ii] >= minx[jj]) & (miny[ii] <= maxy[jj])
-          & (maxy[ii] >= miny[jj]) & surf[ii] & surf[jj])
+    # (dense over all (HW, HW) cell pairs with a static mask: cheaper than gathering the pairs)
+    pair = jnp.asarray(_far_pairs(H, W))[..., None] & surf[:, None] & surf[None]     # (HW, HW, B)
+    ov = ((minx[:, None] <= maxx[None]) & (maxx[:, None] >= minx[None])
+          & (miny[:, None] <= maxy[None]) & (maxy[:, None] >= miny[None]) & pair)
     nan = jnp.isnan(minx) | jnp.isnan(maxx) | jnp.isnan(miny) | jnp.isnan(maxy)   # (HW, B)
-    nan_ov = stability.nan_pairs(nan[ii], nan[jj], surf[ii] & surf[jj])   # NaN boxes overlap all
-    self_count = 2 * (jnp.sum(ov, axis=0) + nan_ov)
+    nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)   # NaN boxes overlap all
+    self_count = 2 * (jnp.sum(ov, axis=(0, 1)) + nan_ov)
 
     def record_point(j):
         """Gathered data of robot point slots j (K, B): position, vel_true, far ends, code."""
@@ -274,52 +323,76 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES):
         return FX, FY
 
     # (A) a robot point inside another robot cell (evogym resolves it twice: weight 2)
-    hit = ((X[:, None] >= minx[None]) & (X[:, None] <= maxx[None]) & (Y[:, None] >= miny[None])
-           & (Y[:, None] <= maxy[None]) & lat.not_corner & surf[None] & has_main[:, None]
-           & lat.slot_mask[:, None])                                                  # (S, HW, B)
+    def self_contacts(F):
+        hit = _self_hits(lat, X, Y, (minx, maxx, miny, maxy), surf, has_main)    # (S, HW, B)
+        packed = _set_bits(hit.reshape(S * H * W, B))
 
-    def self_contacts(FX, FY):
-        idx, ok, over = _compact(hit.reshape(S * H * W, B), K_SELF)
-        j, i = idx // (H * W), idx % (H * W)
-        p, vp, q, pc = record_point(j)
-        R, RV = record_cell(i)
-        ok = ok & _inside(p[0], p[1], R)
-        fp, fr = _resolve(p, vp, q, pc, R, RV, _take(lat.side_code, i), jnp.where(ok, 2.0, 0.0))
-        FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
-        FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
-        FX, FY = scatter_cell(FX, FY, i, fr, ok)
-        return FX, FY, over
+        def self_pass(n, F):
+            idx, ok = _kth(packed, _chunk(n), S * H * W)
+            j, i = idx // (H * W), idx % (H * W)
+            p, vp, q, pc = record_point(j)
+            R, RV = record_cell(i)
+            ok = ok & _inside(p[0], p[1], R)
+            fp, fr = _resolve(p, vp, q, pc, R, RV, _take(lat.side_code, i),
+                              jnp.where(ok, 2.0, 0.0))
+            FX = _scatter_add(F[0], j, jnp.where(ok, fp[0], 0.0))
+            FY = _scatter_add(F[1], j, jnp.where(ok, fp[1], 0.0))
+            return scatter_cell(FX, FY, i, fr, ok)
 
-    if "self" in stages:
-        FX, FY, over = lax.cond(jnp.any(hit), self_contacts, lambda a, b: (a, b, overflow), FX, FY)
-        overflow |= over
+        return lax.fori_loop(0, _passes(packed[3]), self_pass, F)
+
+    if "self" in stages and near is None:
+        FX, FY = self_contacts((FX, FY))
+    elif "self" in stages:
+        # the dense test runs only if some env had a candidate within the margin at the start
+        # of the env step, or a point of the batch has since moved more than half of it
+        X0, Y0, any_near = near
+        moved = jnp.max(jnp.where(lat.slot_mask, jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0)),
+                                  0.0)) > 0.45 * SELF_MARGIN    # half of it, less slack
+        FX, FY = lax.cond(any_near | moved, self_contacts, lambda F: F, (FX, FY))
+
     # (B) and (C): one narrow phase over both kinds' records, (B)'s first
-    recs = []
-    if "terrain_points" in stages:
-        recs.append(_terrain_points(lat, X, Y, has_main, record_point))
-    if "terrain_vertices" in stages:
-        recs.append(_terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W))
-    if recs:
-        kb = recs[0]["ok"].shape[0] if "terrain_points" in stages else 0
-        cat = lambda *a: jnp.concatenate(a, axis=-2)
-        fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
-        args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
-        fp, fr = _resolve(*args, p_part=slice(0, kb), ref_part=slice(kb, None))
-        for r in recs:
-            overflow |= r["over"]
-        if "terrain_points" in stages:
-            j, ok = recs[0]["j"], recs[0]["ok"]
-            FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
-            FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
-        if "terrain_vertices" in stages:
-            FX, FY = scatter_cell(FX, FY, recs[-1]["i"], fr, recs[-1]["ok"])
+    on_p, on_v = "terrain_points" in stages, "terrain_vertices" in stages
+    if on_p or on_v:
+        if on_p:
+            mask_p, feat_p = _terrain_point_candidates(lat, X, Y, has_main)
+            packed_p = _set_bits(mask_p)
+        if on_v:
+            mask_v, feat_v, wide = _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf,
+                                                              H, W)
+            packed_v = _set_bits(mask_v)
+            overflow |= wide
+        n_pass = _passes(*([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else []))
+
+        def terrain_pass(n, F):
+            FX, FY = F
+            recs = []
+            if on_p:
+                idx, ok = _kth(packed_p, _chunk(n), mask_p.shape[0])
+                recs.append(_terrain_point_records(lat, idx, ok, feat_p, S, record_point))
+            if on_v:
+                idx, ok = _kth(packed_v, _chunk(n), mask_v.shape[0])
+                recs.append(_terrain_vertex_records(lat, idx, ok, feat_v, H, W, record_cell))
+            cat = lambda *a: jnp.concatenate(a, axis=-2)
+            fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
+            args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
+            kp = K_CHUNK if on_p else 0
+            fp, fr = _resolve(*args, p_part=slice(0, kp), ref_part=slice(kp, None))
+            if on_p:
+                j, ok = recs[0]["j"], recs[0]["ok"]
+                FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
+                FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
+            if on_v:
+                FX, FY = scatter_cell(FX, FY, recs[-1]["i"], fr, recs[-1]["ok"])
+            return FX, FY
+
+        FX, FY = lax.fori_loop(0, n_pass, terrain_pass, (FX, FY))
     return FX, FY, self_count, overflow
 
 
-def _terrain_points(lat, X, Y, has_main, record_point):
-    """(B) records of a robot point inside a pinned terrain cell (the terrain's forces are
-    dropped): a dict of `_resolve`'s arguments, the point slots `j`, validity and overflow."""
-    S, B = X.shape
+def _terrain_point_candidates(lat, X, Y, has_main):
+    """(B) a robot point inside a pinned terrain cell: candidate flags (4 S, B) over the 2 x 2
+    cells around each point's nearest grid vertex, and their cells' bounds and side codes."""
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -336,19 +409,25 @@ def _terrain_points(lat, X, Y, has_main, record_point):
         inb = ((cc & 1) == 1) & (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
         cands.append(inb & has_main & lat.slot_mask)
         feats.append(jnp.stack([x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]))
-    idx, ok, over = _compact(jnp.concatenate(cands), K_POINT)
+    return jnp.concatenate(cands), jnp.concatenate(feats, axis=1)
+
+
+def _terrain_point_records(lat, idx, ok, feats, S, record_point):
+    """`_resolve`'s arguments for candidates idx (K, B) of (B) (the terrain's forces are
+    dropped), with the point slots `j` and validity."""
     j = idx % S
-    x0, x1, y0, y1, sides = _take_rows(jnp.concatenate(feats, axis=1), idx)
+    x0, x1, y0, y1, sides = _take_rows(feats, idx)
     p, vp, q, pc = record_point(j)
     R = (jnp.stack([x0, x1, x0, x1]), jnp.stack([y1, y1, y0, y0]))
     zero = jnp.zeros_like(R[0])
     return dict(p=p, vp=vp, q=q, code=pc, R=R, RV=(zero, zero), sides=sides.astype(jnp.int32),
-                weight=jnp.where(ok, 1.0, 0.0), j=j, ok=ok, over=over)
+                weight=jnp.where(ok, 1.0, 0.0), j=j, ok=ok)
 
 
-def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W):
-    """(C) records of a terrain vertex inside a robot cell (forces on the robot cell's side):
-    a dict of `_resolve`'s arguments, the cells `i`, validity and overflow."""
+def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
+    """(C) a terrain vertex inside a robot cell: candidate flags (4 HW, B) over the 2 x 2 grid
+    vertices at the low corner of each surface cell's box, their grid indices and codes, and
+    the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -358,7 +437,7 @@ def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W):
     ux0 = jnp.clip(jnp.ceil(minx / C.CELL - 1e-6).astype(jnp.int32) - ox, 1, Gw - 2)
     uy0 = jnp.clip(jnp.ceil(miny / C.CELL - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
     span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
-    overflow = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
+    wide = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
     vmask, vfeat = [], []
     for di in (0, 1):
         for dj in (0, 1):
@@ -368,9 +447,16 @@ def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W):
             inb = (px >= minx) & (px <= maxx) & (py >= miny) & (py <= maxy)
             vmask.append(inb & surf & ((v & 15) != 0))
             vfeat.append(jnp.stack([gx, gy, v]))
-    idx, ok, over = _compact(jnp.concatenate(vmask), K_VERTEX)
+    return jnp.concatenate(vmask), jnp.concatenate(vfeat, axis=1), wide
+
+
+def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell):
+    """`_resolve`'s arguments for candidates idx (K, B) of (C) (forces on the robot cell's
+    sides), with the cells `i` and validity."""
+    T = lat.terrain
+    xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     i = idx % (H * W)
-    gx, gy, vcode = _take_rows(jnp.concatenate(vfeat, axis=1), idx)
+    gx, gy, vcode = _take_rows(feats, idx)
     R, RV = record_cell(i)
     p = (xs[gx], ys[gy])
     ok = ok & _inside(p[0], p[1], R)
@@ -380,19 +466,15 @@ def _terrain_vertices(lat, minx, maxx, miny, maxy, surf, record_cell, H, W):
     pcode = ((vcode >> 4) & 15) << 4 | (vcode & 15) << 8
     zero = jnp.zeros_like(p[0])
     return dict(p=p, vp=(zero, zero), q=q, code=pcode, R=R, RV=RV, sides=_take(lat.side_code, i),
-                weight=jnp.where(ok, 1.0, 0.0), i=i, ok=ok, over=overflow | over)
+                weight=jnp.where(ok, 1.0, 0.0), i=i, ok=ok)
 
 
 @functools.lru_cache(maxsize=None)
 def _far_pairs(H, W):
-    """Unordered pairs of voxels that are not grid neighbours (instability test)."""
-    ii, jj = [], []
-    for a in range(H * W):
-        for b in range(a + 1, H * W):
-            if abs(a // W - b // W) > 1 or abs(a % W - b % W) > 1:
-                ii.append(a)
-                jj.append(b)
-    return np.asarray(ii), np.asarray(jj)
+    """(HW, HW) bool: the unordered pairs a < b of voxels that are not grid neighbours
+    (instability test)."""
+    a, b = np.arange(H * W)[:, None], np.arange(H * W)[None]
+    return (a < b) & ((np.abs(a // W - b // W) > 1) | (np.abs(a % W - b % W) > 1))
 
 
 # --------------------------------------------------------------------------- dynamics
@@ -518,11 +600,11 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
 
 
-def _substep(lat, carry, goals, H, W, stages=STAGES):
+def _substep(lat, carry, goals, H, W, stages=STAGES, near=None):
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     S, B = X.shape
     shape4 = (2, H + 1, W + 1, B)
-    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, stages)
+    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, stages, near)
     X4, Y4 = X.reshape(shape4), Y.reshape(shape4)
     VX4, VY4 = VX.reshape(shape4), VY.reshape(shape4)
     CFX, CFY = CFX.reshape(shape4), CFY.reshape(shape4)
@@ -555,7 +637,8 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(V[:, 0]), to_lat(V[:, 1])
     VTX, VTY = to_lat(VT[:, 0]), to_lat(VT[:, 1])
     carry = (X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
-    body = lambda c, _: (_substep(lat, c, goals, H, W, stages), None)
+    near = (X, Y, _self_near(lat, X, Y, H, W))
+    body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near), None)
     carry, _ = lax.scan(body, carry, None, length=n_sub)
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     Rp = P.shape[0]
