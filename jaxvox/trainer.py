@@ -5,6 +5,7 @@ folder's `training.npz` between updates and resumed from it."""
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -36,6 +37,20 @@ def controller_templates(cfg: EvolveConfig, body):
     layout = pol.body_layout(make(cfg.task, cfg.mode), body)
     params = pol.init_params(ppo.network(cfg.ppo_config()), jax.random.key(0), layout)
     return params, core.stats_init(int(layout.in_mask.shape[0]))
+
+
+def _fault_nan(bodies, robots, jnp):
+    """Fault injection for the tests: `JAXVOX_NAN_ROBOTS=id,...` gives those robots NaN rest
+    lengths on their actuated springs. evogym's step then reports every step unstable, as after
+    a NaN action, and a test checks that the run and the robot's batch mates are unaffected."""
+    ids = os.environ.get("JAXVOX_NAN_ROBOTS")
+    if not ids:
+        return bodies
+    want = {int(i) for i in ids.split(",")}
+    sel = np.array([r.id in want for r in robots])[:, None]
+    m = bodies.env.model
+    rest = jnp.where(sel & (m.act_count > 0), jnp.nan, m.rest)
+    return bodies.replace(env=bodies.env.replace(model=m.replace(rest=rest)))
 
 
 class Trainer:
@@ -78,7 +93,7 @@ class Trainer:
         cfg, n = self.cfg, len(robots)
         B = bucket(n, cfg.population)
         pad = robots + [robots[0]] * (B - n)
-        bodies = self.ppo.make_bodies(self.pcfg, [r.body for r in pad])
+        bodies = _fault_nan(self.ppo.make_bodies(self.pcfg, [r.body for r in pad]), pad, jnp)
         base = jax.random.fold_in(jax.random.key(cfg.seed), gen)
         keys = jnp.stack([jax.random.fold_in(base, r.id) for r in pad])
         init = stats = None

@@ -16,10 +16,10 @@ if str(_ROOT) not in sys.path:  # make `tests.reference` importable under plain 
 # before jax is imported, shares them between the xdist workers, later runs and the `python -m
 # jaxvox...` subprocesses the tests start. The key covers the program, compiler options and JAX
 # version, so a hit is the same executable. Set JAX_COMPILATION_CACHE_DIR="" to switch it off.
+# (No size limit: JAX needs the `filelock` package for one, and without it turns the cache off.)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path.home() / ".cache" / "jaxvox" / "xla-cache-tests"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 
 
 @pytest.fixture(scope="session")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -30,12 +31,15 @@ def xla_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("xla-cache")
 
 
-def evolve(args, cache, kill_at=None, check=True):
+def evolve(args, cache, kill_at=None, check=True, nan_robots=None):
     env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(cache))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)     # the suite's shared cache (conftest): the
     env.pop("JAXVOX_KILL_AT", None)                 # tests here count this run's own entries
+    env.pop("JAXVOX_NAN_ROBOTS", None)
     if kill_at:
         env["JAXVOX_KILL_AT"] = kill_at
+    if nan_robots:
+        env["JAXVOX_NAN_ROBOTS"] = nan_robots
     p = subprocess.run([sys.executable, "-m", "jaxvox.evolve", *args], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=1200)
     if check and p.returncode != 0:
@@ -154,6 +158,26 @@ def test_kill_and_resume_equals_uninterrupted(baseline_run, xla_cache, tmp_path)
             if "generation.json" in name or name == "config.json" or "gen_00" in name:
                 assert after[name] == data, name
     assert folder_files(out) == folder_files(ref)
+
+
+def test_a_nan_robot_leaves_its_run_and_batch_alone(baseline_run, xla_cache, tmp_path):
+    """Robot 1 of generation 0 goes unstable at every step (the trainer's fault injection:
+    NaN rest lengths on its actuated springs, what a NaN action does). The run finishes, the
+    robot's fitness is evogym's -3 of an episode ended by instability, its learning curve is
+    finite, and robots 0 and 2, trained in the same batch, are byte-identical to the clean run."""
+    ref, _ = baseline_run
+    out = tmp_path / "nan"
+    p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache, nan_robots="1")
+    assert "done: 5 robots trained" in p.stdout
+    bad = json.loads((out / "gen_00" / "id_01" / "info.json").read_text())
+    assert bad["fitness"] == -3.0, bad
+    curve = list(csv.reader((out / "gen_00" / "id_01" / "curve.csv").open()))
+    assert len(curve) > 1 and all(math.isfinite(float(v)) for row in curve[1:] for v in row if v)
+    mine, clean = folder_files(out), folder_files(ref)
+    for slot in ("id_00", "id_02"):
+        names = [k for k in clean if k.startswith(f"gen_00/{slot}/")]
+        assert names and all(mine[k] == clean[k] for k in names), slot
+    assert json.loads((ref / "gen_00" / "id_01" / "info.json").read_text())["fitness"] != -3.0
 
 
 def test_lamarck_crossover_run(tmp_path, xla_cache):

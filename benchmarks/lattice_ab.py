@@ -1,0 +1,98 @@
+"""Same-process A/B of fast mode's lattice engine against its version at another commit.
+
+    python benchmarks/lattice_ab.py --ref 468fc4b                  # Walker-v0, B = 64
+    python benchmarks/lattice_ab.py --ref HEAD~1 --task ObstacleTraverser-v1 --batch 256
+
+Builds a batch of sampled bodies, walks it 10 random-action env steps into a realistic contact
+state, then compiles one 30-substep env step of both engines (`sim/lattice.py` of this checkout
+and of `--ref`, loaded from git as a module of its own; both use this checkout's other sim
+modules) and times them interleaved. Prints lower + compile time, the largest position
+difference between the two, and the median time per batched env step. Only ratios mean
+anything on a shared machine.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+ROBOT_POS = {"Walker-v0": (1, 1), "ObstacleTraverser-v1": (2, 4), "UpStepper-v0": (1, 1)}
+
+
+def load_ref(commit: str):
+    src = subprocess.run(["git", "show", f"{commit}:sim/lattice.py"], cwd=ROOT, check=True,
+                         capture_output=True, text=True).stdout
+    src = src.replace("from . import", "from sim import").replace("from .lattice_build",
+                                                                  "from sim.lattice_build")
+    path = Path(tempfile.mkdtemp()) / "lattice_ref.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("lattice_ref", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--ref", required=True, help="git commit of the engine to compare with")
+    p.add_argument("--task", default="Walker-v0", choices=sorted(ROBOT_POS))
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--repeats", type=int, default=7)
+    a = p.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sim
+    from sim import constants as C
+    from sim import dynamics as D
+    from sim import lattice as new
+    from jaxvox.structure import sample_body
+
+    old = load_ref(a.ref)
+    rng = np.random.default_rng(0)
+    B = a.batch
+    models = [sim.build(a.task, sample_body(rng), ROBOT_POS[a.task]) for _ in range(min(B, 32))]
+    if models[0].lattice is None:
+        raise SystemExit(f"{a.task} is not on the lattice engine")
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
+    st = jax.vmap(sim.init)(batch)
+    step = jax.jit(jax.vmap(sim.step))
+    key = jax.random.key(0)
+    for _ in range(10):
+        key, k = jax.random.split(key)
+        act = jax.random.uniform(k, (B, batch.action_capacity), minval=0.6, maxval=1.6)
+        st, _ = step(batch, st, act)
+    goals = jax.vmap(D.actuator_goals)(batch, jnp.full((B, batch.action_capacity), 1.3))
+    progs = {}
+    for name, L in ((f"ref {a.ref}", old), ("this checkout", new)):
+        f = jax.jit(jax.vmap(lambda m, s, g, L=L: L.advance(m, s, g, C.SUBSTEPS)[0]))
+        t = time.perf_counter()
+        progs[name] = f.lower(batch, st, goals).compile()
+        print(f"{name}: lower + compile {time.perf_counter() - t:.1f} s", flush=True)
+        jax.block_until_ready(progs[name](batch, st, goals))
+    outs = [np.asarray(c(batch, st, goals)) for c in progs.values()]
+    print(f"largest |dpos| between the two after one env step: {np.abs(outs[0] - outs[1]).max():.3g} m")
+    times = {k: [] for k in progs}
+    for _ in range(a.repeats):
+        for k, c in progs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(c(batch, st, goals))
+            times[k].append(time.perf_counter() - t)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    for k, m in med.items():
+        print(f"{a.task} B={B} {k}: {m * 1e3:.1f} ms per batched env step, {B / m:.0f} env steps/s")
+    ref, mine = med.values()
+    print(f"speed-up: {ref / mine:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
