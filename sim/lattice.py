@@ -5,8 +5,8 @@
 `step` reads and writes `State` in evogym's point order; inside, a batch of bodies is a set of
 (..., B) arrays on the lattice of `lattice_build` and every spring, projection and corner test
 is a static slice of it. Under `jax.vmap` the batch axis is folded into that minor axis
-(`jax.custom_batching.custom_vmap`), also through nested vmaps. Contacts use per-env records
-compacted to fixed capacities (overflow flagged). The physics is evogym's (docs/engine.md);
+(`jax.custom_batching.custom_vmap`), also through nested vmaps. Contacts are per-env records
+resolved a few per pass until every env's are done. The physics is evogym's (docs/engine.md);
 only the summation order and tanh differ from exact mode.
 """
 from __future__ import annotations
