@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         X, Y = to_lat(state.pos[:, :Rp, 0]), to_lat(state.pos[:, :Rp, 1])
         has_main = (lat.point_code >> 8) != 0
         mask_p, _ = L._terrain_point_candidates(lat, X, Y, has_main)
-        box = L._boxes(lat, X, Y, H, W)
+        box = L._boxes(L._cell_corners(lat, X, H, W), L._cell_corners(lat, Y, H, W))
         surf = lat.surface.reshape(H * W, -1)
         mask_v, _, _ = L._terrain_vertex_candidates(lat, *box, surf, H, W)
         return mask_p.sum(0), mask_v.sum(0)

@@ -254,12 +254,15 @@ def _self_hits(lat, X, Y, box, surf, has_main, pad=0.0):
             & lat.not_corner & surf[None] & has_main[:, None] & lat.slot_mask[:, None])
 
 
-def _boxes(lat, X, Y, H, W):
-    """Bounding boxes (minx, maxx, miny, maxy), (HW, B) each, of the robot cells."""
-    B = X.shape[-1]
-    X4, Y4 = X.reshape(2, H + 1, W + 1, B), Y.reshape(2, H + 1, W + 1, B)
-    Cx = jnp.stack([a.reshape(H * W, B) for a in _corners(X4, lat.sel, H, W)])
-    Cy = jnp.stack([a.reshape(H * W, B) for a in _corners(Y4, lat.sel, H, W)])
+def _cell_corners(lat, A, H, W):
+    """Slot values A (S, B) -> the four corners of every robot cell, (4 TL TR BL BR, HW, B)."""
+    B = A.shape[-1]
+    return jnp.stack([a.reshape(H * W, B)
+                      for a in _corners(A.reshape(2, H + 1, W + 1, B), lat.sel, H, W)])
+
+
+def _boxes(Cx, Cy):
+    """Bounding boxes (minx, maxx, miny, maxy), (HW, B) each, of the robot cells' corners."""
     return Cx.min(axis=0), Cx.max(axis=0), Cy.min(axis=0), Cy.max(axis=0)
 
 
@@ -270,23 +273,16 @@ def _self_near(lat, X, Y, H, W):
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
-    return jnp.any(_self_hits(lat, X, Y, _boxes(lat, X, Y, H, W), surf, has_main, SELF_MARGIN))
+    box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
+    return jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
 
 
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
     `near`: (X, Y at the env step's start, `_self_near` then), to skip the dense (A) test."""
     S, B = X.shape
-    sel = lat.sel
-    X4, Y4 = X.reshape(2, H + 1, W + 1, B), Y.reshape(2, H + 1, W + 1, B)
-    cx, cy = _corners(X4, sel, H, W), _corners(Y4, sel, H, W)
-    cvx = _corners(VX.reshape(X4.shape), sel, H, W)
-    cvy = _corners(VY.reshape(X4.shape), sel, H, W)
-    flat = lambda a: a.reshape(H * W, B)
-    Cx, Cy = jnp.stack([flat(a) for a in cx]), jnp.stack([flat(a) for a in cy])    # (4, HW, B)
-    Cvx, Cvy = jnp.stack([flat(a) for a in cvx]), jnp.stack([flat(a) for a in cvy])
-    minx, maxx = Cx.min(axis=0), Cx.max(axis=0)                                       # (HW, B)
-    miny, maxy = Cy.min(axis=0), Cy.max(axis=0)
+    Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
+    minx, maxx, miny, maxy = _boxes(Cx, Cy)                                          # (HW, B)
     surf = lat.surface.reshape(H * W, B)
     code = lat.point_code
     has_main = (code >> 8) != 0                                                       # (S, B)
