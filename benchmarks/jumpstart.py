@@ -37,6 +37,7 @@ import argparse
 import csv
 import dataclasses
 import datetime as _dt
+import functools
 import json
 import os
 import platform
@@ -55,11 +56,14 @@ if str(ROOT) not in sys.path:
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)       # the simulator computes in float64
+
 import jaxvox  # noqa: E402
-from jaxvox import inherit, ppo, structure  # noqa: E402
-from jaxvox import policy as pol  # noqa: E402
-from jaxvox import ppo_core as core  # noqa: E402
-from jaxvox.wrappers import TimeLimit  # noqa: E402
+from jaxvox.codesign import inherit  # noqa: E402
+from jaxvox.codesign import structure  # noqa: E402
+from jaxvox.rl import ppo  # noqa: E402
+from jaxvox.rl import policy as pol  # noqa: E402
+from jaxvox.rl import ppo_core as core  # noqa: E402
 
 WALKER_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
                [3, 3, 0, 3, 3]]
@@ -103,25 +107,8 @@ def _load_parent(path, like):
 
 
 def make_evaluate(cfg: ppo.PPOConfig):
-    """Batched deterministic episode (raw return), statistics frozen: as ppo's evaluation."""
-    base = TimeLimit(jaxvox.make(cfg.task, cfg.mode), cfg.max_episode_steps)
-    T = base.max_episode_steps
-
-    def one(params, stats, ep, layout, key):
-        obs, st = base.reset(key, ep)
-
-        def step(c, _):
-            obs, st, ret, done = c
-            a = ppo.policy_actions(cfg, params, stats, ep, layout, obs).astype(ret.dtype)
-            obs2, st2, r, term, trunc, _ = base.step(key, st, a, ep)
-            keep = lambda new, old: jax.tree.map(lambda u, v: jnp.where(done, v, u), new, old)
-            obs2, st2 = keep((obs2, st2), (obs, st))
-            return (obs2, st2, ret + jnp.where(done, 0.0, r), done | term | trunc), None
-
-        c = (obs, st, jnp.zeros((), obs.dtype), jnp.zeros((), bool))
-        return jax.lax.scan(step, c, None, length=T)[0][2]
-
-    return jax.jit(jax.vmap(one))
+    """Batched deterministic episode (raw return), statistics frozen: ppo's own evaluation."""
+    return jax.jit(jax.vmap(functools.partial(ppo.evaluate, ppo.setup(cfg))))
 
 
 def main(argv=None):

@@ -106,7 +106,7 @@ def main(argv=None) -> int:
 
     import sim
     from sim import dynamics as D
-    from jaxvox.structure import sample_body
+    from jaxvox.codesign.structure import sample_body
 
     rng = np.random.default_rng(a.seed)
     models = [sim.build(a.task, sample_body(rng), ROBOT_POS[a.task]) for _ in range(64)]

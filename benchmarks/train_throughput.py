@@ -47,7 +47,7 @@ def _evogym_python() -> Path:
 
 def sample_bodies(n: int, seed: int) -> np.ndarray:
     """Bodies from jaxvox's port of evogym's sampler (same weights and validity rule)."""
-    from jaxvox import structure
+    from jaxvox.codesign import structure
     rng = np.random.default_rng(seed)
     seen: set = set()
     out = []
@@ -83,7 +83,7 @@ def _mesh(n_devices: int):
 
 def _train_program(cfg, bodies, n_devices=1):
     import jax
-    from jaxvox import ppo
+    from jaxvox.rl import ppo
     b = ppo.make_bodies(cfg, list(bodies))
     keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(0), i) for i in range(len(bodies))])
     t = time.perf_counter()
@@ -93,7 +93,7 @@ def _train_program(cfg, bodies, n_devices=1):
 
 def throughput(ns) -> dict:
     import jax
-    from jaxvox import ppo
+    from jaxvox.rl import ppo
     bodies = sample_bodies(ns.bodies, ns.seed)
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, eval_interval=10 ** 9)
     # evaluation points (update 0 and the last) add one episode per body where they run
@@ -133,11 +133,12 @@ def throughput(ns) -> dict:
 
 def curve(ns) -> dict:
     import jax
-    from jaxvox import ppo
-    from jaxvox import runfolder as rf
+    from jaxvox.rl import ppo
+    from jaxvox.codesign import runfolder as rf
+    from jaxvox.rl.pieces import Pieces
     bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates)
-    pieces = ppo.Pieces(cfg, _mesh(max(ns.device_counts)))
+    pieces = Pieces(cfg, _mesh(max(ns.device_counts)))
     # every (seed, body) in one batch: body i of seed s gets key fold_in(key(s), i), the key
     # train(key(s), bodies) would give it, so the batch changes nothing but the wall time
     nb, n = len(bodies), len(bodies) * ns.seeds
@@ -264,6 +265,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_num_cpu_devices", max(ns.device_counts))
     except RuntimeError:
         pass
+    jax.config.update("jax_enable_x64", True)       # the simulator computes in float64
     if ns.bodies is None:
         ns.bodies = 25 if ns.what == "throughput" else 3
     if ns.updates is None:

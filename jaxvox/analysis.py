@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import runfolder as rf
-from .runfolder import RunFolderError
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign.runfolder import RunFolderError
 
 #: the paper's claims (abstract, section 5); fewer robots to reach the baseline's best
 PAPER_REDUCTION = {"lamarck": 42.0, "lamarck-cx": 37.0}
@@ -327,7 +327,7 @@ def expand(paths) -> list[Path]:
 # ---------------------------------------------------------------------------------------------
 
 
-def _fmt(v, digits=4) -> str:
+def fmt(v, digits=4) -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
@@ -337,7 +337,7 @@ def _fmt(v, digits=4) -> str:
 
 def md_table(header, rows) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
+    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 

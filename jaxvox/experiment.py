@@ -35,8 +35,11 @@ import sys
 import time
 from pathlib import Path
 
-from . import runfolder as rf
-from .runfolder import RunFolderError
+from jaxvox import analysis, evolve
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign.config import PAPER_BUDGETS, ConfigError, EvolveConfig
+from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.envs.tasks import TASK_NAMES
 
 MANIFEST = "experiment.json"
 LOG = "experiment.log"
@@ -98,7 +101,6 @@ class Protocol:
 
 
 def _paper_budgets():
-    from .evolve import PAPER_BUDGETS
     return tuple(sorted((t, PAPER_BUDGETS[t]) for t in PAPER_TASKS))
 
 
@@ -193,14 +195,12 @@ def grid(p: Protocol, arms) -> list[RunSpec]:
 
 def config_of(spec: RunSpec):
     """The EvolveConfig evolve's own command line makes of the run's arguments."""
-    from . import evolve
     cfg = evolve.config_from_args(evolve.parser().parse_args(list(spec.evolve_args)))
     cfg.validate()
     return cfg
 
 
 def saved_config(run: Path):
-    from .evolve import EvolveConfig
     path = Path(run) / rf.CONFIG
     return EvolveConfig.from_json(rf.read_json(path), path)
 
@@ -338,7 +338,6 @@ class _Tee:
 def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,
                    progress: bool = True, analyse: bool = True) -> int:
     """Run every unfinished run of manifest `m` in folder `exp`; 0 when all are done."""
-    from . import evolve
     exp = Path(exp)
     _close_killed_sessions(m, exp)
     rf.write_json(exp / MANIFEST, m)
@@ -397,7 +396,6 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
               f"robot-updates left take {left * per / 3600:.1f} h")
     print(f"all {len(specs)} runs finished")
     if analyse:
-        from . import analysis
         try:
             res = analysis.analyse([exp / s.folder for s in specs], exp / "analysis")
         except ImportError as e:                 # matplotlib is optional for headless use
@@ -461,7 +459,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .evolve import ConfigError
     argv = list(sys.argv[1:] if argv is None else argv)
     ns = parser().parse_args(argv)
     try:
@@ -474,7 +471,6 @@ def main(argv=None) -> int:
             p = customise(PROTOCOLS[ns.protocol], ns.tasks, ns.seeds, ns.population,
                           ns.budget, ns.ppo_updates, ns.eval_interval)
             arms = ns.arms or list(ARMS)
-            from .tasks import TASK_NAMES
             bad = [t for t in p.tasks if t not in TASK_NAMES]
             if bad:
                 print(f"error: unknown task(s) {', '.join(bad)}", file=sys.stderr)

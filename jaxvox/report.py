@@ -27,8 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import runfolder as rf
-from .runfolder import RunFolderError
+from jaxvox import analysis as an
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.envs.draw import COLORS
+from jaxvox.experiment import read_manifest, wall_s
+from jaxvox.viz import plot, replay
 
 _NAMES = {0: "empty", 1: "rigid", 2: "soft", 3: "horizontal actuator", 4: "vertical actuator",
           5: "fixed"}
@@ -74,8 +78,7 @@ def img(data: bytes, mime: str, alt: str, id_: str | None = None, width=None) ->
 
 
 def body_svg(body, cell: int = 10) -> str:
-    """The 5x5 body as an inline SVG grid, one square per voxel, in jaxvox.render's colours."""
-    from .render import COLORS
+    """The 5x5 body as an inline SVG grid, one square per voxel, in jaxvox.envs.draw's colours."""
     body = np.asarray(body)
     H, W = body.shape
     rects = []
@@ -152,7 +155,6 @@ def gif_bytes(run: Path, key: tuple[int, int], best: tuple[int, int] | None, ren
         return path.read_bytes()
     if not render:
         return None
-    from . import replay
     try:
         replay.robot_gif(run, g, slot, path)
     except (RunFolderError, ImportError) as e:
@@ -165,7 +167,6 @@ def gif_bytes(run: Path, key: tuple[int, int], best: tuple[int, int] | None, ren
 def run_section(run: Path, n_gifs: int = 3, prefix: str = "", render: bool = True,
                 first: bool = True, log=print) -> str:
     """The HTML of one run (config, fitness plot, best robots, lineage, robot table)."""
-    from . import plot
     run = Path(run)
     cfg, recs, robots = load_robots(run)
     order = ranked(robots)
@@ -241,8 +242,7 @@ def run_section(run: Path, n_gifs: int = 3, prefix: str = "", render: bool = Tru
 
 
 def _png(fig) -> bytes:
-    from .analysis import png_bytes
-    return png_bytes(fig)
+    return an.png_bytes(fig)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -251,8 +251,6 @@ def _png(fig) -> bytes:
 
 
 def experiment_sections(exp: Path, n_gifs: int, render: bool, log=print) -> str:
-    from . import analysis as an
-    from .experiment import read_manifest, wall_s
     exp = Path(exp)
     m = read_manifest(exp)
     p = m["protocol"]
@@ -304,10 +302,9 @@ def experiment_sections(exp: Path, n_gifs: int, render: bool, log=print) -> str:
 
 
 def html_table(header, rows, id_=None) -> str:
-    from .analysis import _fmt
     a = f' id="{esc(id_)}"' if id_ else ""
     h = "".join(f"<th>{esc(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{esc(_fmt(v))}</td>" for v in r) + "</tr>"
+    body = "".join("<tr>" + "".join(f"<td>{esc(an.fmt(v))}</td>" for v in r) + "</tr>"
                    for r in rows)
     return f"<table{a}><tr>{h}</tr>{body}</table>"
 

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 import sim
+from sim import check as C
 
 BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]])
 START = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "BidirectionalWalker-v0": (33, 1),
@@ -20,7 +21,6 @@ START = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "BidirectionalWalker-v0
 
 
 def check(argv):
-    from . import check as C
     ap = argparse.ArgumentParser(prog="python -m sim check", description=C.__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mode", default="both", choices=("both",) + sim.MODES)
@@ -30,6 +30,7 @@ def check(argv):
 
 
 def main(argv=None):
+    sim.enable_x64()
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["check"]:
         return check(argv[1:])

@@ -1,6 +1,7 @@
 """Body + world -> padded `Model` (host side, NumPy, once per body)."""
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax.numpy as jnp
@@ -13,6 +14,7 @@ from .mesh import build_mesh
 from .lattice_build import Lattice, robot_lattice, terrain_grid
 from .types import FastBlock, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
+from .x64 import require_x64
 
 MAX_INCIDENCE = 8
 SELF_RADIUS = 3          # cells: anchored objects only collide with themselves this close
@@ -121,22 +123,29 @@ def _lattice(world, objs, meshes, robot_size, rp_cap):
     return Lattice(slot_of_point=jnp.asarray(slot_of, jnp.int32), terrain=grid, **arrays)
 
 
-def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
-    """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """A world's objects with one body placed in it, laid out as in `build`'s Model."""
+    world: World
+    objects: tuple             # WorldObject per object in load order, the robot first
+    meshes: tuple              # its mesh per object (point indices local to the object)
+    point_offset: tuple        # index of each object's first point in the padded Model
+    edge_offset: tuple         # index of each object's first edge
+    n_points: int              # points in the padded Model (the robot's capacity included)
+    n_edges: int
 
-    `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
-    always give Models of identical shapes, dtypes and static fields.
-    """
+
+def place(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Placement:
+    """`body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world` (a shipped world
+    name or a `World`), with every object's mesh and offsets in the padded Model: the robot
+    block first (padded to its capacity), then the other objects in load order."""
     if isinstance(world, str):
         world = _world(world)
     objs = _objects(world, body, robot_pos, connections, tuple(robot_size))
     if objs[0].name != "robot" or any(o.has_actuator for o in objs[1:]):
         raise ValueError("only the robot may contain actuator voxels")
-    rh, rw = robot_size
     rp_cap, re_cap = robot_capacities(robot_size)
-    rc_cap = rh * rw
-
-    meshes, trees, p_off, e_off = [], [], [], []
+    meshes, p_off, e_off = [], [], []
     n_p, n_e = rp_cap, re_cap
     for k, o in enumerate(objs):
         if k == 0:
@@ -153,7 +162,27 @@ def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
             n_p += len(m.points)
             n_e += len(m.edge_a)
         meshes.append(m)
-        trees.append(build_tree(m) if k == 0 else _terrain_tree(world, o, m))
+    return Placement(world=world, objects=tuple(objs), meshes=tuple(meshes),
+                     point_offset=tuple(p_off), edge_offset=tuple(e_off), n_points=n_p,
+                     n_edges=n_e)
+
+
+def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
+    """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
+
+    `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
+    always give Models of identical shapes, dtypes and static fields.
+    """
+    require_x64()
+    pl = place(world, body, robot_pos, connections, robot_size)
+    world, objs = pl.world, list(pl.objects)
+    meshes, p_off, e_off = list(pl.meshes), list(pl.point_offset), list(pl.edge_offset)
+    rh, rw = robot_size
+    rp_cap, re_cap = robot_capacities(robot_size)
+    rc_cap = rh * rw
+    trees = [build_tree(m) if k == 0 else _terrain_tree(world, o, m)
+             for k, (o, m) in enumerate(zip(objs, meshes))]
+    n_p, n_e = pl.n_points, pl.n_edges
     N, E = n_p, n_e
 
     pos0 = np.zeros((N, 2))

@@ -18,6 +18,7 @@ from importlib import resources
 
 import jax
 import jax.numpy as jnp
+import jaxlib
 import numpy as np
 
 from . import trajectory
@@ -119,7 +120,6 @@ def _cpu_name() -> str:
 
 
 def environment() -> list[str]:
-    import jaxlib
     lines = [f"JAX {jax.__version__} (jaxlib {jaxlib.__version__}), {platform.machine()}, "
              f"{_cpu_name()}, Python {platform.python_version()}"]
     if jax.__version__ not in TESTED_JAX:

@@ -14,6 +14,7 @@ from importlib import resources
 import numpy as np
 
 from .constants import EMPTY, FIXED, H_ACT, V_ACT
+from .mesh import build_mesh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,5 +254,4 @@ __all__ = ["WorldObject", "World", "world_names", "load_world", "catcher_world",
 
 def object_points(obj: WorldObject) -> np.ndarray:
     """(n, 2) initial point positions (metres) of `obj` in the simulator's point order."""
-    from .mesh import build_mesh
     return np.asarray(build_mesh(obj.structure, obj.connections, obj.pos, 0, 0).points)

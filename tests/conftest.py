@@ -4,7 +4,12 @@ import types
 from functools import partial
 from pathlib import Path
 
+import jax
 import pytest
+
+# the simulator computes in float64 (`import sim` leaves JAX's settings alone; sim.build
+# refuses 32-bit mode): on for every test, before any array is created
+jax.config.update("jax_enable_x64", True)
 
 _ROOT = Path(__file__).resolve().parent.parent
 if str(_ROOT) not in sys.path:  # make `tests.reference` importable under plain `pytest` too

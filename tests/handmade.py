@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxvox import runfolder as rf
-from jaxvox import structure as S
-from jaxvox.evolve import EvolveConfig
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign import structure as S
+from jaxvox.codesign.config import EvolveConfig
 
 JUMP_INHERITED = 0.5
 JUMP_FRESH = 2.0
@@ -99,7 +99,7 @@ def make_run(path, best, *, task="Carrier-v0", method="baseline", crossover_rate
 def _fresh_controller(cfg, body, g, slot) -> bytes:
     import jax
 
-    from jaxvox.trainer import controller_templates
+    from jaxvox.codesign.trainer import controller_templates
     params, stats = controller_templates(cfg, body)
     return rf.controller_bytes(jax.device_get(params), jax.device_get(stats))
 

@@ -35,7 +35,7 @@ import pytest
 
 import jaxvox
 import sim
-from jaxvox import gym_env
+from jaxvox.envs import gym_env
 from sim import stability
 from tests.reference import cases as C
 

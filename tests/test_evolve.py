@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxvox import structure as S
+from jaxvox.codesign import structure as S
 
 TINY = ["--task", "Walker-v0", "--population", "3", "--budget", "5", "--ppo-updates", "3",
         "--ppo-envs", "2", "--ppo-steps", "16", "--episode-steps", "20", "--eval-interval", "2",

@@ -21,8 +21,8 @@ import pytest
 from handmade import curve_rows
 from jaxvox import evolve
 from jaxvox import experiment as ex
-from jaxvox import runfolder as rf
-from jaxvox import structure as S
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign import structure as S
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from jaxvox import structure as S
-from jaxvox.evolve import EvolveConfig, Robot, elites, make_child
-from jaxvox.trainer import bucket
+from jaxvox.codesign import structure as S
+from jaxvox.codesign.config import EvolveConfig
+from jaxvox.codesign.population import Robot, elites, make_child
+from jaxvox.codesign.trainer import bucket
 
 
 def _robot(slot, fitness, seed=None):

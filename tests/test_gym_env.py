@@ -1,4 +1,4 @@
-"""The gymnasium front ends (jaxvox.gym_env, jaxvox.render) against evogym 2.0.0's own envs.
+"""The gymnasium front ends (jaxvox.envs.gym_env, jaxvox.envs.draw) against evogym 2.0.0's own envs.
 
 * `import jaxvox` registers `jaxvox/<Task>`; spaces and `max_episode_steps` equal those of
   evogym's `gym.make(task, body=...)` (read from the real evogym in its side venv).
@@ -22,7 +22,8 @@ import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import jaxvox
-from jaxvox import gym_env, render
+from jaxvox.envs import gym_env
+from jaxvox.envs import draw as render
 from tests.reference import cases as C
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning"),
@@ -205,8 +206,8 @@ def test_render_rgb_array():
 
 def test_import_is_lazy():
     code = ("import sys, jaxvox, gymnasium; assert 'jaxvox/Pusher-v0' in gymnasium.registry; "
-            "bad = [m for m in ('matplotlib', 'PIL', 'jaxvox.render') if m in sys.modules]; "
-            "assert not bad, bad")
+            "bad = [m for m in ('matplotlib', 'PIL', 'jaxvox.viz', 'jaxvox.rl') "
+            "if m in sys.modules]; assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert proc.returncode == 0, proc.stderr[-2000:]

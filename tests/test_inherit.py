@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 import jaxvox
-from jaxvox import inherit, structure
-from jaxvox import policy as pol
-from jaxvox import ppo_core as core
+from jaxvox.codesign import inherit
+from jaxvox.codesign import structure
+from jaxvox.rl import policy as pol
+from jaxvox.rl import ppo_core as core
 
 WALK = "Walker-v0"
 S, A = pol.N_POINT_SLOTS, pol.N_ACTION_SLOTS

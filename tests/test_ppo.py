@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import jaxvox
-from jaxvox import policy as pol
-from jaxvox import ppo
+from jaxvox.rl import policy as pol
+from jaxvox.rl import ppo
 
 WALKER_BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
                         [3, 3, 0, 3, 3]])
@@ -252,7 +252,7 @@ def test_pieces_equal_one_program(tiny_train):
     keys = jax.random.split(jax.random.key(3), 2)
     bodies = ppo.make_bodies(TINY, [WALKER_BODY, SMALL_BODY])
     want = tiny_train(keys, bodies)
-    pieces = ppo.Pieces(TINY)
+    pieces = Pieces(TINY)
     ck = pieces.advance(pieces.begin(keys, bodies), bodies, 1)
     arrays = pieces.to_arrays(ck)
     assert all(isinstance(a, np.ndarray) and a.dtype != object for a in arrays.values())

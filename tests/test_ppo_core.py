@@ -16,7 +16,7 @@ import numpy as np
 import optax
 import pytest
 
-from jaxvox import ppo_core as pc
+from jaxvox.rl import ppo_core as pc
 
 DTYPES = [jnp.float32, jnp.float64]
 

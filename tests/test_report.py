@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from handmade import fake_gif, make_run
-from jaxvox import render
+from jaxvox.envs import draw as render
 from jaxvox import report as rp
 
 GIF_COLOR = (0, 200, 0)        # the stand-in GIFs' colour: not a voxel colour, not matplotlib's

@@ -15,7 +15,8 @@ SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     import sim
     from sim import shard
-    from jaxvox.structure import sample_body
+    sim.enable_x64()
+    from jaxvox.codesign.structure import sample_body
     assert len(jax.devices()) == 4, jax.devices()
     rng = np.random.default_rng(3)
     models = [sim.build("Walker-v0", sample_body(rng), (1, 1)) for _ in range(6)]
@@ -57,9 +58,10 @@ def test_sharded_step_matches_vmap():
 PPO_SCRIPT = textwrap.dedent("""
     import jax
     jax.config.update("jax_num_cpu_devices", 2)
+    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp, numpy as np
-    from jaxvox import ppo
-    from jaxvox.structure import sample_body
+    from jaxvox.rl import ppo
+    from jaxvox.codesign.structure import sample_body
     from sim import shard
     devs = shard.host_devices(2)
     assert len(devs) == 2, devs
@@ -110,7 +112,7 @@ def test_chunked_vmap_is_bit_identical():
     import numpy as np
 
     import sim
-    from jaxvox.structure import sample_body
+    from jaxvox.codesign.structure import sample_body
     from sim import shard
     rng = np.random.default_rng(4)
     models = [sim.build("Walker-v0", sample_body(rng), (1, 1)) for _ in range(6)]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxvox import structure as S
+from jaxvox.codesign import structure as S
 
 
 def grid(*rows: str) -> np.ndarray:

@@ -20,7 +20,7 @@ from jax import lax
 
 import jaxvox
 import sim
-from jaxvox.tasks import common as cm
+from jaxvox.envs.tasks import common as cm
 from tests.reference import cases as C
 
 TASKS = list(C.PAPER_TASKS)

@@ -27,9 +27,9 @@ from flax import struct
 
 import sim
 
-from . import tasks as T
-from .tasks.base import Ctx
-from .tasks.common import VOXEL, Consts
+from jaxvox.envs import tasks as T
+from jaxvox.envs.tasks.base import Ctx
+from jaxvox.envs.tasks.common import VOXEL, Consts
 
 ROBOT_SIZE = (5, 5)
 

@@ -55,9 +55,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import policy as pol
-from . import structure
-from . import tasks as T
+from jaxvox.rl import policy as pol
+from jaxvox.codesign import structure
+from jaxvox.envs import tasks as T
 
 FRESH, PARENT1, PARENT2 = -1, 0, 1
 KIND_FRESH, KIND_MUTATION, KIND_CROSSOVER = 0, 1, 2

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import ppo_core
+from jaxvox.rl import ppo_core
 
 GRID = (5, 5)                       # robot bounding box of the paper
 N_VERTEX = (GRID[0] + 1) * (GRID[1] + 1)

@@ -29,7 +29,7 @@ Step and reset are jitted once per (task, mode) and kept in a module-level cache
 has the same padded shapes, so it never recompiles (`TRACE_COUNTS` counts the traces).
 
 `render_mode="rgb_array"`: `render()` returns an (H, W, 3) uint8 image drawn by
-`jaxvox.render` with NumPy (`render_options`: `width`, `height`, `view_width`, `outline`).
+`jaxvox.envs.draw` with NumPy (`render_options`: `width`, `height`, `view_width`, `outline`).
 
 `JaxvoxVectorEnv` steps all its envs (several bodies, or copies of one) in one vmapped, jitted
 call, with gymnasium's `TimeLimit` per env and autoreset (`AutoresetMode.NEXT_STEP`, as
@@ -51,9 +51,9 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 import sim
-
-from . import tasks as _tasks
-from .env import make, stack_params
+from jaxvox.envs import draw
+from jaxvox.envs import tasks as _tasks
+from jaxvox.envs.env import make, stack_params
 
 ACTION_LOW, ACTION_HIGH = 0.6, 1.6       # evogym's action bounds (it clips to them)
 OBS_LOW, OBS_HIGH = -100.0, 100.0        # evogym's observation_space bounds
@@ -162,6 +162,7 @@ class JaxvoxEnv(gymnasium.Env):
     def __init__(self, task: str = "Walker-v0", body=None, connections=None,
                  render_mode: str | None = None, render_options: dict | None = None,
                  mode: str = "fast", goals=None):
+        sim.enable_x64()                           # a gymnasium entry point: evogym's float64
         if body is None:
             raise ValueError("body is required: an (h, w) voxel matrix, h, w <= 5")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -212,11 +213,10 @@ class JaxvoxEnv(gymnasium.Env):
             gymnasium.logger.warn("render() called without a render_mode "
                                   "(gymnasium.make(..., render_mode='rgb_array'))")
             return None
-        from . import render as R
         if self._layout is None:
-            self._layout = R.layout(self.task_name, self.body, self.connections)
+            self._layout = draw.layout(self.task_name, self.body, self.connections)
         pos = (self.params.model.pos0 if self.state is None else self.state.sim.snap_pos)
-        return R.render_frame(self._layout, np.asarray(pos), **self.render_options)
+        return draw.render_frame(self._layout, np.asarray(pos), **self.render_options)
 
 
 class JaxvoxVectorEnv(VectorEnv):
@@ -234,6 +234,7 @@ class JaxvoxVectorEnv(VectorEnv):
                  mode: str = "fast", autoreset_mode=AutoresetMode.NEXT_STEP,
                  padded: bool = False, render_mode: str | None = None,
                  render_options: dict | None = None, goals=None):
+        sim.enable_x64()                           # a gymnasium entry point: evogym's float64
         if (body is None) == (bodies is None):
             raise ValueError("give exactly one of body (copied num_envs times) or bodies")
         if bodies is None:
@@ -347,13 +348,12 @@ class JaxvoxVectorEnv(VectorEnv):
         """A tuple of (H, W, 3) uint8 images, one per env (None without a render_mode)."""
         if self.render_mode is None:
             return None
-        from . import render as R
         if self._layouts is None:
-            self._layouts = [R.layout(self.task_name, b, c)
+            self._layouts = [draw.layout(self.task_name, b, c)
                              for b, c in zip(self.bodies, self.connections)]
         pos = np.asarray(self.params.model.pos0 if self.state is None
                          else self.state.sim.snap_pos)
-        return tuple(R.render_frame(lay, p, **self.render_options)
+        return tuple(draw.render_frame(lay, p, **self.render_options)
                      for lay, p in zip(self._layouts, pos))
 
 
@@ -363,8 +363,8 @@ def register_envs() -> list[str]:
     for name in _tasks.TASK_NAMES:
         env_id = ID_PREFIX + name
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point="jaxvox.gym_env:JaxvoxEnv",
-                               vector_entry_point="jaxvox.gym_env:JaxvoxVectorEnv",
+            gymnasium.register(id=env_id, entry_point="jaxvox.envs.gym_env:JaxvoxEnv",
+                               vector_entry_point="jaxvox.envs.gym_env:JaxvoxVectorEnv",
                                max_episode_steps=_tasks.get(name).max_episode_steps,
                                kwargs={"task": name})
         ids.append(env_id)

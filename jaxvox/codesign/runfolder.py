@@ -23,6 +23,7 @@ import csv
 import io
 import json
 import os
+import signal
 import tempfile
 import zipfile
 from pathlib import Path
@@ -217,7 +218,6 @@ def fault(point: str) -> None:
     """Fault injection for the resume tests: `JAXVOX_KILL_AT=point` makes the process kill
     itself with SIGKILL (as `kill -9` would) when it reaches `point`."""
     if os.environ.get("JAXVOX_KILL_AT") == point:
-        import signal
         os.kill(os.getpid(), signal.SIGKILL)
 
 

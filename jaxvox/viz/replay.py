@@ -5,20 +5,30 @@
     replay.best_gif(run, run / "best.gif")           # the run's fittest trained robot
 
 The episode is the evaluation episode of training (Gaussian mean action, the robot's saved
-observation statistics, the task's time limit), rendered with `jaxvox.render` (NumPy only,
-no OpenGL); GIFs are written with Pillow.
+observation statistics, the task's time limit), rendered with `jaxvox.envs.draw` (NumPy
+only, no OpenGL); GIFs are written with Pillow. `python -m jaxvox.render` is `main`.
 """
 from __future__ import annotations
 
+import argparse
 import functools
 import io
 import math
+import sys
 from pathlib import Path
 
+import jax
 import numpy as np
+from PIL import Image
 
-from . import runfolder as rf
-from .runfolder import RunFolderError
+import sim
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign.config import EvolveConfig
+from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.codesign.trainer import controller_templates
+from jaxvox.envs import draw
+from jaxvox.rl import policy as pol
+from jaxvox.rl import ppo
 
 
 def best_robot(run: Path) -> tuple[int, int]:
@@ -37,43 +47,14 @@ def best_robot(run: Path) -> tuple[int, int]:
 
 
 @functools.lru_cache(maxsize=8)
-def _episode_fn(task: str, mode: str, episode_steps: int | None):
-    import jax
-    import jax.numpy as jnp
-
-    from . import ppo
-    from .env import make
-    from .wrappers import TimeLimit
-    cfg = ppo.PPOConfig(task=task, mode=mode)
-    env = TimeLimit(make(task, mode), episode_steps)
-
-    def episode(params, stats, ep, layout, key):
-        obs, st = env.reset(key, ep)
-
-        def step(c, _):
-            obs, st, done, ret = c
-            a = ppo.policy_actions(cfg, params, stats, ep, layout, obs).astype(ret.dtype)
-            obs2, st2, r, term, trunc, _ = env.step(key, st, a, ep)
-            keep = lambda new, old: jax.tree.map(lambda u, v: jnp.where(done, v, u), new, old)
-            c2 = (keep(obs2, obs), keep(st2, st), done | term | trunc,
-                  ret + jnp.where(done, 0.0, r))
-            return c2, (st.env_state.sim.snap_pos, done)
-
-        c0 = (obs, st, jnp.zeros((), bool), jnp.zeros((), obs.dtype))
-        (_, _, _, ret), (pos, done) = jax.lax.scan(step, c0, None,
-                                                   length=env.max_episode_steps)
-        return pos, done, ret
-
-    return env, jax.jit(episode)
+def _episode_program(cfg: EvolveConfig):
+    """The PPO setup of a run's training and its jitted recorded evaluation episode."""
+    su = ppo.setup(cfg.ppo_config())
+    return su, jax.jit(functools.partial(ppo.evaluate_episode, su))
 
 
 def robot_episode(run: Path, gen: int, slot: int):
     """(positions (T, n_points, 2) metres, episode return, task, body) of a saved robot."""
-    import jax
-
-    from . import policy as pol
-    from .evolve import EvolveConfig
-    from .trainer import controller_templates
     run = Path(run)
     cfg = EvolveConfig.from_json(rf.read_json(run / rf.CONFIG), run / rf.CONFIG)
     info = rf.load_robot_info(run, gen, slot)
@@ -81,9 +62,9 @@ def robot_episode(run: Path, gen: int, slot: int):
         raise RunFolderError(f"robot gen {gen} id {slot} of {run} was never trained")
     body = np.asarray(info["body"], np.int64)
     params, stats = rf.load_controller(run, gen, slot, *controller_templates(cfg, body))
-    env, fn = _episode_fn(cfg.task, cfg.mode, cfg.episode_steps)
-    ep = env.params(body)
-    layout = pol.body_layout(env, body)
+    su, fn = _episode_program(cfg)
+    ep = su.eval_env.params(body)
+    layout = pol.body_layout(su.eval_env, body)
     pos, done, ret = jax.device_get(fn(params, stats, ep, layout, jax.random.key(0)))
     T = int(np.argmax(done)) if done.any() else len(done)
     return pos[:max(T, 1)], float(ret), cfg.task, body
@@ -91,15 +72,13 @@ def robot_episode(run: Path, gen: int, slot: int):
 
 def frames(task: str, body, positions, every: int = 4, width: int = 384,
            height: int = 192) -> list[np.ndarray]:
-    from . import render
-    lay = render.layout(task, body)
-    return [render.render_frame(lay, p, width=width, height=height)
+    lay = draw.layout(task, body)
+    return [draw.render_frame(lay, p, width=width, height=height)
             for p in positions[::every]]
 
 
 def write_gif(images: list[np.ndarray], path: Path, fps: float = 25.0) -> None:
     """Write frames to `path` as a looping GIF, atomically."""
-    from PIL import Image
     if not images:
         raise ValueError("no frames to write")
     pil = [Image.fromarray(np.asarray(im, np.uint8)) for im in images]
@@ -121,4 +100,34 @@ def best_gif(run: Path, path: Path, every: int = 4) -> tuple[int, int]:
     return g, slot
 
 
-__all__ = ["best_robot", "robot_episode", "frames", "write_gif", "robot_gif", "best_gif"]
+def main(argv=None) -> int:
+    """`python -m jaxvox.render RUN [--robot GEN/ID] [--out FILE.gif]`."""
+    sim.enable_x64()
+    p = argparse.ArgumentParser(prog="python -m jaxvox.render",
+                                description="Render a trained robot of a run folder as a GIF "
+                                            "(one deterministic episode, no OpenGL).")
+    p.add_argument("run", help="run folder of python -m jaxvox.evolve")
+    p.add_argument("--robot", default=None, metavar="GEN/ID",
+                   help="e.g. 3/12 for gen_03/id_12 (default: the fittest robot)")
+    p.add_argument("--out", default=None, help="GIF path (default RUN/gen_GG-id_II.gif)")
+    p.add_argument("--every", type=int, default=4, help="draw every N-th env step")
+    ns = p.parse_args(argv)
+    run = Path(ns.run)
+    try:
+        if ns.robot is None:
+            gen, slot = best_robot(run)
+        else:
+            try:
+                gen, slot = (int(x) for x in ns.robot.split("/"))
+            except ValueError:
+                p.error(f"--robot must be GEN/ID, e.g. 3/12, got {ns.robot!r}")
+        out = Path(ns.out) if ns.out else run / f"gen_{gen:02d}-id_{slot:02d}.gif"
+        ret = robot_gif(run, gen, slot, out, every=ns.every)
+    except RunFolderError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} (robot gen {gen} id {slot}, episode return {ret:.4f})")
+    return 0
+
+
+__all__ = ["main", "best_robot", "robot_episode", "frames", "write_gif", "robot_gif", "best_gif"]

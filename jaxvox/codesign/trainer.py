@@ -1,21 +1,33 @@
 """Training a generation of a co-design run: all its new robots in one batched PPO training
-(`jaxvox.ppo.Pieces`, one update per jitted call), their controllers inherited from the
-previous generation under `--method lamarck` (`jaxvox.inherit`), checkpointed to the run
-folder's `training.npz` between updates and resumed from it."""
+(`jaxvox.rl.pieces.Pieces`, one update per jitted call), their controllers inherited from the
+previous generation under `--method lamarck` (`jaxvox.codesign.inherit`), checkpointed to the
+run folder's `training.npz` between updates and resumed from it.
+
+    trainer = Trainer(cfg)
+    curves = trainer.run(robots, parents_pop, rng, gen, ckpt)   # fills robots' fitness, params
+"""
 from __future__ import annotations
 
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from . import runfolder as rf
-from .runfolder import RunFolderError
-
-if TYPE_CHECKING:
-    from .evolve import EvolveConfig, Robot
+import sim.shard
+from jaxvox.codesign import inherit
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign.config import EvolveConfig
+from jaxvox.codesign.population import Robot
+from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.envs.env import make
+from jaxvox.rl import policy as pol
+from jaxvox.rl import ppo
+from jaxvox.rl import ppo_core as core
+from jaxvox.rl.pieces import Pieces
 
 
 def bucket(n: int, population: int) -> int:
@@ -27,41 +39,28 @@ def bucket(n: int, population: int) -> int:
 
 def controller_templates(cfg: EvolveConfig, body):
     """Fresh (params, obs_stats) of `body`: the structure a controller file restores into."""
-    import jax
-
-    from . import policy as pol
-    from . import ppo
-    from . import ppo_core as core
-    from .env import make
     layout = pol.body_layout(make(cfg.task, cfg.mode), body)
     params = pol.init_params(ppo.network(cfg.ppo_config()), jax.random.key(0), layout)
     return params, core.stats_init(int(layout.in_mask.shape[0]))
 
 
 class Trainer:
-    """Trains batches of robots of one run, one PPO update per jitted call (`ppo.Pieces`: its
+    """Trains batches of robots of one run, one PPO update per jitted call (`Pieces`: its
     init / update / finish programs compile once per batch size)."""
 
     def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
                  devices: int | None = None, checkpoint_s: float = 600.0):
-        import jax
-
-        from sim import shard
-
-        from . import ppo
-        from . import policy as pol
         self.cfg = cfg
         self.pcfg = cfg.ppo_config()
         self.on_update = on_update
         self.checkpoint_s = checkpoint_s
-        self.ppo, self.pol, self.jax = ppo, pol, jax
         self.net = ppo.network(self.pcfg)
-        devs = shard.host_devices(devices)
+        devs = sim.shard.host_devices(devices)
         self.n_devices = len(devs)
-        mesh = shard.batch_mesh(devs) if len(devs) > 1 else None
+        mesh = sim.shard.batch_mesh(devs) if len(devs) > 1 else None
         # one update per jitted piece: progress from the host (no callbacks in the programs,
         # so they can be cached on disk) and a checkpoint between any two updates
-        self.pieces = ppo.Pieces(self.pcfg, mesh)
+        self.pieces = Pieces(self.pcfg, mesh)
         self._apply = self._fresh = None
 
     def env_steps_per_robot(self) -> int:
@@ -74,11 +73,10 @@ class Trainer:
         learning curves. `parents_pop`: the previous generation (for inheritance). `ckpt`: the
         training checkpoint file, written every `checkpoint_s` seconds and resumed from when
         it holds this generation's training."""
-        jax, jnp = self.jax, self.jax.numpy
         cfg, n = self.cfg, len(robots)
         B = bucket(n, cfg.population)
         pad = robots + [robots[0]] * (B - n)
-        bodies = self.ppo.make_bodies(self.pcfg, [r.body for r in pad])
+        bodies = ppo.make_bodies(self.pcfg, [r.body for r in pad])
         base = jax.random.fold_in(jax.random.key(cfg.seed), gen)
         keys = jnp.stack([jax.random.fold_in(base, r.id) for r in pad])
         init = stats = None
@@ -163,9 +161,6 @@ class Trainer:
 
     def _inherit(self, pad, parents_pop, bodies, keys, rng):
         """Children's (params, obs_stats or None) from their parents (spec §3.3-§3.4)."""
-        jax, jnp = self.jax, self.jax.numpy
-        from . import inherit
-        from . import ppo_core as core
         cfg = self.cfg
         slot_of = {(p.gen, p.id): k for k, p in enumerate(parents_pop)}
         parent_idx = np.full((len(pad), 2), -1, np.int64)
@@ -182,7 +177,7 @@ class Trainer:
                                       rng, options=opts, hidden=self.pcfg.hidden)
         if self._apply is None:
             self._apply = jax.jit(inherit.apply)
-            self._fresh = jax.jit(jax.vmap(lambda k, lay: self.pol.init_params(
+            self._fresh = jax.jit(jax.vmap(lambda k, lay: pol.init_params(
                 self.net, jax.random.split(k, 3)[0], lay)))       # the key train() would use
         stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)
         params = self._apply(tables, stack([p.params for p in parents_pop]),

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from . import common as cm
 from .base import Task, mul, unstable_penalty
 
 
@@ -77,7 +78,6 @@ class ShapeTask(Task):
         return self.rel_pos_obs(ctx, pos)
 
     def _points(self, ctx, x):
-        from . import common as cm
         return cm.round_trip(self.robot(ctx, x), self.robot(ctx, ctx.consts.tenth), ctx.zero)
 
     def reward(self, ctx, pre, post, unstable, tstate):

@@ -19,7 +19,7 @@ from jax import lax
 
 import sim
 
-from .env import Env, EnvParams, make, stack_params
+from jaxvox.envs.env import Env, EnvParams, make, stack_params
 
 
 @dataclasses.dataclass(frozen=True)

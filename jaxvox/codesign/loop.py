@@ -1,0 +1,233 @@
+"""The co-design loop: generations of robots trained, saved and selected in a run folder.
+
+    loop.run(cfg, out)                     # or resume=True to continue the run in `out`
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign import structure as S
+from jaxvox.codesign.config import EvolveConfig
+from jaxvox.codesign.population import Robot, elites, make_child
+from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.codesign.trainer import Trainer, controller_templates
+
+
+
+class Progress:
+    """A tqdm bar over robot-updates: generation, robots trained / budget, best fitness, env
+    steps/s (training steps of the real robots, timed between updates: compilation and
+    evaluation-free gaps before a batch's first update are not counted)."""
+
+    def __init__(self, cfg: EvolveConfig, steps_per_update: int, enabled: bool = True):
+        self.bar = tqdm(total=cfg.budget * cfg.ppo_updates, unit="robot-upd", disable=not enabled,
+                        dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
+        self.spu = steps_per_update
+        self.batch = 0
+        self.last = None
+        self.busy = 0.0
+        self.steps = 0
+
+    def start_batch(self, n: int, gen: int, trained: int, budget: int, best: float | None):
+        self.batch = n
+        self.last = None
+        best_s = "-" if best is None else f"{best:.3f}"
+        self.bar.set_description(f"gen {gen} | robots {trained}/{budget} | best {best_s}")
+
+    def on_update(self, j):
+        now = time.perf_counter()
+        self.bar.update(self.batch)
+        if self.last is not None:
+            self.busy += now - self.last
+            self.steps += self.batch * self.spu
+            self.bar.set_postfix_str(f"{self.steps / max(self.busy, 1e-9):.0f} env steps/s")
+        self.last = now
+
+    def close(self):
+        self.bar.close()
+
+
+def _save_generation(out: Path, gen: int, pop: list[Robot], survivors: list[int],
+                     n_trained: int, born: list[Robot], curves: dict) -> dict:
+    rf.fault(f"trained-{gen}")
+    for k, r in enumerate(born):
+        ctrl = None if r.params is None else rf.controller_bytes(r.params, r.obs_stats)
+        rf.save_robot(out, r.info(), ctrl, curves.get(r.id))
+        if k == 0:
+            rf.fault(f"saving-{gen}")
+    rec = {"gen": gen, "n_trained": n_trained, "slots": [[r.gen, r.id] for r in pop],
+           "survivors": survivors, "born": [r.id for r in born],
+           "fitness": [r.fitness for r in pop]}
+    rf.write_json(rf.gen_dir(out, gen) / rf.GENERATION, rec)
+    return rec
+
+
+def _load_state(out: Path, cfg: EvolveConfig):
+    """Population, seen set, generation records of the finished generations of `out`."""
+    gens = rf.finished_generations(out)
+    records, seen, robots = [], set(), {}
+    for g in gens:
+        rec = rf.read_json(rf.gen_dir(out, g) / rf.GENERATION)
+        path = rf.gen_dir(out, g) / rf.GENERATION
+        if not isinstance(rec, dict) or rec.get("gen") != g or \
+                len(rec.get("slots", [])) != cfg.population:
+            raise RunFolderError(f"corrupt generation record {path}")
+        records.append(rec)
+        for slot in rec["born"]:
+            info = rf.load_robot_info(out, g, slot)
+            seen.add(S.body_hash(info["body"]))
+            robots[(g, slot)] = info
+    pop = []
+    if records:
+        for g, slot in records[-1]["slots"]:
+            info = robots.get((g, slot))
+            if info is None:
+                raise RunFolderError(f"generation record {len(records) - 1} names robot "
+                                     f"gen {g} id {slot}, which is missing")
+            r = Robot(g, slot, np.asarray(info["body"], np.int64), info["operator"],
+                      info["parents"], info["cut"], info["inherited"], info["fitness"],
+                      info["best_update"])
+            if r.fitness is not None:
+                r.params, r.obs_stats = rf.load_controller(
+                    out, g, slot, *controller_templates(cfg, r.body))
+            pop.append(r)
+    return gens, records, seen, pop
+
+
+def enable_compilation_cache() -> None:
+    """Keep compiled PPO programs on disk (`$JAXVOX_COMPILATION_CACHE`, default
+    ~/.cache/jaxvox/xla; "0" disables), so a resumed or repeated run skips compilation."""
+    if jax.config.jax_compilation_cache_dir:
+        return
+    d = os.environ.get("JAXVOX_COMPILATION_CACHE", str(Path.home() / ".cache/jaxvox/xla"))
+    if d and d != "0":
+        jax.config.update("jax_compilation_cache_dir", d)
+
+
+def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
+        log: Callable[[str], None] = print, devices: int | None = None,
+        checkpoint_s: float = 600.0, after_generation: Callable | None = None,
+        at_end: Callable | None = None) -> Path:
+    """Run (or continue) the co-design GA in folder `out`; returns `out`.
+
+    `devices`: split each generation's bodies over this many devices (None: every CPU core,
+    or every local accelerator; see `sim.shard.host_devices`). Results are reproducible for
+    a given device count; another count places bodies at other batch positions, where fast
+    mode's vectorised arithmetic may round differently.
+
+    `checkpoint_s`: the generation in training is checkpointed (`training.npz`) at least this
+    often and after its last update; a resumed run continues it from there, with the bits of
+    an uninterrupted run.
+
+    `after_generation(out, log)` runs once a generation is saved, `at_end(out, log)` once the
+    budget is trained (`jaxvox.evolve` draws summary.png and best.gif there)."""
+    cfg.validate()
+    enable_compilation_cache()
+    out = Path(out)
+    cfg_path = out / rf.CONFIG
+    if resume:
+        if not cfg_path.exists():
+            raise RunFolderError(f"nothing to resume: {cfg_path} does not exist")
+        saved = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
+        if saved != cfg:
+            raise RunFolderError(f"{cfg_path} holds different settings than asked")
+    else:
+        if out.exists() and any(out.iterdir()):
+            if cfg_path.exists():
+                saved = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
+                if saved != cfg:
+                    raise RunFolderError(f"{out} already holds a different run; choose "
+                                         f"another --out (nothing was changed)")
+                raise RunFolderError(f"{out} already holds this run; continue it with "
+                                     f"--resume {out}")
+            raise RunFolderError(f"{out} exists and is not empty; choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        rf.write_json(cfg_path, cfg.to_json())
+
+    bar: Progress | None = None
+    on_update = None
+    if progress:
+        holder: list[Progress] = []
+        on_update = lambda j: holder[0].on_update(j) if holder else None  # noqa: E731
+    trainer = Trainer(cfg, on_update=on_update, devices=devices, checkpoint_s=checkpoint_s)
+    if trainer.n_devices > 1:
+        log(f"training each generation split over {trainer.n_devices} devices")
+    gens, records, seen, pop = _load_state(out, cfg)
+    if progress:
+        bar = Progress(cfg, trainer.pcfg.batch_size)
+        holder.append(bar)
+    n_trained = records[-1]["n_trained"] if records else 0
+    if bar is not None:
+        bar.bar.update(n_trained * cfg.ppo_updates)
+    best = max((f for rec in records for f in rec["fitness"] if f is not None), default=None)
+    gen = len(records)
+    if records:
+        log(f"resuming {out}: {len(records)} generation(s) done, {n_trained}/{cfg.budget} "
+            f"robots trained")
+    try:
+        while n_trained < cfg.budget:
+            rng = np.random.default_rng([cfg.seed, gen])
+            if gen == 0:
+                born = []
+                for slot in range(cfg.population):
+                    body = S.sample_body(rng, seen=seen)
+                    seen.add(S.body_hash(body))
+                    born.append(Robot(0, slot, body, "sample", []))
+                survivors: list[int] = []
+                parents_pop = None
+                new_pop = born
+            else:
+                k = S.survivor_count(n_trained, cfg.budget, cfg.population,
+                                     cfg.elite_rate_high, cfg.elite_rate_low)
+                el = elites(pop, k)
+                survivors = sorted(r.id for r in el)
+                keep = {r.id for r in el}
+                born, new_pop = [], []
+                for slot, old in enumerate(pop):
+                    if slot in keep:
+                        new_pop.append(old)
+                        continue
+                    child = make_child(rng, el, seen, cfg, gen, slot)
+                    seen.add(S.body_hash(child.body))
+                    born.append(child)
+                    new_pop.append(child)
+                parents_pop = pop
+            to_train = born[:cfg.budget - n_trained]
+            if bar is not None:
+                bar.start_batch(len(to_train), gen, n_trained, cfg.budget, best)
+            curves = trainer.run(to_train, parents_pop, rng, gen, out / rf.TRAINING, log)
+            n_trained += len(to_train)
+            for r in to_train:
+                if r.fitness is not None and math.isfinite(r.fitness):
+                    best = r.fitness if best is None else max(best, r.fitness)
+            rec = _save_generation(out, gen, new_pop, survivors, n_trained, born,
+                                   {r.id: c for r, c in zip(to_train, curves)})
+            records.append(rec)
+            rf.write_fitness_csv(out, records)
+            (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
+            if after_generation is not None:
+                after_generation(out, log)
+            rf.fault(f"finished-{gen}")
+            pop = new_pop
+            gen += 1
+            if bar is not None:
+                bar.start_batch(0, gen, n_trained, cfg.budget, best)
+    finally:
+        if bar is not None:
+            bar.close()
+    if at_end is not None:
+        at_end(out, log)
+    log(f"done: {n_trained} robots trained in {gen} generations; best fitness "
+        f"{'-' if best is None else f'{best:.4f}'}")
+    log(f"results in {out}/ (fitness.csv, summary.png, best.gif, gen_*/id_*/)")
+    return out

@@ -1,0 +1,126 @@
+"""PPO training in pieces of a few updates each, with the whole state on the host between
+pieces (progress without host callbacks, so the programs can be cached on disk; checkpoints
+inside a long training as plain npz arrays, never pickle).
+
+    pieces = Pieces(cfg, mesh)
+    keys, bodies, init, stats = pieces.pad((keys, bodies, init, stats))
+    ck = pieces.begin(keys, bodies, init, stats)
+    while ck.done < cfg.num_updates:
+        ck = pieces.advance(ck, bodies, 10)      # save here if wanted: pieces.to_arrays(ck)
+    res = pieces.result(ck, n)                   # the first n bodies
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import sim.shard
+from jaxvox.rl import ppo
+from jaxvox.rl.ppo import Bodies, BodyState, PPOConfig, TrainResult, UpdateMetrics
+
+
+class Pieces:
+    """`ppo.init`, `ppo.advance` and `ppo.finish`, each jitted, with the state in hand between
+    them. A body's bits depend on how its updates are cut into pieces only through XLA's choices
+    for each program; the pieces of one length always give the same bits."""
+
+    def __init__(self, cfg: PPOConfig, mesh=None):
+        self.cfg = cfg
+        su = ppo.setup(cfg, mesh)
+        self.devices = su.devices
+        self._init = jax.jit(functools.partial(ppo.init, su))
+        self._advance = jax.jit(functools.partial(ppo.advance, su), static_argnums=3)
+        self._finish = jax.jit(functools.partial(ppo.finish, su))
+        self._sharding = su.sharding
+
+    def _place(self, tree):
+        """Batched leaves split over the devices, as `advance` returns them: jit compiles a
+        program per input sharding, so a state fresh from `begin` or a checkpoint would
+        otherwise cost a second compilation of `advance`."""
+        return tree if self._sharding is None else jax.device_put(tree, self._sharding)
+
+    def pad(self, tree):
+        """`tree`'s batch (leading axis; None leaves stay None) padded to the device count
+        and split over the devices."""
+        return self._place(sim.shard.pad_batch(tree, self.devices)[0])
+
+    def begin(self, key, bodies: Bodies, init_params=None, init_obs_stats=None) -> "Checkpoint":
+        s = self._place(self._init(key, bodies, init_params, init_obs_stats))
+        return Checkpoint(done=0, state=s, metrics=[], returns=[])
+
+    def advance(self, ck: "Checkpoint", bodies: Bodies, length: int) -> "Checkpoint":
+        length = min(int(length), self.cfg.num_updates - ck.done)
+        if length <= 0:
+            return ck
+        s, m, r = self._advance(ck.state, bodies, ck.done, length)
+        return Checkpoint(done=ck.done + length, state=s, metrics=ck.metrics + [m],
+                          returns=ck.returns + [r])
+
+    def result(self, ck: "Checkpoint", n: int | None = None) -> TrainResult:
+        if ck.done != self.cfg.num_updates:
+            raise ValueError(f"training stopped after {ck.done} of {self.cfg.num_updates} "
+                             f"updates")
+        cat = lambda *xs: jnp.concatenate(xs)  # noqa: E731
+        res = self._finish(ck.state, jax.tree.map(cat, *ck.metrics), cat(*ck.returns))
+        return res if n is None else ppo.first_bodies(res, n)
+
+    # --- checkpoints: plain arrays (npz), never pickle ------------------------------------
+    def to_arrays(self, ck: "Checkpoint") -> dict:
+        """`ck` as a flat dict of numpy arrays (keys as their raw key data)."""
+        cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+        out = {"done": np.asarray(ck.done)}
+        for i, leaf in enumerate(jax.tree.leaves(ck.state)):
+            if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+                leaf = jax.random.key_data(leaf)
+            out[f"state_{i}"] = np.asarray(leaf)
+        if ck.done:
+            for i, leaf in enumerate(jax.tree.leaves(jax.tree.map(cat, *ck.metrics))):
+                out[f"metrics_{i}"] = leaf
+            out["returns"] = cat(*ck.returns)
+        return out
+
+    def from_arrays(self, arrays, key, bodies: Bodies, init_params=None,
+                    init_obs_stats=None) -> "Checkpoint":
+        """The Checkpoint `to_arrays` wrote, checked against the state this training's
+        `begin(key, bodies, ...)` would build (a mismatch raises ValueError)."""
+        tmpl = jax.eval_shape(self._init, key, bodies, init_params, init_obs_stats)
+        leaves, tdef = jax.tree.flatten(tmpl)
+        got = []
+        for i, t in enumerate(leaves):
+            a = np.asarray(arrays[f"state_{i}"]) if f"state_{i}" in arrays else None
+            typed = jax.dtypes.issubdtype(t.dtype, jax.dtypes.prng_key)
+            want = jax.random.key_data(jax.random.key(0)).dtype if typed else t.dtype
+            if a is None or a.dtype != want or a.shape[:t.ndim] != t.shape or \
+                    (not typed and a.ndim != t.ndim):
+                raise ValueError(f"checkpoint state leaf {i} does not fit this training")
+            got.append(jax.random.wrap_key_data(a) if typed else jnp.asarray(a))
+        if f"state_{len(leaves)}" in arrays:
+            raise ValueError("checkpoint holds more state than this training")
+        done = int(arrays["done"])
+        if not 0 <= done <= self.cfg.num_updates:
+            raise ValueError(f"checkpoint says {done} updates done of {self.cfg.num_updates}")
+        metrics, returns = [], []
+        if done:
+            m_leaves, m_def = jax.tree.flatten(
+                UpdateMetrics(*[0] * len(dataclasses.fields(UpdateMetrics))))
+            ms = [jnp.asarray(arrays[f"metrics_{i}"]) for i in range(len(m_leaves))]
+            metrics = [jax.tree.unflatten(m_def, ms)]
+            returns = [jnp.asarray(arrays["returns"])]
+            if returns[0].shape[0] != done or any(m.shape[0] != done for m in ms):
+                raise ValueError("checkpoint metrics do not cover its updates")
+        return Checkpoint(done=done, state=self._place(jax.tree.unflatten(tdef, got)),
+                          metrics=metrics, returns=returns)
+
+
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    """Where a `Pieces` training stands: `done` updates, the batched state after them, and
+    their metrics / evaluation returns (lists of pieces, update axis first)."""
+    done: int
+    state: BodyState
+    metrics: list
+    returns: list
