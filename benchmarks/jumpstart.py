@@ -12,7 +12,7 @@
 2. Draw `--children` mutation children of it with `structure.mutate` (rate 0.1, unseen bodies).
 3. Give each child two initial networks from the same fresh key: the fresh one
    (`policy.init_params`, what the non-inherit arm gets) and the inherited one
-   (`inherit.apply`, spec §3.3).
+   (`inherit.apply`, docs/codesign.md §3.3).
 4. First evaluation, the same for both arms (same PPO keys):
    * `after_update0`: `ppo.make_train` with one update and an evaluation after update 0
      (`eval_min_episodes=0`): one PPO update, obs statistics from its 512 steps, then one

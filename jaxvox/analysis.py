@@ -7,7 +7,7 @@ Runs are grouped into *settings* (same task, population, budget and PPO settings
 a setting, into *arms* (method + crossover rate); the seeds of an arm are its replicates.
 
 * Best fitness against robots trained (Figure 6): after each generation, the robots trained so
-  far (`generation.json`'s n_trained) and the best fitness so far (spec §5.2); mean, standard
+  far (`generation.json`'s n_trained) and the best fitness so far (docs/codesign.md §4); mean, standard
   deviation, min and max over the seeds.
 * Robots to reach the baseline's final best fitness: on the mean curves (target: the mean of
   the baseline seeds' final best; each arm's first generation whose mean reaches it; the

@@ -1,4 +1,4 @@
-"""evogym's bounding-box trees over surface cells (spec §4.2), host side, once per object.
+"""evogym's bounding-box trees over surface cells (docs/physics.md §2.5, §4.2), host side, once per object.
 
 Only the *order* in which the C++ traversal reaches leaf pairs depends on the tree; the JAX
 step reproduces that order from each leaf's root-to-leaf path (see `contacts.py`).

@@ -1,4 +1,4 @@
-"""evogym 2.0.0 physical constants (spec §1), in the C++'s units: metres, seconds, kg."""
+"""evogym 2.0.0 physical constants (docs/physics.md §1), in the C++'s units: metres, seconds, kg."""
 
 EMPTY, RIGID, SOFT, H_ACT, V_ACT, FIXED = 0, 1, 2, 3, 4, 5
 ROBOT_CODES = (EMPTY, RIGID, SOFT, H_ACT, V_ACT)

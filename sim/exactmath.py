@@ -1,4 +1,4 @@
-"""glibc-identical double tanh for exact mode (spec §8.4), in plain jnp.
+"""glibc-identical double tanh for exact mode (docs/physics.md §6), in plain jnp.
 
 XLA's tanh differs from glibc's in the last bits for about half of all inputs, and contact
 friction evaluates tanh constantly. glibc 2.36 on x86-64 computes tanh through fdlibm's

@@ -1,4 +1,4 @@
-"""Point masses, springs and surfaces of one object, built exactly as evogym does (spec §2.3-§2.6).
+"""Point masses, springs and surfaces of one object, built exactly as evogym does (docs/physics.md §2.3-§2.5).
 
 Host side, plain Python/NumPy, once per object. Indices here are local to the object.
 """
@@ -76,7 +76,7 @@ def build_mesh(structure: np.ndarray, connections: np.ndarray, pos,
 
     # evogym marks "unset" with global index 0 (NULL): a source whose stored global index is 0
     # does not count. Only the robot's first point / edge can be global 0, and no later cell
-    # can share it (spec §2.4 note); the rule is kept anyway.
+    # can share it (docs/physics.md §2.3); the rule is kept anyway.
     def point_of(src, attr):
         if src is None:
             return -1

@@ -2,14 +2,14 @@
 
 Some evogym tasks place objects at random in every episode (Catcher-v0 shifts its package and
 pegs). Moving an object changes its initial point positions and, because evogym breaks ties of
-the bounding-box tree's greedy merge by the bits of the coordinates (spec §4.2), possibly its
+the bounding-box tree's greedy merge by the bits of the coordinates (docs/physics.md §2.5), possibly its
 tree; nothing else of the padded Model depends on where it sits (its shapes, springs, candidate
 pairs and window sizes are translation invariant). `relocation(model, worlds, names)`
 tabulates, host side and once, the rows of `pos0` and of the tree arrays of the objects `names`
 for each variant world; `relocate(model, table, v)` (pure, jit-able, `v` a traced index) swaps
 variant v's rows in and recomputes the windows' sorted initial min x of the moved fields. A
 `Model` relocated to variant v equals `build(worlds[v], ...)` of the same body array for array
-(tested in tests/test_tasks_all.py).
+(tested in tests/envs/test_tasks_all.py).
 """
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ so while NaN is still spreading through a robot the two can differ on the subste
 test fires. Once the robot is entirely NaN they count the same pairs. That substep is not
 visible: the snapshot stays at the previous step either way, and every later step of a NaN
 robot is unstable at its first substep; every case recorded from evogym agrees
-(tests/test_bad_states.py). inf is not NaN: boxes with inf corners compare as evogym's do.
+(tests/sim/test_bad_states.py). inf is not NaN: boxes with inf corners compare as evogym's do.
 """
 from __future__ import annotations
 

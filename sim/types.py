@@ -84,7 +84,7 @@ class Model:
     n_robot_edges: jax.Array   # () int32
     n_actuators: jax.Array     # () int32
     n_robot_surface: jax.Array  # () int32
-    # runtime divisors: XLA turns division by a literal into a reciprocal multiply (spec §8)
+    # runtime divisors: XLA turns division by a literal into a reciprocal multiply (docs/physics.md §6)
     six: jax.Array             # (Nm, 2) float64 of 6.0
     dt: jax.Array              # (N, 2) float64 of 1e-4
     # runtime constants: XLA folds chains of literal multiplications (1200*x*-1*0.2 -> x*-240)

@@ -1,6 +1,6 @@
 """Iteration order of libstdc++'s std::unordered_set<int> (identity hash, prime rehash policy).
 
-evogym's bounding-box trees are built by iterating such sets (spec §4.2), so the contact
+evogym's bounding-box trees are built by iterating such sets (docs/physics.md §2.5), so the contact
 summation order of a bit-exact port depends on reproducing it. Written from the described
 algorithm: a single forward list; a key whose bucket is empty is linked at the front, a key whose
 bucket is already occupied goes just before that bucket's first node; growing the bucket array

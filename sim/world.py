@@ -1,6 +1,6 @@
 """Worlds: evogym's task JSON files (shipped in `sim/worlds/`) and robots added from a matrix.
 
-A `WorldObject` is stored the way the simulator consumes it (spec §2.1-§2.2): its structure
+A `WorldObject` is stored the way the simulator consumes it (docs/physics.md §2.1-§2.2): its structure
 top row first, its connections as pairs of flat indices in that top-first layout, and the grid
 cell of its bounding box's bottom-left corner.
 """
@@ -242,7 +242,7 @@ def place_robot(world: World, structure: np.ndarray, connections: np.ndarray,
 
 
 def load_order(robot: WorldObject | None, world: World) -> list[WorldObject]:
-    """Objects in simulator order: those with actuators first, then by name (spec §2.2)."""
+    """Objects in simulator order: those with actuators first, then by name (docs/physics.md §2.2)."""
     objs = list(world.objects) + ([robot] if robot is not None else [])
     return sorted(objs, key=lambda o: (0 if o.has_actuator else 1, o.name))
 

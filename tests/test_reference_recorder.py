@@ -57,7 +57,7 @@ def full_connectivity(body):
 
 
 def bidirectional_goals(rng):
-    """BiWalk.set_random_goals(20, 50, 100) with the given `random.Random` (spec §7.3)."""
+    """BiWalk.set_random_goals(20, 50, 100) with the given `random.Random` (docs/tasks.md)."""
     cur, dist, goals = 35, 0, []
     while dist < 100:
         nx = rng.randrange(20, 50)
@@ -145,7 +145,7 @@ def test_walker_shapes(walker_runs):
     assert r["steps"] == 20 and not r["unstable"]
     assert r["pos"].shape == (21, 2, n) and r["vel"].shape == (21, 2, n)
     assert r["pos"].dtype == np.float64
-    assert n == r["n_robot_points"] + 202  # ground: 202 pinned points (spec §2.8)
+    assert n == r["n_robot_points"] + 202  # ground: 202 pinned points (docs/physics.md §2.7)
     assert [o[0] for o in r["objects"]] == ["robot", "ground"]
     assert r["robot_pos"] == [1, 1]
     assert r["n_act"] == n_act and r["actuator_indices"].shape == (n_act,)
@@ -166,7 +166,7 @@ def test_walker_initial_state_and_obs_alignment(walker_runs):
     assert np.all(r["vel"][0] == 0)
     # the ground never moves
     assert np.all(r["pos"][:, :, nr:] == p0[None, :, nr:])
-    # obs rel_pos is (P - mean P) * 0.1 of the same snapshot as `pos` (spec §5.1)
+    # obs rel_pos is (P - mean P) * 0.1 of the same snapshot as `pos` (docs/physics.md §5)
     for t in (0, 10, 20):
         P = r["pos"][t, :, :nr]
         rel = (P - P.mean(axis=1, keepdims=True)) * 0.1
@@ -248,7 +248,7 @@ def test_tasks_edge_bodies_and_goals(evogym):
     sizes = {"Walker-v0": 238, "BridgeWalker-v0": 356, "BidirectionalWalker-v0": 178,
              "ObstacleTraverser-v1": 326, "Carrier-v0": 250, "Carrier-v1": 183, "Pusher-v0": 250}
     for t, r in zip(C.PAPER_TASKS, res):
-        assert r["n_points"] == sizes[t]  # spec §2.8
+        assert r["n_points"] == sizes[t]  # docs/physics.md §2.7
     for (name, b), r in zip(C.EDGE_BODIES.items(), res[len(C.PAPER_TASKS):]):
         assert r["steps"] == 3, name
         assert r["n_act"] == C.n_actuators(b), name

@@ -15,7 +15,7 @@ from jaxvox.codesign.runfolder import RunFolderError
 from jaxvox.envs.tasks import TASK_NAMES
 from jaxvox.rl.ppo import PPOConfig
 
-#: Robots trained per run in the paper's experiments (spec §6); Walker-v0 as BridgeWalker-v0.
+#: Robots trained per run in the paper's experiments (docs/codesign.md §4); Walker-v0 as BridgeWalker-v0.
 PAPER_BUDGETS = {
     "Walker-v0": 250, "BridgeWalker-v0": 250, "BidirectionalWalker-v0": 750,
     "ObstacleTraverser-v1": 750, "Carrier-v0": 500, "Carrier-v1": 330, "Pusher-v0": 750,

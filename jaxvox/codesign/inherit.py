@@ -1,4 +1,4 @@
-"""Lamarckian controller inheritance (spec §3.3-§3.4) as gathers over fixed-size index tables.
+"""Lamarckian controller inheritance (docs/codesign.md §3.3-§3.4) as gathers over fixed-size index tables.
 
     opts = inherit.InheritOptions()                              # share_hv=True, no obs stats
     tables = inherit.build_tables("Walker-v0", child_bodies, parent_bodies, parent_idx, cuts,
@@ -16,19 +16,19 @@ Tables (leading axis B = children; shapes depend only on the task and the hidden
 * `in_src` (B, 2, I) int8, tower 0 = actor, 1 = critic: source of first-layer kernel row s
   (input slot s): `FRESH` (-1), `PARENT1` (0) or `PARENT2` (1);
 * `in_row` (B, 2, I) int32: the row of the chosen parent's kernel that is copied (= s except
-  for the crossover fallback (r, c, 1) -> (r, c, 0) of spec §3.4);
+  for the crossover fallback (r, c, 1) -> (r, c, 0) of docs/codesign.md §3.4);
 * `out_src` (B, 25) int8: source of action slot (grid cell) a: the `fc_mean` kernel column,
   bias entry and log-std entry (always the parent's same cell);
 * `hidden[name]` (B, *shape) int8: source of every element of the other parameters
   (`actor_0/bias`, `actor_2/kernel`, ..., `critic_linear/bias`).
 
-Rules (spec §3.3 mutation, §3.4 crossover). A `FRESH` entry keeps the child's own freshly
+Rules (docs/codesign.md §3.3 mutation, §3.4 crossover). A `FRESH` entry keeps the child's own freshly
 initialised value, which `policy.init_params` makes exactly what an unpadded network of the child
 body would hold (orthogonal rows for its real slots, zeros for slots it does not have):
 
 * mutation child `[p, -1]`: head and tail inputs copy the parent's same index (the task's true
   head/tail sizes, so Carrier and Pusher box inputs map to themselves, not onto points as in
-  the reference code, spec §3.1); a sensor point (r, c, k) the parent also has copies the
+  the reference code, docs/codesign.md §3.1); a sensor point (r, c, k) the parent also has copies the
   parent's row for its x and its y input; an actuator cell the parent also has copies the
   parent's mean column, bias and log-std (any actuator type if `share_hv`, else only the same
   type); new points / actuators stay fresh; every hidden parameter is copied whole;
@@ -77,7 +77,7 @@ class InheritOptions:
 
     share_hv: a horizontal (3) and a vertical (4) actuator at the same cell count as the same
         actuator, so a mutation that turns one into the other keeps the inherited mean row,
-        bias and log-std (the reference's behaviour, spec §3.3 / §8.8). False: the child's
+        bias and log-std (the reference's behaviour, docs/codesign.md §3.3). False: the child's
         actuator is freshly initialised unless the parent's voxel there has the same code.
         (Crossover children are unaffected: their actuators come with their voxels.)
     inherit_obs_stats: `apply_obs_stats` also carries the parents' observation normaliser

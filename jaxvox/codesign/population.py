@@ -51,7 +51,7 @@ def elites(pop: list[Robot], n: int) -> list[Robot]:
 
 def make_child(rng: np.random.Generator, parents: list[Robot], seen: set, cfg: EvolveConfig,
                gen: int, slot: int, max_tries: int = 100) -> Robot:
-    """One valid unseen child of the elites (spec §1.4, §2): crossover with probability
+    """One valid unseen child of the elites (docs/codesign.md §1.4, §2): crossover with probability
     `crossover_rate` (two distinct elites in random order), else mutation of a random elite.
     An operator that gives up flips the coin again, up to `max_tries` times."""
     for _ in range(max_tries):

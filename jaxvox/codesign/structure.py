@@ -1,7 +1,7 @@
 """Robot bodies: voxel codes, validity, hashing and the GA's structure operators.
 
 Pure NumPy, no JAX: everything here runs on the host, once per body, outside any trace.
-Behaviour follows ``shared/reference/lamarck-algorithm-spec.md`` §1 and §2.
+Rules: docs/codesign.md §1 and §2.
 
 A body is a 2-D integer matrix (5x5 in the paper). Row 0 is the top row, column 0 the
 left column. The voxel codes are :data:`EMPTY`, :data:`RIGID`, :data:`SOFT`,

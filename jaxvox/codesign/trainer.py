@@ -160,7 +160,7 @@ class Trainer:
         return ck, before
 
     def _inherit(self, pad, parents_pop, bodies, keys, rng):
-        """Children's (params, obs_stats or None) from their parents (spec §3.3-§3.4)."""
+        """Children's (params, obs_stats or None) from their parents (docs/codesign.md §3.3-§3.4)."""
         cfg = self.cfg
         slot_of = {(p.gen, p.id): k for k, p in enumerate(parents_pop)}
         parent_idx = np.full((len(pad), 2), -1, np.int64)

@@ -1,4 +1,4 @@
-"""Padded, masked actor-critic of the paper (spec §3.2), one fixed layout per task.
+"""Padded, masked actor-critic of the paper (docs/codesign.md §3.2), one fixed layout per task.
 
     layout = policy.body_layout(env, body)               # host side, once per body (NumPy)
     net = policy.ActorCritic()                           # static: hidden size, gains
@@ -17,11 +17,11 @@ Slots (identical for every body of a task, so bodies stack into one batch):
 Absent sensor slots are zeroed before the first layer (their kernel rows get exactly zero
 gradient and change nothing); absent actuators are masked out of log-prob and entropy by
 `ppo_core.masked_gaussian_*`. Initialisation is the one an *unpadded* network of the body
-would get (ikostrikov's `MLPBase` + `DiagGaussian`, spec §3.2): every orthogonal matrix is
+would get (ikostrikov's `MLPBase` + `DiagGaussian`): every orthogonal matrix is
 drawn at the body's true (fan_in, fan_out) with flax's `orthogonal` initializer and scattered
 into the body's slots; everything else in the padded kernels is 0. The padded `init_params`
 therefore equals `flax.linen.Dense(kernel_init=orthogonal(gain))` layers of the unpadded
-size, for the same key, up to QR rounding (tests/test_ppo.py checks it).
+size, for the same key, up to QR rounding (tests/rl/test_ppo.py checks it).
 
 The env's own padded obs puts the points in evogym's creation order (real ones first);
 `body_layout` builds, per body, the host-side index tables that move them to (r, c, k) slots.
@@ -46,12 +46,12 @@ N_ACTION_SLOTS = GRID[0] * GRID[1]                         # 25: one per grid ce
 
 
 # ---------------------------------------------------------------------------------------------
-# Host side: point bookkeeping (spec §3.1) and per-body index tables
+# Host side: point bookkeeping (docs/codesign.md §3.1) and per-body index tables
 # ---------------------------------------------------------------------------------------------
 
 
 def point_keys(body) -> list[tuple[int, int, int]]:
-    """(r, c, k) of every simulator point of `body`, in evogym's point order (spec §3.1)."""
+    """(r, c, k) of every simulator point of `body`, in evogym's point order (docs/codesign.md §3.1)."""
     b = np.asarray(body)
     h, w = b.shape
     full = lambda r, c: 0 <= r < h and 0 <= c < w and b[r, c] != 0
@@ -288,7 +288,7 @@ class SlotDense(nn.Module):
 
 class ActorCritic(nn.Module):
     """Separate actor / critic towers (64-64 tanh), Gaussian mean head, state-independent
-    log-std (init 0), value head (spec §3.2; ikostrikov `MLPBase`: hidden layers and
+    log-std (init 0), value head (docs/codesign.md §3.2; ikostrikov `MLPBase`: hidden layers and
     `critic_linear` orthogonal gain sqrt 2, `fc_mean` gain 1, zero biases).
 
     `__call__(x, layout)`: x (..., I) input slots (from `obs_to_slots`, then normalised) ->

@@ -43,7 +43,7 @@ class PPOConfig:
     # rollout
     num_envs: int = 4
     num_steps: int = 128
-    num_updates: int = 1001                # updates j = 0 .. 1000 (spec §4.1)
+    num_updates: int = 1001                # updates j = 0 .. 1000 (docs/ppo.md §1)
     # PPO
     update_epochs: int = 4
     num_minibatches: int = 4

@@ -5,7 +5,7 @@
   0 EMPTY, 1 RIGID, 2 SOFT, 3 H_ACT, 4 V_ACT), collected in ``EDGE_BODIES``.
 * Action generators ``random_actions``, ``sine_actions`` and ``square_actions``.
 * ``UNSTABLE_CASE``: a body + action pattern for which evogym's ``sim.step()`` reports the
-  self-collision instability (spec §3.8), found by search against the real evogym.
+  self-collision instability (docs/physics.md §3.5), found by search against the real evogym.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ PAPER_TASKS = [
     "Pusher-v0",
 ]
 
-# Robot start cell (bottom-left of the robot's bounding box) per task, spec §7.
+# Robot start cell (bottom-left of the robot's bounding box) per task (docs/tasks.md).
 ROBOT_START = {
     "Walker-v0": (1, 1),
     "BridgeWalker-v0": (2, 5),
@@ -54,7 +54,7 @@ SOFT_ACTS = np.array([
     [2, 3, 2, 3, 2],
 ], dtype=np.int64)
 
-# Full 5x5 of H_ACT: the 36-point / 110-edge robot of spec §2.8.
+# Full 5x5 of H_ACT: the 36-point / 110-edge robot (docs/physics.md §2.7).
 ALL_H_ACT = np.full((5, 5), H_ACT, dtype=np.int64)
 
 # One row (1x5).
@@ -65,7 +65,7 @@ ONE_COLUMN = np.array([[4], [4], [4], [4], [4]], dtype=np.int64)
 
 # Corner touch: cells (x=0, y=1) and (x=1, y=2) (x = column, y = row from the top) touch only at a
 # corner, cells (1, 1) and (0, 2) are empty, and the body is 4-connected around the hole through
-# row 0 and column 2. evogym therefore creates TWO coincident points at that corner (spec §2.4:
+# row 0 and column 2. evogym therefore creates TWO coincident points at that corner (docs/physics.md §2.3:
 # corners are shared only along connected 4-neighbour chains): the BR corner of (0, 1) and the TL
 # corner of (1, 2). In the robot's local grid that corner is at column offset 1 and row offset 2
 # from the top-left, i.e. at voxel coordinates (px + 1, py + h - 2) = (px + 1, py + 1) for a
@@ -88,7 +88,7 @@ def corner_touch_point(task: str = "Walker-v0") -> tuple[float, float]:
 
 
 # RIGID voxels directly next to actuators (checkerboard), which exercises the shared side-edge
-# spring constants (spec §2.5) and the rigid Gauss-Seidel pass next to actuated edges.
+# spring constants (docs/physics.md §2.4) and the rigid Gauss-Seidel pass next to actuated edges.
 RIGID_NEXT_TO_ACTS = np.array([
     [1, 3, 1, 4, 1],
     [3, 1, 4, 1, 3],
@@ -161,7 +161,7 @@ def square_actions(T: int, period: int, phase, lo: float = 0.6, hi: float = 1.6)
 # Found by a random search against the real evogym 2.0.0 (bodies from evogym's sample_robot with
 # a few voxel distributions, square-wave actions of random period and per-actuator phase, 300
 # steps, five tasks; about 1 run in 60 went unstable). For each case evogym's sim.step() returns
-# True (unstable, spec §3.8) at env step index ``unstable_step`` (0-based), i.e. on the
+# True (unstable, docs/physics.md §3.5) at env step index ``unstable_step`` (0-based), i.e. on the
 # (unstable_step + 1)-th step; the task's step() then returns reward -3 and terminated=True.
 #
 # "Robustness": the same case with the actions perturbed by uniform noise of +-eps (then clipped

@@ -34,7 +34,7 @@ step with ``terminated`` or ``truncated``; ``steps`` says how many env steps wer
 ``"through": true`` in the case it runs all its actions instead (``unstable_step`` etc. are then
 the first such steps). ``"translate": [[t, dx, dy, name], ...]`` calls
 ``sim.translate_object(dx, dy, name)`` just before env step t (it moves the object's current
-points by (dx, dy) metres and re-saves the snapshot at the current time, spec §5); the recorded
+points by (dx, dy) metres and re-saves the snapshot at the current time, docs/physics.md §3.6); the recorded
 ``pos``/``vel``/``obs`` entry before step t is the one from before the move.
 
 Result (OUT.npz)
@@ -73,7 +73,7 @@ from evogym import sample_robot  # noqa: E402
 
 
 def _load_order(world):
-    """Object names in EvoSim load order: actuated objects first, then by name (spec §2.2)."""
+    """Object names in EvoSim load order: actuated objects first, then by name (docs/physics.md §2.2)."""
     def has_act(obj):
         return bool(np.any((obj.grid == 3) | (obj.grid == 4)))
     return [name for _, name in sorted((0 if has_act(o) else 1, name)

@@ -1,4 +1,4 @@
-"""The 32 tasks of evogym 2.0.0 on top of `sim` (spec §6-§7, evogym's `envs/*.py`).
+"""The 32 tasks of evogym 2.0.0 on top of `sim` (docs/tasks.md; evogym's `envs/*.py`).
 
     task = jaxvox.tasks.get("Walker-v0")
 

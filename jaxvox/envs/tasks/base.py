@@ -1,4 +1,4 @@
-"""The task interface: what a task adds on top of the simulator (spec §6).
+"""The task interface: what a task adds on top of the simulator (docs/tasks.md).
 
 A task is a frozen (hashable, static) description plus three pure functions over padded
 arrays:
@@ -163,7 +163,7 @@ def mul(ctx: Ctx, a, b):
 
 
 def unstable_penalty(reward, unstable):
-    """`if done: reward -= 3.0` (spec §6)."""
+    """`if done: reward -= 3.0` (docs/physics.md §3.1)."""
     return jnp.where(unstable, reward - 3.0, reward)
 
 

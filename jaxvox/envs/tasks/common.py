@@ -1,4 +1,4 @@
-"""Observation and reward building blocks of evogym's benchmark tasks (spec §5.1, §6).
+"""Observation and reward building blocks of evogym's benchmark tasks (docs/physics.md §3.6, §5).
 
 Every helper reproduces evogym's floating-point operations one for one, so that on a CPU
 compiled with `sim.EXACT_COMPILER_OPTIONS` the results are bit-identical to evogym's:
@@ -51,7 +51,7 @@ def mul(a, b, zero=None) -> jax.Array:
 def seq_sum(x: jax.Array, n: jax.Array | int | None = None) -> jax.Array:
     """Sum over axis 0 in index order, `((x0 + x1) + x2) + ...`; rows >= n are skipped.
 
-    numpy's reductions of evogym's arrays are sequential (spec §5.1); `jnp.sum` is pairwise.
+    numpy's reductions of evogym's arrays are sequential (docs/physics.md §5); `jnp.sum` is pairwise.
     """
     acc = x[0]
     for i in range(1, x.shape[0]):
@@ -150,7 +150,7 @@ def glibc_acos(c: jax.Array) -> jax.Array:
 
 def orientation(p_now: jax.Array, p_init: jax.Array, count, n, zero=None,
                 acos=jnp.arccos) -> jax.Array:
-    """C++ `object_orientation_at_time` (spec §5.1) of the first n points of (R, 2) arrays;
+    """C++ `object_orientation_at_time` (docs/physics.md §5) of the first n points of (R, 2) arrays;
     `count` is (2,) float n (a runtime divisor). `acos`: XLA's (default, ~1 ulp from glibc) or
     `glibc_acos` (bit-identical to evogym)."""
     cn = eigen_rowwise_sum(p_now, n) / count

@@ -1,4 +1,4 @@
-"""Carrier-v0, Carrier-v1 and Pusher-v0 (`manipulate.py`, PackageBase), spec §7.5-§7.7.
+"""Carrier-v0, Carrier-v1 and Pusher-v0 (`manipulate.py`, PackageBase) (docs/tasks.md).
 
 obs `[rv.x, rv.y, b.x - r.x, b.y - r.y, bv.x, bv.y, rel_pos(robot)(2n)]` with r, rv, b, bv the
 means of the `(x/0.1)*0.1` arrays of the robot's and the package's points.

@@ -1,4 +1,4 @@
-"""BidirectionalWalker-v0 (`multi_goal.BiWalk`), spec §7.3.
+"""BidirectionalWalker-v0 (`multi_goal.BiWalk`) (docs/tasks.md).
 
 evogym draws the goal list with Python's global `random` in every `reset()`:
 `cur = 35, dist = 0; while dist < 100: nx = randrange(20, 50); dist += |cur - nx|; cur = nx`.

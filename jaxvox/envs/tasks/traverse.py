@@ -1,5 +1,5 @@
 """The traversal tasks of `traverse.py` (StairsBase): ObstacleTraverser-v0/v1, UpStepper-v0,
-DownStepper-v0, Hurdler-v0, PlatformJumper-v0, GapJumper-v0, Traverser-v0 (spec §7.4).
+DownStepper-v0, Hurdler-v0, PlatformJumper-v0, GapJumper-v0, Traverser-v0 (docs/tasks.md).
 
 All observe `[vel_com(2), ort(1), rel_pos(2n), floor_obs(robot, terrain, 5)(11)]` and reward
 `com_x(post) - com_x(pre)`, then apply, in evogym's order: -3 and terminated when unstable;

@@ -1,4 +1,4 @@
-"""Walker-v0 (`walk.WalkingFlat`) and BridgeWalker-v0 (`walk.SoftBridge`), spec §7.1-§7.2."""
+"""Walker-v0 (`walk.WalkingFlat`) and BridgeWalker-v0 (`walk.SoftBridge`) (docs/tasks.md)."""
 from __future__ import annotations
 
 import dataclasses

@@ -97,7 +97,7 @@ def recorded(evogym):
 
 def _fns(task, mode):
     """(env, jitted reset, jitted step): the gymnasium env's cached programs, so that this file
-    and tests/test_gym_env.py (same xdist group) compile each (task, mode) once."""
+    and tests/envs/test_gym_env.py (same xdist group) compile each (task, mode) once."""
     reset, step = gym_env._single_fns(task, mode)
     return jaxvox.make(task, mode), reset, step
 

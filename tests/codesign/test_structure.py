@@ -1,6 +1,6 @@
 """Tests for jaxvox.structure: validity, hashing, sampling, mutation, crossover, schedule.
 
-Reference numbers come from shared/reference/lamarck-algorithm-spec.md §1-§2.
+Reference numbers: docs/codesign.md §1-§2.
 """
 
 import math

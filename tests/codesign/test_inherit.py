@@ -1,4 +1,4 @@
-"""Lamarckian controller inheritance (jaxvox.inherit, spec §3.3-§3.4).
+"""Lamarckian controller inheritance (jaxvox.codesign.inherit, docs/codesign.md §3.3-§3.4).
 
 Parent "trained" params are random normal values in every slot the parent body has (zeros
 elsewhere, as training leaves them), so each copied entry can be traced back to the one parent
@@ -96,7 +96,7 @@ def row_of(key):
 
 
 # ---------------------------------------------------------------------------------------------
-# mutation (spec §3.3)
+# mutation (docs/codesign.md §3.3)
 # ---------------------------------------------------------------------------------------------
 
 FIG4_PARENT = np.zeros((5, 5), int)
@@ -299,7 +299,7 @@ def test_mutation_matches_unpadded_reference_and_heads_tails(task):
 
 
 # ---------------------------------------------------------------------------------------------
-# crossover (spec §3.4)
+# crossover (docs/codesign.md §3.4)
 # ---------------------------------------------------------------------------------------------
 
 

@@ -20,7 +20,7 @@ from jaxvox.codesign import structure as S
 TINY = ["--task", "Walker-v0", "--population", "3", "--budget", "5", "--ppo-updates", "3",
         "--ppo-envs", "2", "--ppo-steps", "16", "--episode-steps", "20", "--eval-interval", "2",
         "--seed", "3", "--no-progress"]
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 # one worker runs this file: its tests share one uninterrupted reference run
 pytestmark = pytest.mark.xdist_group("evolve")
 

@@ -37,7 +37,7 @@ Default (CI) protocol, one test per task:
   every point within 1e-9 voxel units (Traverser-v0: the robot's points; its blocks are
   chaotic, see CHAOTIC_OBJECTS), observations and rewards within 1e-9, terminated and unstable
   equal. Measured at 5bf1cbe with the curve benchmark on both cores (`nice -n 10 python -m
-  pytest tests/test_tasks_all.py -n 0 -k one_rollout_fast`): 25 passed in 266 s; worst
+  pytest tests/envs/test_tasks_all.py -n 0 -k one_rollout_fast`): 25 passed in 266 s; worst
   position 1.2e-10 voxels (CaveCrawler-v0), observation 3.5e-10, reward 1.2e-12.
 
 Full protocol (`JAXVOX_SLOW_TESTS=1`, ~1-3 min per task on 2 cores; too slow for CI's
@@ -232,8 +232,7 @@ def test_task_registry_and_layouts():
 def test_readme_task_table_matches_the_tasks():
     """The README's table: every id once, obs size head + 72 + tail (the 5x5 body's 36 points),
     25 actions, the task's episode length."""
-    from pathlib import Path
-    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     rows = {}
     for line in text.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]

@@ -27,7 +27,7 @@ from jaxvox.envs import draw as render
 from tests.reference import cases as C
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning"),
-              # one worker: its tests (and tests/test_bad_states.py) share compiled steps
+              # one worker: its tests (and tests/sim/test_bad_states.py) share compiled steps
               pytest.mark.xdist_group("gym-env")]
 
 T_STEPS = 60
@@ -209,7 +209,7 @@ def test_import_is_lazy():
             "bad = [m for m in ('matplotlib', 'PIL', 'jaxvox.viz', 'jaxvox.rl') "
             "if m in sys.modules]; assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=120, cwd=os.path.dirname(os.path.dirname(__file__)))
+                          timeout=120, cwd=Path(__file__).resolve().parents[2])
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 
