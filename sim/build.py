@@ -135,7 +135,7 @@ class Placement:
     n_edges: int
 
 
-def place(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Placement:
+def place(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> Placement:
     """`body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world` (a shipped world
     name or a `World`), with every object's mesh and offsets in the padded Model: the robot
     block first (padded to its capacity), then the other objects in load order."""
@@ -167,7 +167,7 @@ def place(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Placem
                      n_edges=n_e)
 
 
-def build(world, body, robot_pos, connections=None, robot_size=(5, 5)) -> Model:
+def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> Model:
     """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
 
     `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world

@@ -2,6 +2,7 @@
 
 EMPTY, RIGID, SOFT, H_ACT, V_ACT, FIXED = 0, 1, 2, 3, 4, 5
 ROBOT_CODES = (EMPTY, RIGID, SOFT, H_ACT, V_ACT)
+ROBOT_SIZE = (5, 5)             # the robot's bounding box (rows, columns): every body pads to it
 
 CELL = 0.1                      # voxel edge length
 DIAG = (CELL * CELL + CELL * CELL) ** 0.5

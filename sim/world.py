@@ -13,7 +13,7 @@ from importlib import resources
 
 import numpy as np
 
-from .constants import EMPTY, FIXED, H_ACT, V_ACT
+from .constants import EMPTY, FIXED, H_ACT, ROBOT_SIZE, V_ACT
 from .mesh import build_mesh
 
 
@@ -175,7 +175,7 @@ def connected_components(structure: np.ndarray, connections: np.ndarray) -> int:
     return len({find(i) for i in cells})
 
 
-def check_robot(structure, connections=None, max_size=(5, 5)) -> tuple[np.ndarray, np.ndarray]:
+def check_robot(structure, connections=None, max_size=ROBOT_SIZE) -> tuple[np.ndarray, np.ndarray]:
     """Validate a robot matrix (and connections); return them as int64 arrays.
 
     Raises ValueError naming the problem: not 2-D, larger than the capacity, codes outside 0..4,

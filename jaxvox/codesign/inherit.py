@@ -58,17 +58,20 @@ from flax import struct
 from jaxvox.rl import policy as pol
 from jaxvox.codesign import structure
 from jaxvox.envs import tasks as T
+from jaxvox.envs.env import make
 
 FRESH, PARENT1, PARENT2 = -1, 0, 1
 KIND_FRESH, KIND_MUTATION, KIND_CROSSOVER = 0, 1, 2
 
 # parameters copied per element (everything but the input rows and the action slots)
-HIDDEN_LEAVES = ("actor_0/bias", "actor_2/kernel", "actor_2/bias", "critic_0/bias",
-                 "critic_2/kernel", "critic_2/bias", "critic_linear/kernel",
-                 "critic_linear/bias")
-_ROW_LEAVES = {"actor_0/kernel": 0, "critic_0/kernel": 1}     # leaf -> tower of `in_src`
-_OUT_LEAVES = ("fc_mean/bias", "log_std")
-_COL_LEAVES = ("fc_mean/kernel",)
+_HIDDEN = ((pol.ACTOR_IN, "bias"), (pol.ACTOR_HIDDEN, "kernel"), (pol.ACTOR_HIDDEN, "bias"),
+           (pol.CRITIC_IN, "bias"), (pol.CRITIC_HIDDEN, "kernel"), (pol.CRITIC_HIDDEN, "bias"),
+           (pol.VALUE_HEAD, "kernel"), (pol.VALUE_HEAD, "bias"))
+HIDDEN_LEAVES = tuple(f"{layer}/{p}" for layer, p in _HIDDEN)
+_FIRST_KERNEL = f"{pol.ACTOR_IN}/kernel"
+_ROW_LEAVES = {_FIRST_KERNEL: 0, f"{pol.CRITIC_IN}/kernel": 1}   # leaf -> tower of `in_src`
+_OUT_LEAVES = (f"{pol.MEAN_HEAD}/bias", pol.LOG_STD)
+_COL_LEAVES = (f"{pol.MEAN_HEAD}/kernel",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,17 +111,15 @@ class Tables:
 
 
 def input_size(task: str) -> int:
-    """Number of policy input slots I of `task`: head + 2 * 52 point slots + tail."""
-    t = T.get(task)
-    return t.head + 2 * pol.N_POINT_SLOTS + t.tail
+    """Number of policy input slots I of `task`: the env's padded observation size."""
+    return make(task).obs_size
 
 
 def hidden_shapes(hidden: int) -> dict[str, tuple[int, ...]]:
     """Shapes of the per-element (hidden) parameters of `policy.ActorCritic(hidden)`."""
-    h = hidden
-    return {"actor_0/bias": (h,), "actor_2/kernel": (h, h), "actor_2/bias": (h,),
-            "critic_0/bias": (h,), "critic_2/kernel": (h, h), "critic_2/bias": (h,),
-            "critic_linear/kernel": (h, 1), "critic_linear/bias": (1,)}
+    shape = {(pol.VALUE_HEAD, "kernel"): (hidden, 1), (pol.VALUE_HEAD, "bias"): (1,)}
+    return {f"{layer}/{p}": shape.get((layer, p), (hidden, hidden) if p == "kernel" else (hidden,))
+            for layer, p in _HIDDEN}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,11 +300,11 @@ def _check(tables: Tables, parent_params, fresh_params):
         if set(leaves) != expected:
             raise ValueError(f"{what} is not a batch of policy.ActorCritic variables: leaves "
                              f"{sorted(leaves)}")
-        k = leaves["actor_0/kernel"]
+        k = leaves[_FIRST_KERNEL]
         if k.ndim != 3 or k.shape[1:] != (I, H) or (lead is not None and k.shape[0] != lead):
             want = f"({'P' if lead is None else lead}, {I}, {H})"
             raise ValueError(
-                f"{what}: actor_0/kernel has shape {k.shape}, the tables (task {tables.task!r}, "
+                f"{what}: {_FIRST_KERNEL} has shape {k.shape}, the tables (task {tables.task!r}, "
                 f"hidden {H}, {B} children) need {want}: params of another task or batch?")
     pk = jax.tree.leaves(parent_params)[0].shape[0]
     for p, x in jax.tree_util.tree_flatten_with_path(parent_params)[0]:
@@ -369,11 +370,6 @@ def apply_obs_stats(tables: Tables, parent_stats, fresh_stats):
     return jax.vmap(one)(tables, fresh_stats)
 
 
-def inherit(tables: Tables, parent_params, fresh_params):
-    """Alias of `apply` (the name issue #6 uses)."""
-    return apply(tables, parent_params, fresh_params)
-
-
-__all__ = ["InheritOptions", "Tables", "build_tables", "apply", "apply_obs_stats", "inherit",
-           "input_size", "hidden_shapes", "FRESH", "PARENT1", "PARENT2", "KIND_FRESH",
+__all__ = ["InheritOptions", "Tables", "build_tables", "apply", "apply_obs_stats", "input_size",
+           "hidden_shapes", "FRESH", "PARENT1", "PARENT2", "KIND_FRESH",
            "KIND_MUTATION", "KIND_CROSSOVER", "HIDDEN_LEAVES"]

@@ -38,6 +38,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sim.constants import ROBOT_SIZE
+
 __all__ = [
     "EMPTY",
     "RIGID",
@@ -80,7 +82,7 @@ VOXEL_WEIGHTS = (0.6, 0.2, 0.2, 0.2, 0.2)
 #: The normalised weights: 3/7 for EMPTY and 1/7 for each other type.
 VOXEL_PROBS = np.asarray(VOXEL_WEIGHTS) / np.sum(VOXEL_WEIGHTS)
 
-DEFAULT_SHAPE = (5, 5)
+DEFAULT_SHAPE = ROBOT_SIZE
 
 _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1))
 

@@ -42,7 +42,7 @@ class Layout:
 
 
 def layout(task: str, body, connections=None, robot_pos=None,
-           robot_size=(5, 5)) -> Layout:
+           robot_size=C.ROBOT_SIZE) -> Layout:
     """The voxel quads of `task`'s world with `body` placed where the task puts it.
 
     Point indices follow `sim.build`'s padded layout (robot block first, then the other

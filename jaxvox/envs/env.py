@@ -26,12 +26,11 @@ import numpy as np
 from flax import struct
 
 import sim
-
 from jaxvox.envs import tasks as T
 from jaxvox.envs.tasks.base import Ctx
 from jaxvox.envs.tasks.common import VOXEL, Consts
+from sim import constants as C
 
-ROBOT_SIZE = (5, 5)
 
 
 @struct.dataclass
@@ -69,7 +68,7 @@ class Env:
 
     @property
     def robot_point_capacity(self) -> int:
-        return sim.robot_capacities(ROBOT_SIZE)[0]
+        return sim.robot_capacities(C.ROBOT_SIZE)[0]
 
     @property
     def obs_size(self) -> int:
@@ -77,7 +76,7 @@ class Env:
 
     @property
     def action_size(self) -> int:
-        return ROBOT_SIZE[0] * ROBOT_SIZE[1]
+        return C.ROBOT_SIZE[0] * C.ROBOT_SIZE[1]
 
     # --- per body ---------------------------------------------------------------------------
     def params(self, body, connections=None, goals=None, **episode) -> EnvParams:
@@ -88,7 +87,7 @@ class Env:
         `episode`: other randomised episode data to replay instead of drawing it at reset
         (Catcher-v0: `offset=(dx, dy)`, evogym's package and peg offset).
         """
-        model = sim.build(self.task.world, body, self.task.robot_pos, connections, ROBOT_SIZE)
+        model = sim.build(self.task.world, body, self.task.robot_pos, connections, C.ROBOT_SIZE)
         R = model.robot_point_capacity
         assert R == self.robot_point_capacity and model.action_capacity == self.action_size
         n = int(model.n_robot_points)

@@ -38,11 +38,16 @@ import numpy as np
 from flax import struct
 
 from jaxvox.rl import ppo_core
+from sim.constants import ROBOT_SIZE
 
-GRID = (5, 5)                       # robot bounding box of the paper
+GRID = ROBOT_SIZE                   # the robot's bounding box (rows, columns)
 N_VERTEX = (GRID[0] + 1) * (GRID[1] + 1)
 N_POINT_SLOTS = N_VERTEX + (GRID[0] - 1) * (GRID[1] - 1)   # 52: k = 1 only at interior vertices
 N_ACTION_SLOTS = GRID[0] * GRID[1]                         # 25: one per grid cell
+
+# ActorCritic's layer names (ikostrikov's `actor.0` etc.); inheritance addresses leaves by them
+ACTOR_IN, ACTOR_HIDDEN, CRITIC_IN, CRITIC_HIDDEN = "actor_0", "actor_2", "critic_0", "critic_2"
+VALUE_HEAD, MEAN_HEAD, LOG_STD = "critic_linear", "fc_mean", "log_std"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -306,14 +311,14 @@ class ActorCritic(nn.Module):
     def __call__(self, x, layout: Layout):
         x = jnp.where(layout.in_mask, x, jnp.zeros((), x.dtype)).astype(jnp.float32)
         rows = dict(rows=layout.in_order, n_rows=layout.n_in)
-        h = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name="actor_0")(x, **rows))
-        h = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name="actor_2")(h))
-        g = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name="critic_0")(x, **rows))
-        g = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name="critic_2")(g))
-        value = SlotDense(1, self.value_gain, name="critic_linear")(g)[..., 0]
-        mean = SlotDense(self.n_actions, self.mean_gain, name="fc_mean")(
+        h = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name=ACTOR_IN)(x, **rows))
+        h = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name=ACTOR_HIDDEN)(h))
+        g = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name=CRITIC_IN)(x, **rows))
+        g = jnp.tanh(SlotDense(self.hidden, self.hidden_gain, name=CRITIC_HIDDEN)(g))
+        value = SlotDense(1, self.value_gain, name=VALUE_HEAD)(g)[..., 0]
+        mean = SlotDense(self.n_actions, self.mean_gain, name=MEAN_HEAD)(
             h, cols=layout.act_cell, n_cols=layout.n_act)
-        log_std = self.param("log_std", nn.initializers.zeros_init(), (self.n_actions,),
+        log_std = self.param(LOG_STD, nn.initializers.zeros_init(), (self.n_actions,),
                              jnp.float32)
         return mean, log_std, value
 

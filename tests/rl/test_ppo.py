@@ -15,6 +15,7 @@ import pytest
 import jaxvox
 from jaxvox.rl import policy as pol
 from jaxvox.rl import ppo
+from jaxvox.rl.pieces import Pieces
 
 WALKER_BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
                         [3, 3, 0, 3, 3]])

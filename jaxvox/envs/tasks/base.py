@@ -91,6 +91,17 @@ class Task:
         q = cm.round_trip(self.robot(ctx, pos), self.robot(ctx, ctx.consts.tenth), ctx.zero)
         return cm.seq_mean(q, ctx.consts.n_robot, ctx.model.n_robot_points)
 
+    def walk_reward(self, ctx: Ctx, pre, post, unstable, goal_x, goal_bonus):
+        """The walking tasks' reward: forward progress `com_x(post) - com_x(pre)`, -3 when
+        unstable, and with a finish line (`goal_x` cells, None: none) `+goal_bonus` and the
+        end once `com_x(post)` passes it: `(reward, done, com(post))`."""
+        c1, c2 = self.robot_com(ctx, pre), self.robot_com(ctx, post)
+        r, done = unstable_penalty(c2[0] - c1[0], unstable), unstable
+        if goal_x is not None:
+            win = c2[0] > goal_x * cm.VOXEL
+            r, done = bonus(r, win, goal_bonus), done | win
+        return r, done, c2
+
     def object_com(self, ctx: Ctx, x: jax.Array, name: str) -> jax.Array:
         """`np.mean(object_{pos,vel}_at_time(t, name), 1)` of a non-robot object."""
         k, s, c = self.object_slice(ctx, name)

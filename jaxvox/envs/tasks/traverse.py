@@ -14,7 +14,7 @@ import math
 
 import jax.numpy as jnp
 
-from .base import Task, bonus, unstable_penalty
+from .base import Task, bonus
 from .common import VOXEL
 
 FLIP_HALF = (math.pi / 2, 3 * math.pi / 2)
@@ -36,12 +36,7 @@ class TraverserTask(Task):
                                 self.floor_obs(ctx, pos, self.terrain, self.sight_dist)])
 
     def reward(self, ctx, pre, post, unstable, tstate):
-        c1, c2 = self.robot_com(ctx, pre), self.robot_com(ctx, post)
-        r = unstable_penalty(c2[0] - c1[0], unstable)
-        done = unstable
-        if self.goal_x is not None:
-            win = c2[0] > self.goal_x * VOXEL
-            r, done = bonus(r, win, self.goal_bonus), done | win
+        r, done, c2 = self.walk_reward(ctx, pre, post, unstable, self.goal_x, self.goal_bonus)
         if self.fall_y is not None:
             fell = c2[1] < self.fall_y
             r, done = bonus(r, fell, -3.0), done | fell

@@ -5,8 +5,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from .base import Task, bonus, unstable_penalty
-from .common import VOXEL
+from .base import Task
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,10 +23,8 @@ class WalkerTask(Task):
         return jnp.concatenate(parts)
 
     def reward(self, ctx, pre, post, unstable, tstate):
-        c1, c2 = self.robot_com(ctx, pre), self.robot_com(ctx, post)
-        r = unstable_penalty(c2[0] - c1[0], unstable)
-        win = c2[0] > self.goal_x * VOXEL
-        return bonus(r, win, 1.0), unstable | win, tstate
+        r, done, _ = self.walk_reward(ctx, pre, post, unstable, self.goal_x, 1.0)
+        return r, done, tstate
 
 
 WALKER = WalkerTask("Walker-v0", (1, 1), 500, head=2, tail=0, goal_x=99)
@@ -50,10 +47,8 @@ class CaveCrawlerTask(Task):
                                 self.ceil_obs(ctx, pos, self.terrain, self.sight_dist)])
 
     def reward(self, ctx, pre, post, unstable, tstate):
-        c1, c2 = self.robot_com(ctx, pre), self.robot_com(ctx, post)
-        r = unstable_penalty(c2[0] - c1[0], unstable)
-        win = c2[0] > self.goal_x * VOXEL
-        return bonus(r, win, 1.0), unstable | win, tstate
+        r, done, _ = self.walk_reward(ctx, pre, post, unstable, self.goal_x, 1.0)
+        return r, done, tstate
 
 
 CAVE_CRAWLER = CaveCrawlerTask("CaveCrawler-v0", (1, 2), 1000, head=2, tail=22)
