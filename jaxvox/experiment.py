@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+import sim
 from jaxvox import analysis, evolve
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign.config import PAPER_BUDGETS, ConfigError, EvolveConfig
@@ -459,6 +460,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    sim.enable_x64()
     argv = list(sys.argv[1:] if argv is None else argv)
     ns = parser().parse_args(argv)
     try:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+import sim
 from jaxvox import analysis as an
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign.runfolder import RunFolderError
@@ -334,6 +335,7 @@ def report(path: Path, out: Path | None = None, n_gifs: int | None = None,
 
 
 def main(argv=None) -> int:
+    sim.enable_x64()                            # GIFs replay robots in the simulator
     p = argparse.ArgumentParser(prog="python -m jaxvox.report",
                                 description="One self-contained static HTML page of a run or "
                                             "an experiment (config, fitness plot, robots, "

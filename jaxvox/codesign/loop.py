@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
-from jaxvox.codesign.population import Robot, elites, make_child
+from jaxvox.codesign.population import Robot, next_generation
 from jaxvox.codesign.runfolder import RunFolderError
 from jaxvox.codesign.trainer import Trainer, controller_templates
 
@@ -114,6 +114,30 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_compilation_cache_dir", d)
 
 
+def open_folder(cfg: EvolveConfig, out: Path, resume: bool) -> None:
+    """Check that `out` holds this run (`resume`) or start it there (writes config.json);
+    RunFolderError when the folder holds something else."""
+    cfg_path = out / rf.CONFIG
+    if resume:
+        if not cfg_path.exists():
+            raise RunFolderError(f"nothing to resume: {cfg_path} does not exist")
+        saved = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
+        if saved != cfg:
+            raise RunFolderError(f"{cfg_path} holds different settings than asked")
+    else:
+        if out.exists() and any(out.iterdir()):
+            if cfg_path.exists():
+                saved = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
+                if saved != cfg:
+                    raise RunFolderError(f"{out} already holds a different run; choose "
+                                         f"another --out (nothing was changed)")
+                raise RunFolderError(f"{out} already holds this run; continue it with "
+                                     f"--resume {out}")
+            raise RunFolderError(f"{out} exists and is not empty; choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        rf.write_json(cfg_path, cfg.to_json())
+
+
 def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
         log: Callable[[str], None] = print, devices: int | None = None,
         checkpoint_s: float = 600.0, after_generation: Callable | None = None,
@@ -134,25 +158,7 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     cfg.validate()
     enable_compilation_cache()
     out = Path(out)
-    cfg_path = out / rf.CONFIG
-    if resume:
-        if not cfg_path.exists():
-            raise RunFolderError(f"nothing to resume: {cfg_path} does not exist")
-        saved = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
-        if saved != cfg:
-            raise RunFolderError(f"{cfg_path} holds different settings than asked")
-    else:
-        if out.exists() and any(out.iterdir()):
-            if cfg_path.exists():
-                saved = EvolveConfig.from_json(rf.read_json(cfg_path), cfg_path)
-                if saved != cfg:
-                    raise RunFolderError(f"{out} already holds a different run; choose "
-                                         f"another --out (nothing was changed)")
-                raise RunFolderError(f"{out} already holds this run; continue it with "
-                                     f"--resume {out}")
-            raise RunFolderError(f"{out} exists and is not empty; choose another --out")
-        out.mkdir(parents=True, exist_ok=True)
-        rf.write_json(cfg_path, cfg.to_json())
+    open_folder(cfg, out, resume)
 
     bar: Progress | None = None
     on_update = None
@@ -177,31 +183,8 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     try:
         while n_trained < cfg.budget:
             rng = np.random.default_rng([cfg.seed, gen])
-            if gen == 0:
-                born = []
-                for slot in range(cfg.population):
-                    body = S.sample_body(rng, seen=seen)
-                    seen.add(S.body_hash(body))
-                    born.append(Robot(0, slot, body, "sample", []))
-                survivors: list[int] = []
-                parents_pop = None
-                new_pop = born
-            else:
-                k = S.survivor_count(n_trained, cfg.budget, cfg.population,
-                                     cfg.elite_rate_high, cfg.elite_rate_low)
-                el = elites(pop, k)
-                survivors = sorted(r.id for r in el)
-                keep = {r.id for r in el}
-                born, new_pop = [], []
-                for slot, old in enumerate(pop):
-                    if slot in keep:
-                        new_pop.append(old)
-                        continue
-                    child = make_child(rng, el, seen, cfg, gen, slot)
-                    seen.add(S.body_hash(child.body))
-                    born.append(child)
-                    new_pop.append(child)
-                parents_pop = pop
+            born, new_pop, survivors = next_generation(rng, cfg, gen, pop, seen, n_trained)
+            parents_pop = pop if gen else None
             to_train = born[:cfg.budget - n_trained]
             if bar is not None:
                 bar.start_batch(len(to_train), gen, n_trained, cfg.budget, best)

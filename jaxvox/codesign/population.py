@@ -70,3 +70,31 @@ def make_child(rng: np.random.Generator, parents: list[Robot], seen: set, cfg: E
                 return Robot(gen, slot, body, "mutation", [[p.gen, p.id]])
     raise RuntimeError(f"no new valid body for slot {slot} of generation {gen} after "
                        f"{max_tries} tries: the elites' neighbourhood is exhausted")
+
+
+def next_generation(rng: np.random.Generator, cfg: EvolveConfig, gen: int, pop: list[Robot],
+                    seen: set, n_trained: int) -> tuple[list[Robot], list[Robot], list[int]]:
+    """(robots born, the new population by slot, the surviving slots) of generation `gen`:
+    `population` sampled bodies for generation 0, else the elites of `pop` kept in their slots
+    (docs/codesign.md §1.3) and a child in every other slot. Registers new bodies in `seen`."""
+    if gen == 0:
+        born = []
+        for slot in range(cfg.population):
+            body = S.sample_body(rng, seen=seen)
+            seen.add(S.body_hash(body))
+            born.append(Robot(0, slot, body, "sample", []))
+        return born, born, []
+    k = S.survivor_count(n_trained, cfg.budget, cfg.population, cfg.elite_rate_high,
+                         cfg.elite_rate_low)
+    el = elites(pop, k)
+    keep = {r.id for r in el}
+    born, new_pop = [], []
+    for slot, old in enumerate(pop):
+        if slot in keep:
+            new_pop.append(old)
+            continue
+        child = make_child(rng, el, seen, cfg, gen, slot)
+        seen.add(S.body_hash(child.body))
+        born.append(child)
+        new_pop.append(child)
+    return born, new_pop, sorted(keep)
