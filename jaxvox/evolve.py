@@ -1,23 +1,16 @@
-"""Co-design of soft robots: a GA over bodies, PPO for each body's controller, Lamarckian
-inheritance of the parents' trained weights (Harada & Iba, GECCO '24), or evogym's GA x PPO.
+"""`python -m jaxvox.evolve`: co-design of soft robots, a GA over bodies with PPO for each
+body's controller, inheriting the parents' trained weights (`--method lamarck`, Harada & Iba,
+GECCO '24) or starting fresh (`--method baseline`, evogym's GA x PPO). The rules:
+docs/codesign.md; the loop: `jaxvox.codesign.loop`.
 
     python -m jaxvox.evolve                         # a small demo run, a few minutes on a CPU
     python -m jaxvox.evolve --task Walker-v0 --method lamarck --crossover-rate 0.5 \\
         --population 25 --budget 250 --ppo-updates 1000 --seed 0 --out runs/walker-lamarck
     python -m jaxvox.evolve --resume runs/walker-lamarck    # continue a killed run
 
-The loop (`jaxvox.codesign.loop`, docs/codesign.md): generation 0 samples `population` bodies;
-every generation trains all its new robots in one batched PPO training
-(`jaxvox.codesign.trainer`); fitness is the best evaluation return;
-`max(2, ceil(rate * P))` elites survive (rate falling linearly from 0.6 to `elite_rate_low`
-over the budget) with their fitness and controller, untouched; every other slot gets a child
-(crossover with probability `crossover_rate`, else mutation) that inherits from its parents
-(`--method lamarck`, `jaxvox.codesign.inherit`) or starts fresh (`--method baseline`). The run stops
-once `budget` robots are trained (children beyond it stay untrained, as in the reference).
-
 Reproducible: generation g draws its GA randomness from `numpy.random.default_rng([seed, g])`
-and trains robot (g, slot) with `fold_in(fold_in(key(seed), g), slot)`, so a resumed run,
-rebuilt from the folder, continues exactly where an uninterrupted one would be.
+and trains robot (g, slot) with `fold_in(fold_in(key(seed), g), slot)`, so a resumed run
+continues exactly where an uninterrupted one would be.
 """
 from __future__ import annotations
 

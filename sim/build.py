@@ -410,9 +410,8 @@ def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
     # fast mode: main-cell corners inside some candidate box, and candidate boxes per corner
     fast_rows = 2 * rc_cap + 32 * max(robot_groups, 1)
     fast_per_row = 4
-    # fast mode: corners inside their ref quad that are resolved per substep. Seen: <= 9 for
-    # Walker-v0 bodies under random actions; the robot's share is kept at 64 (resolving 164
-    # slots made the whole Walker-v0 step 1.45x slower), each loose cell adds its 4 corners
+    # fast mode: corners inside their ref quad resolved per substep: 64 for the robot (far
+    # more than it uses; every slot costs step time), plus the 4 corners of each loose cell
     fast_contacts = min(contact_cap, 64 + 4 * loose_cells)
     path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
     if path_length > 62:

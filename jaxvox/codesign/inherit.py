@@ -1,49 +1,11 @@
-"""Lamarckian controller inheritance (docs/codesign.md §3.3-§3.4) as gathers over fixed-size index tables.
+"""Lamarckian controller inheritance (docs/codesign.md §3) as gathers over fixed-size index
+tables, built on the host once per generation (their layout: docs/codesign.md §5).
 
     opts = inherit.InheritOptions()                              # share_hv=True, no obs stats
     tables = inherit.build_tables("Walker-v0", child_bodies, parent_bodies, parent_idx, cuts,
                                   np.random.default_rng(seed), options=opts)   # host, NumPy
     child_params = jax.jit(inherit.apply)(tables, parent_params, fresh_params)
     child_stats = inherit.apply_obs_stats(tables, parent_stats, fresh_stats)
-
-The policy (`jaxvox.policy`) already keys every input slot by sensor point (r, c, k) and every
-action slot by grid cell, identically for all bodies of a task. Inheriting a controller is
-therefore "which parent does slot s come from, and from which of its slots": a table per child,
-built once on the host, then one vmapped gather + select over the whole generation.
-
-Tables (leading axis B = children; shapes depend only on the task and the hidden size):
-
-* `in_src` (B, 2, I) int8, tower 0 = actor, 1 = critic: source of first-layer kernel row s
-  (input slot s): `FRESH` (-1), `PARENT1` (0) or `PARENT2` (1);
-* `in_row` (B, 2, I) int32: the row of the chosen parent's kernel that is copied (= s except
-  for the crossover fallback (r, c, 1) -> (r, c, 0) of docs/codesign.md §3.4);
-* `out_src` (B, 25) int8: source of action slot (grid cell) a: the `fc_mean` kernel column,
-  bias entry and log-std entry (always the parent's same cell);
-* `hidden[name]` (B, *shape) int8: source of every element of the other parameters
-  (`actor_0/bias`, `actor_2/kernel`, ..., `critic_linear/bias`).
-
-Rules (docs/codesign.md §3.3 mutation, §3.4 crossover). A `FRESH` entry keeps the child's own freshly
-initialised value, which `policy.init_params` makes exactly what an unpadded network of the child
-body would hold (orthogonal rows for its real slots, zeros for slots it does not have):
-
-* mutation child `[p, -1]`: head and tail inputs copy the parent's same index (the task's true
-  head/tail sizes, so Carrier and Pusher box inputs map to themselves, not onto points as in
-  the reference code, docs/codesign.md §3.1); a sensor point (r, c, k) the parent also has copies the
-  parent's row for its x and its y input; an actuator cell the parent also has copies the
-  parent's mean column, bias and log-std (any actuator type if `share_hv`, else only the same
-  type); new points / actuators stay fresh; every hidden parameter is copied whole;
-* crossover child `[p1, p2]` with cut `(axis, mid)` (`structure.crossover_at`: parent 1 gives
-  rows / columns < mid): actor and critic drawn independently; each head and tail index from a
-  random parent; a point strictly on parent 1's side of the cut line (coordinate < mid) from
-  parent 1, strictly beyond it from parent 2, on the line from the parent that has a point at
-  (r, c), or, if both do, from a random one (separate draws for x, y, actor, critic); the
-  chosen parent's row of (r, c, k), or of (r, c, 0) when it lacks k = 1; an actuator from the
-  parent whose side holds its voxel; every hidden element from a random parent (p = 1/2);
-* fresh child `[-1, -1]`: everything fresh.
-
-All random draws come from the host `np.random.Generator` passed to `build_tables`, in a fixed
-order and amount per call (independent of which children are crossovers), so a seed fixes
-the tables.
 """
 from __future__ import annotations
 

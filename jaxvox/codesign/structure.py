@@ -3,30 +3,13 @@
 Pure NumPy, no JAX: everything here runs on the host, once per body, outside any trace.
 Rules: docs/codesign.md §1 and §2.
 
-A body is a 2-D integer matrix (5x5 in the paper). Row 0 is the top row, column 0 the
-left column. The voxel codes are :data:`EMPTY`, :data:`RIGID`, :data:`SOFT`,
-:data:`H_ACT` and :data:`V_ACT` (0..4). A body is *valid* when its non-empty voxels form
-one 4-connected piece (diagonal contact does not connect) and it holds at least one
-actuator (code 3 or 4).
-
-Uniqueness ("seen" set)
------------------------
-The GA never creates the same body twice in a run. The record of every body created so
-far is a plain Python ``set`` of :func:`body_hash` strings::
-
-    seen = set()
+    seen = set()                                   # hashes of every body created so far
     body = sample_body(rng, seen=seen); seen.add(body_hash(body))
-    child = mutate(rng, body, seen)
-    if child is not None:
-        seen.add(body_hash(child))          # register at once, as the reference does
+    child = mutate(rng, body, seen)                # None: gave up; the caller registers it
 
-The operators here only *read* ``seen`` (any container supporting ``in`` works); the
-caller registers each accepted body. Parents must already be in ``seen`` (they are, if
-every created body was registered): that is what keeps a crossover child that equals a
-parent from being accepted.
-
-Randomness always comes from a caller-supplied :class:`numpy.random.Generator`, so a
-seeded generator gives a reproducible run.
+The operators only read `seen`; the caller registers each accepted body (parents must be in it,
+which keeps a crossover child equal to a parent out). Randomness comes from the caller's
+`numpy.random.Generator`.
 """
 
 from __future__ import annotations

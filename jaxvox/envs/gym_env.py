@@ -8,35 +8,7 @@
     venv = gymnasium.make_vec("jaxvox/Walker-v0", num_envs=64, body=body)   # copies of one body
     venv = jaxvox.gym_env.JaxvoxVectorEnv("Walker-v0", bodies=[b1, b2, b3], padded=True)
 
-The single env reproduces evogym 2.0.0's `gym.make("Walker-v0", body=...)`: the same
-observation and action spaces (`Box(-100, 100, (obs_dim,), float64)` and
-`Box(0.6, 1.6, (n_actuators,), float64)`, evogym's own bounds), the same observation vectors,
-rewards and `terminated`, the actions clipped to [0.6, 1.6] as evogym does, and gymnasium's
-`TimeLimit` at evogym's `max_episode_steps` (500, or 1000 for BidirectionalWalker-v0 and
-ObstacleTraverser-v1; override with `gymnasium.make(..., max_episode_steps=n)`).
-`info` holds `unstable` (evogym's self-collision instability: reward -3, terminated) and
-`overflow` (a simulator contact capacity was exceeded: the step is not faithful then).
-
-Seeds: evogym ignores `reset(seed=...)` (BidirectionalWalker-v0 draws its goals from Python's
-global `random`). Here `reset(seed=s)` sets the env's JAX key to `PRNGKey(s)`; every reset
-splits it, so later resets without a seed continue that stream (the first reset without any
-seed draws a key from gymnasium's `np_random`). Only BidirectionalWalker-v0 uses the key: its
-goal list of each episode comes from it, so it differs from evogym's for the same seed
-(`goals=[...]` replays a given list on every reset). `mode="exact"` selects the bit-exact
-simulator (slow), `mode="fast"` (default) the optimised one (~1e-9 of evogym over 100 steps).
-
-Step and reset are jitted once per (task, mode) and kept in a module-level cache; a new body
-has the same padded shapes, so it never recompiles (`TRACE_COUNTS` counts the traces).
-
-`render_mode="rgb_array"`: `render()` returns an (H, W, 3) uint8 image drawn by
-`jaxvox.envs.draw` with NumPy (`render_options`: `width`, `height`, `view_width`, `outline`).
-
-`JaxvoxVectorEnv` steps all its envs (several bodies, or copies of one) in one vmapped, jitted
-call, with gymnasium's `TimeLimit` per env and autoreset (`AutoresetMode.NEXT_STEP`, as
-gymnasium's `SyncVectorEnv`, or `SAME_STEP`: then `info["final_obs"]` / `info["_final_obs"]`).
-Its observations are evogym's vectors stacked (bodies with equal point and actuator counts), or
-with `padded=True` the padded `(num_envs, env.obs_size)` / `(num_envs, 25)` layout of the
-functional env (`obs_mask` / `action_mask` mark the real entries; padded actions are ignored).
+evogym's spaces, clipping, seeds, rendering and the vector env's modes: docs/gymnasium.md.
 """
 from __future__ import annotations
 
