@@ -3,6 +3,7 @@
 The Walker learning test is slow on a loaded 2-core CPU; it runs only with
 JAXVOX_SLOW_TESTS=1.
 """
+import functools
 import math
 import os
 
@@ -15,6 +16,7 @@ import pytest
 import jaxvox
 from jaxvox.rl import policy as pol
 from jaxvox.rl import ppo
+from jaxvox.rl import ppo_core as core
 from jaxvox.rl.pieces import Pieces
 
 WALKER_BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
@@ -290,3 +292,22 @@ def test_an_unstable_body_leaves_its_batch_alone(tiny_train):
     # 2 envs x 8 steps per update, every step ends an episode
     np.testing.assert_array_equal(np.asarray(r_bad.metrics.episodes[1]), [16, 32, 48])
     assert not np.array_equal(np.asarray(r_good.eval_returns[1]), -3.0)
+
+
+@pytest.mark.skipif(os.environ.get("JAXVOX_SLOW_TESTS") != "1",
+                    reason="slow: set JAXVOX_SLOW_TESTS=1 (two env-step compilations, ~90 s CPU)")
+def test_evaluate_and_its_recorded_episode_agree():
+    """`evaluate` (the fitness, a while loop) and `evaluate_episode` (the replay, a scan over
+    the time limit) are one episode: the same return, and the recording stops moving once it
+    ends."""
+    cfg = ppo.PPOConfig(max_episode_steps=12)
+    su = ppo.setup(cfg)
+    one = jax.tree.map(lambda x: x[0], ppo.make_bodies(cfg, [SMALL_BODY]))
+    params = pol.init_params(su.net, jax.random.key(0), one.layout)
+    stats = core.stats_init(su.eval_env.obs_size)
+    args = (params, stats, one.env, one.layout, jax.random.key(3))
+    ret = jax.jit(functools.partial(ppo.evaluate, su))(*args)
+    pos, done, ret2 = jax.jit(functools.partial(ppo.evaluate_episode, su))(*args)
+    assert np.isfinite(float(ret)) and float(ret) == float(ret2)
+    assert pos.shape == (12,) + one.env.model.pos0.shape and not bool(done[0])
+    assert not np.array_equal(np.asarray(pos[0]), np.asarray(pos[-1]))     # the robot moved
