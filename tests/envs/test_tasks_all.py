@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import functools
 import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
