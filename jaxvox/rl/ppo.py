@@ -344,14 +344,11 @@ def act(su: Setup, params, stats, layout, obs):
 
 
 def _eval_step(su: Setup, params, stats, ep, layout, key, c):
-    """One step of the evaluation episode; carry `(obs, state, return, done, t)`; a finished
-    episode stays as it ended."""
-    obs, st, ret, done, t = c
+    """One step of the evaluation episode; carry `(obs, state, return, done, t)`."""
+    obs, st, ret, _, t = c
     a = act(su, params, stats, layout, obs).astype(ret.dtype)
-    obs2, st2, r, term, trunc, _ = su.eval_env.step(key, st, a, ep)
-    keep = lambda new, old: jax.tree.map(lambda u, v: jnp.where(done, v, u), new, old)  # noqa: E731
-    return (keep(obs2, obs), keep(st2, st), ret + jnp.where(done, 0.0, r), done | term | trunc,
-            t + 1)
+    obs, st, r, term, trunc, _ = su.eval_env.step(key, st, a, ep)
+    return obs, st, ret + r, term | trunc, t + 1
 
 
 def _eval_start(su: Setup, ep, key):
@@ -373,8 +370,10 @@ def evaluate_episode(su: Setup, params, stats, ep: EnvParams, layout, key):
     step, done (T,) bool before each step, return)` over the whole time limit T."""
     step = functools.partial(_eval_step, su, params, stats, ep, layout, key)
 
-    def scan_step(c, _):
-        return step(c), (c[1].env_state.sim.snap_pos, c[3])
+    def scan_step(c, _):                       # a finished episode stays as it ended
+        done = c[3]
+        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+        return jax.tree.map(keep, step(c), c), (c[1].env_state.sim.snap_pos, done)
 
     c, (pos, done) = jax.lax.scan(scan_step, _eval_start(su, ep, key), None,
                                   length=su.eval_env.max_episode_steps)
