@@ -43,6 +43,8 @@ if str(ROOT) not in sys.path:
 
 import jax  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)       # the simulator computes in float64
+
 from tests.reference import cases as C  # noqa: E402
 from tests.reference import fidelity as F  # noqa: E402
 from tests.reference import recorder  # noqa: E402

@@ -257,6 +257,8 @@ def plot(results, path):
 # --------------------------------------------------------------------------- main
 
 def main(argv=None):
+    import sim
+    sim.enable_x64()                   # the simulator computes in float64
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default=None, help="comma list (default: 4 tasks; --quick: Walker-v0)")
     p.add_argument("--batch-sizes", default=None, help="comma list (default 1,16,64,256,1024)")

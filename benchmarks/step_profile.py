@@ -92,6 +92,8 @@ def make_step(contacts=True, rigid=True, edges=True):
 
 
 def main(argv=None) -> int:
+    import sim
+    sim.enable_x64()                   # the simulator computes in float64
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="Walker-v0", choices=sorted(ROBOT_POS))
     p.add_argument("--batch-sizes", default="16,64,256")
@@ -106,7 +108,7 @@ def main(argv=None) -> int:
 
     import sim
     from sim import dynamics as D
-    from jaxvox.structure import sample_body
+    from jaxvox.codesign.structure import sample_body
 
     rng = np.random.default_rng(a.seed)
     models = [sim.build(a.task, sample_body(rng), ROBOT_POS[a.task]) for _ in range(64)]

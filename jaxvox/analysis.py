@@ -7,7 +7,7 @@ Runs are grouped into *settings* (same task, population, budget and PPO settings
 a setting, into *arms* (method + crossover rate); the seeds of an arm are its replicates.
 
 * Best fitness against robots trained (Figure 6): after each generation, the robots trained so
-  far (`generation.json`'s n_trained) and the best fitness so far (spec §5.2); mean, standard
+  far (`generation.json`'s n_trained) and the best fitness so far (docs/codesign.md §4); mean, standard
   deviation, min and max over the seeds.
 * Robots to reach the baseline's final best fitness: on the mean curves (target: the mean of
   the baseline seeds' final best; each arm's first generation whose mean reaches it; the
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import runfolder as rf
-from .runfolder import RunFolderError
+from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign.runfolder import RunFolderError
 
 #: the paper's claims (abstract, section 5); fewer robots to reach the baseline's best
 PAPER_REDUCTION = {"lamarck": 42.0, "lamarck-cx": 37.0}
@@ -327,7 +327,7 @@ def expand(paths) -> list[Path]:
 # ---------------------------------------------------------------------------------------------
 
 
-def _fmt(v, digits=4) -> str:
+def fmt(v, digits=4) -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
@@ -337,7 +337,7 @@ def _fmt(v, digits=4) -> str:
 
 def md_table(header, rows) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
+    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 

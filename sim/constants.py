@@ -1,7 +1,8 @@
-"""evogym 2.0.0 physical constants (spec §1), in the C++'s units: metres, seconds, kg."""
+"""evogym 2.0.0 physical constants (docs/physics.md §1), in the C++'s units: metres, seconds, kg."""
 
 EMPTY, RIGID, SOFT, H_ACT, V_ACT, FIXED = 0, 1, 2, 3, 4, 5
 ROBOT_CODES = (EMPTY, RIGID, SOFT, H_ACT, V_ACT)
+ROBOT_SIZE = (5, 5)             # the robot's bounding box (rows, columns): every body pads to it
 
 CELL = 0.1                      # voxel edge length
 DIAG = (CELL * CELL + CELL * CELL) ** 0.5

@@ -1,4 +1,4 @@
-"""Contact forces between surface cells (spec §4), evaluated at the start of every substep.
+"""Contact forces between surface cells (docs/physics.md §4), evaluated at the start of every substep.
 
 Broad phase: fixed candidate cell pairs (static lists plus an x-window over x-sorted terrain
 cells), box overlap, compaction to `model.active_capacity` pairs. Narrow phase per pair, per
@@ -127,7 +127,7 @@ def inside_slots(model: Model, pos, x, y, ok):
 
 
 def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bool):
-    """evogym's resolve_point for each slot (main cell, ref cell, corner) (spec §4.4).
+    """evogym's resolve_point for each slot (main cell, ref cell, corner) (docs/physics.md §4.1).
 
     Returns: active flag, the three points (p, a, b) and the two force terms each receives,
     in C++ order: p += tp1 then tp2; a += ta1 then ta2; b += tb1 then tb2.
@@ -201,7 +201,7 @@ def node_areas(model: Model, boxes: jax.Array) -> jax.Array:
 def traversal_keys(model: Model, area: jax.Array, x, y) -> jax.Array:
     """Position of the leaf pair (x, y) in evogym's depth-first traversal, as left-aligned
     child-choice bits (a lexicographic key): at a node pair, a leaf is never split, otherwise
-    the node with the smaller area is kept and the other one split (spec §4.1)."""
+    the node with the smaller area is kept and the other one split (docs/physics.md §4.2)."""
     px, py = model.cell_path[x], model.cell_path[y]
     bx, by = model.cell_bits[x], model.cell_bits[y]
     lx, ly = model.cell_depth[x], model.cell_depth[y]
@@ -225,8 +225,8 @@ def traversal_keys(model: Model, area: jax.Array, x, y) -> jax.Array:
     return key << (model.path_length - (lx + ly)).astype(jnp.int64)
 
 
-def contact_forces(model: Model, pos, vel_true, exact: bool):
-    """Contact forces (N, 2), the robot self-overlap count and an overflow flag."""
+def contact_forces(model: Model, pos, vel_true):
+    """Exact mode's contact forces (N, 2), the robot self-overlap count and an overflow flag."""
     boxes = cell_boxes(model, pos)
     x, y, rank, valid, overflow = candidate_pairs(model, boxes)
     hit = valid & overlap(boxes[x], boxes[y])
@@ -244,16 +244,9 @@ def contact_forces(model: Model, pos, vel_true, exact: bool):
     ok = jnp.arange(Kc) < n_in
     main, ref, corner, pair, d = main[sl], ref[sl], corner[sl], pair[sl], d[sl]
     active, (p, a, b), (tp1, tp2, ta1, ta2, tb1, tb2) = resolve_points(
-        model, pos, vel_true, main, ref, corner, ok, exact)
+        model, pos, vel_true, main, ref, corner, ok, True)
     N = pos.shape[0]
-    if not exact:
-        m = active[:, None]
-        idx_all = jnp.concatenate([p, a, b])
-        val = jnp.concatenate([jnp.where(m, tp1 + tp2, 0.0), jnp.where(m, ta1 + ta2, 0.0),
-                               jnp.where(m, tb1 + tb2, 0.0)])
-        return jnp.zeros((N, 2)).at[idx_all].add(val), self_count, overflow
-
-    # exact: sum per point in the C++ traversal order of (object pair, leaf pair, direction, corner)
+    # sum per point in the C++ traversal order of (object pair, leaf pair, direction, corner)
     key = traversal_keys(model, node_areas(model, boxes), x[pair], y[pair])
     order = jnp.lexsort((d * 4 + corner, key, rank[pair], ~active))
     p, a, b = p[order], a[order], b[order]

@@ -1,4 +1,4 @@
-"""One environment step of evogym: 30 substeps of contacts, RK4, projection (spec §3).
+"""One environment step of evogym: 30 substeps of contacts, RK4, projection (docs/physics.md §3).
 
 Pure functions of (model, state[, action]); callers jit at the top. `mode="exact"` reproduces
 evogym's bits on an x86-64 CPU when compiled with `EXACT_COMPILER_OPTIONS` (no FMA contraction).
@@ -18,7 +18,7 @@ from .types import Model, State
 
 # XLA reassociates literal products and rewrites divisions (algsimp), and LLVM contracts
 # a*b+c into FMAs, also inside fused kernels at optimisation level 0 (that was the "fusion"
-# bit change); evogym does neither (spec §8.3). Exact mode therefore keeps algsimp off and
+# bit change); evogym does neither (docs/physics.md §6). Exact mode therefore keeps algsimp off and
 # makes every product opaque to contraction itself (`exactmath.no_contraction`, applied by
 # `step`), so fusion and the default optimisation level stay on. Code outside `step` that
 # must be exact under these options (e.g. observations) needs `no_contraction` too.
@@ -35,7 +35,7 @@ def init(model: Model) -> State:
 
 
 def actuator_goals(model: Model, action: jax.Array) -> jax.Array:
-    """(S,) target rest lengths: mean of the owning actuators' actions times L0 (spec §3.3)."""
+    """(S,) target rest lengths: mean of the owning actuators' actions times L0 (docs/physics.md §2.6)."""
     a = jnp.clip(action, C.ACTION_LOW, C.ACTION_HIGH)
     a = jnp.where(jnp.abs(a) < 1e-8, 0.0, a)
     first = a[jnp.maximum(model.act_slot[:, 0], 0)]
@@ -118,7 +118,7 @@ def _rk4(model: Model, pos, vel, rest_eq, CF, exact):
 
 
 def _project_edges(model: Model, pos, exact: bool):
-    """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (spec §3.6a)."""
+    """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (docs/physics.md §3.4)."""
     qx, qy, d = _edge_vectors(model, _local(model, pos))
     L0 = model.rest
     safe = jnp.where(model.spring_mask, d, 1.0)
@@ -151,7 +151,7 @@ def _rigid_terms(model: Model, pos, e):
 
 
 def _project_rigid(model: Model, pos):
-    """Gauss-Seidel pass over RIGID side edges (spec §3.6b). Edges inside +-3 % change nothing,
+    """Gauss-Seidel pass over RIGID side edges (docs/physics.md §3.4). Edges inside +-3 % change nothing,
     so the loop jumps from one violated edge to the next, in sequence order. The violation
     flags are computed once; a correction moves two points, so afterwards only the entries
     sharing a point with it (`gs_near`) are tested again: each flag is always the one the
@@ -184,7 +184,7 @@ def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     if not exact and model.lattice is not None:
         return _lattice_substeps(model, state, goals, 1)
     if exact:
-        CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true, True)
+        CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true)
     else:
         CF, self_count, overflow = contact_forces_fast(model, state.pos, state.vel_true)
     mi = model.mov_idx
@@ -259,7 +259,7 @@ def contact_forces_at(model: Model, state: State, mode: str = "fast") -> jax.Arr
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if mode == "exact":
-        return no_contraction(lambda m, s: contact_forces(m, s.pos, s.vel_true, True)[0],
+        return no_contraction(lambda m, s: contact_forces(m, s.pos, s.vel_true)[0],
                               lambda m, s: runtime_zero(m.exact_consts))(model, state)
     if model.lattice is not None:
         return lattice.contact_forces(model, state)

@@ -1,6 +1,6 @@
 """Worlds: evogym's task JSON files (shipped in `sim/worlds/`) and robots added from a matrix.
 
-A `WorldObject` is stored the way the simulator consumes it (spec §2.1-§2.2): its structure
+A `WorldObject` is stored the way the simulator consumes it (docs/physics.md §2.1-§2.2): its structure
 top row first, its connections as pairs of flat indices in that top-first layout, and the grid
 cell of its bounding box's bottom-left corner.
 """
@@ -13,7 +13,8 @@ from importlib import resources
 
 import numpy as np
 
-from .constants import EMPTY, FIXED, H_ACT, V_ACT
+from .constants import EMPTY, FIXED, H_ACT, ROBOT_SIZE, V_ACT
+from .mesh import build_mesh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +175,7 @@ def connected_components(structure: np.ndarray, connections: np.ndarray) -> int:
     return len({find(i) for i in cells})
 
 
-def check_robot(structure, connections=None, max_size=(5, 5)) -> tuple[np.ndarray, np.ndarray]:
+def check_robot(structure, connections=None, max_size=ROBOT_SIZE) -> tuple[np.ndarray, np.ndarray]:
     """Validate a robot matrix (and connections); return them as int64 arrays.
 
     Raises ValueError naming the problem: not 2-D, larger than the capacity, codes outside 0..4,
@@ -241,7 +242,7 @@ def place_robot(world: World, structure: np.ndarray, connections: np.ndarray,
 
 
 def load_order(robot: WorldObject | None, world: World) -> list[WorldObject]:
-    """Objects in simulator order: those with actuators first, then by name (spec §2.2)."""
+    """Objects in simulator order: those with actuators first, then by name (docs/physics.md §2.2)."""
     objs = list(world.objects) + ([robot] if robot is not None else [])
     return sorted(objs, key=lambda o: (0 if o.has_actuator else 1, o.name))
 
@@ -253,5 +254,4 @@ __all__ = ["WorldObject", "World", "world_names", "load_world", "catcher_world",
 
 def object_points(obj: WorldObject) -> np.ndarray:
     """(n, 2) initial point positions (metres) of `obj` in the simulator's point order."""
-    from .mesh import build_mesh
     return np.asarray(build_mesh(obj.structure, obj.connections, obj.pos, 0, 0).points)

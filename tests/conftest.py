@@ -21,6 +21,12 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path.home() / ".cache" / "jaxvox" / "xla-cache-tests"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
+import jax  # noqa: E402  (after the cache settings above, which jax reads at import)
+
+# the simulator computes in float64 (`import sim` leaves JAX's settings alone; sim.build
+# refuses 32-bit mode): on for every test, before any array is created
+jax.config.update("jax_enable_x64", True)
+
 
 @pytest.fixture(scope="session")
 def evogym():
