@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -167,61 +168,72 @@ def place(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
                      n_edges=n_e)
 
 
-def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> Model:
-    """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
+class _Padded(NamedTuple):
+    """Every object's points and edges at its offsets in the padded Model."""
+    pos0: np.ndarray          # (N, 2)
+    fixed: np.ndarray         # (N,) pinned (padding counts as pinned)
+    point_mask: np.ndarray    # (N,)
+    edge_a: np.ndarray        # (E,) global point indices
+    edge_b: np.ndarray
+    rest: np.ndarray
+    stiff: np.ndarray
+    edge_mask: np.ndarray
+    on_surface: np.ndarray
 
-    `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
-    always give Models of identical shapes, dtypes and static fields.
-    """
-    require_x64()
-    pl = place(world, body, robot_pos, connections, robot_size)
-    world, objs = pl.world, list(pl.objects)
-    meshes, p_off, e_off = list(pl.meshes), list(pl.point_offset), list(pl.edge_offset)
-    rh, rw = robot_size
-    rp_cap, re_cap = robot_capacities(robot_size)
-    rc_cap = rh * rw
-    trees = [build_tree(m) if k == 0 else _terrain_tree(world, o, m)
-             for k, (o, m) in enumerate(zip(objs, meshes))]
-    n_p, n_e = pl.n_points, pl.n_edges
-    N, E = n_p, n_e
 
-    pos0 = np.zeros((N, 2))
-    fixed = np.ones(N, dtype=bool)
-    point_mask = np.zeros(N, dtype=bool)
-    edge_a = np.zeros(E, np.int64)
-    edge_b = np.ones(E, np.int64)
-    rest = np.full(E, C.CELL)
-    stiff = np.zeros(E)
-    edge_mask = np.zeros(E, dtype=bool)
-    on_surface = np.zeros(E, dtype=bool)
-    for m, po, eo in zip(meshes, p_off, e_off):
+def _padded(pl):
+    """Scatter each object's mesh into the padded point and edge arrays."""
+    N, E = pl.n_points, pl.n_edges
+    pad = _Padded(pos0=np.zeros((N, 2)), fixed=np.ones(N, dtype=bool),
+                  point_mask=np.zeros(N, dtype=bool), edge_a=np.zeros(E, np.int64),
+                  edge_b=np.ones(E, np.int64), rest=np.full(E, C.CELL), stiff=np.zeros(E),
+                  edge_mask=np.zeros(E, dtype=bool), on_surface=np.zeros(E, dtype=bool))
+    for m, po, eo in zip(pl.meshes, pl.point_offset, pl.edge_offset):
         n, ne = len(m.points), len(m.edge_a)
-        pos0[po:po + n] = m.points
-        fixed[po:po + n] = m.fixed
-        point_mask[po:po + n] = True
-        edge_a[eo:eo + ne] = m.edge_a + po
-        edge_b[eo:eo + ne] = m.edge_b + po
-        rest[eo:eo + ne] = m.rest
-        stiff[eo:eo + ne] = m.stiff
-        edge_mask[eo:eo + ne] = True
-        on_surface[eo:eo + ne] = m.on_surface
+        pad.pos0[po:po + n] = m.points
+        pad.fixed[po:po + n] = m.fixed
+        pad.point_mask[po:po + n] = True
+        pad.edge_a[eo:eo + ne] = m.edge_a + po
+        pad.edge_b[eo:eo + ne] = m.edge_b + po
+        pad.rest[eo:eo + ne] = m.rest
+        pad.stiff[eo:eo + ne] = m.stiff
+        pad.edge_mask[eo:eo + ne] = True
+        pad.on_surface[eo:eo + ne] = m.on_surface
+    return pad
 
+
+def _integrated_points(pad, rp_cap):
+    """Global indices of the points with RK4 state: the robot block, then free and ring points."""
     # Pinned terrain is not integrated: RK4 state covers the movable points (the robot block and
     # any free terrain points) plus "ring" points: pinned points sharing a spring with a movable
     # one. evogym zeroes only the final RK4 update of a pinned point, so inside a substep its
     # stage positions move (stage 3 and 4) and pull on its movable neighbours; a ring point's
     # stage 1-2 forces need its other pinned neighbours only at rest, hence they stay static.
-    # Local point index: [0, Nm) integrated points, then [Nm, Nm + Np) static spring ends.
-    robot_block = np.arange(rp_cap)
-    free = point_mask & ~fixed
-    live = edge_mask & (free[edge_a] | free[edge_b])
-    ring = np.zeros(N, dtype=bool)
-    ring[edge_a[live]] = True
-    ring[edge_b[live]] = True
-    ring &= point_mask & fixed
+    free = pad.point_mask & ~pad.fixed
+    live = pad.edge_mask & (free[pad.edge_a] | free[pad.edge_b])
+    ring = np.zeros(len(free), dtype=bool)
+    ring[pad.edge_a[live]] = True
+    ring[pad.edge_b[live]] = True
+    ring &= pad.point_mask & pad.fixed
     others = np.flatnonzero(free | ring)
-    mov_idx = np.concatenate([robot_block, others[others >= rp_cap]])
-    integrated = np.zeros(N, dtype=bool)
+    return np.concatenate([np.arange(rp_cap), others[others >= rp_cap]])
+
+
+class _Springs(NamedTuple):
+    """The robot block's edges, then every other edge at an integrated point, as springs."""
+    mov_idx: np.ndarray       # (Nm,) global index of local point i < Nm
+    pins: list                # global index of local point Nm + j (static spring ends)
+    spring_idx: np.ndarray    # (S,) edge of each spring
+    spring_of_edge: dict      # edge -> spring
+    spring_a: np.ndarray      # (S,) local indices
+    spring_b: np.ndarray
+
+
+def _springs(pad, rp_cap, re_cap):
+    """Springs in edge order (robot block first) with local ends: [0, Nm) integrated, then pins."""
+    mov_idx = _integrated_points(pad, rp_cap)
+    edge_a, edge_b, edge_mask = pad.edge_a, pad.edge_b, pad.edge_mask
+    integrated = np.zeros(len(pad.fixed), dtype=bool)
     integrated[mov_idx] = True
     live = edge_mask & (integrated[edge_a] | integrated[edge_b])
     spring_idx = np.concatenate([np.arange(re_cap), np.flatnonzero(live)[np.flatnonzero(live) >= re_cap]])
@@ -232,15 +244,21 @@ def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
         local[p] = len(mov_idx) + j
     sa = np.array([local.get(int(edge_a[e]), 0) if edge_mask[e] else 0 for e in spring_idx], np.int64)
     sb = np.array([local.get(int(edge_b[e]), 1) if edge_mask[e] else 1 for e in spring_idx], np.int64)
-    spring_of_edge = {int(e): i for i, e in enumerate(spring_idx)}
-    Nm = len(mov_idx)
+    return _Springs(mov_idx=mov_idx, pins=pins, spring_idx=spring_idx,
+                    spring_of_edge={int(e): i for i, e in enumerate(spring_idx)},
+                    spring_a=sa, spring_b=sb)
+
+
+def _incidence(sp, edge_mask):
+    """Springs and signs at each integrated point: a-sides, then b-sides (docs/physics.md §3.3)."""
+    Nm = len(sp.mov_idx)
     inc = [[] for _ in range(Nm)]
-    for i, e in enumerate(spring_idx):
-        if edge_mask[e] and sa[i] < Nm:
-            inc[sa[i]].append((i, -1.0))
-    for i, e in enumerate(spring_idx):
-        if edge_mask[e] and sb[i] < Nm:
-            inc[sb[i]].append((i, 1.0))
+    for i, e in enumerate(sp.spring_idx):
+        if edge_mask[e] and sp.spring_a[i] < Nm:
+            inc[sp.spring_a[i]].append((i, -1.0))
+    for i, e in enumerate(sp.spring_idx):
+        if edge_mask[e] and sp.spring_b[i] < Nm:
+            inc[sp.spring_b[i]].append((i, 1.0))
     inc_edge = np.zeros((Nm, MAX_INCIDENCE), np.int64)
     inc_sign = np.zeros((Nm, MAX_INCIDENCE))
     for p, lst in enumerate(inc):
@@ -248,101 +266,182 @@ def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
             raise ValueError(f"point {p} has {len(lst)} springs (at most {MAX_INCIDENCE} expected)")
         for j, (e, sgn) in enumerate(lst):
             inc_edge[p, j], inc_sign[p, j] = e, sgn
+    return inc_edge, inc_sign
 
-    # actuators: robot cells in scan order, keep H/V actuators; edges owned by each
-    robot_mesh = meshes[0]
-    S = len(spring_idx)
+
+def _actuators(robot_mesh, sp):
+    """Action slots owning each spring: the robot's actuator cells in scan order."""
+    S = len(sp.spring_idx)
     act_slot = np.full((S, 2), -1, np.int64)
     act_count = np.zeros(S)
     n_act = 0
-    for c in robot_mesh.cells:
+    for c in robot_mesh.cells:          # row-major, as the action vector (docs/physics.md §2.6)
         if c.kind in (C.H_ACT, C.V_ACT):
             for e in ((c.et, c.eb) if c.kind == C.H_ACT else (c.el, c.er)):
-                e = spring_of_edge[e]
+                e = sp.spring_of_edge[e]
                 act_slot[e, int(act_count[e])] = n_act
                 act_count[e] += 1
             n_act += 1
+    return act_slot, act_count, n_act
 
-    # RIGID Gauss-Seidel sequence: objects in load order, cells in scan order, top right bottom
-    # left. (evogym applies it without a pinned test; no task has RIGID voxels touching FIXED.)
+
+def _rigid_sequence(pl, sp, rc_cap):
+    """RIGID side-edge springs in Gauss-Seidel order, padded to the world's capacity."""
+    # objects in load order, cells in scan order, top right bottom left (docs/physics.md §3.4).
+    # (evogym applies it without a pinned test; no task has RIGID voxels touching FIXED.)
     gs = []
-    for m, eo in zip(meshes, e_off):
+    for m, eo in zip(pl.meshes, pl.edge_offset):
         for c in m.cells:
             if c.kind == C.RIGID:
-                gs += [spring_of_edge[e + eo] for e in (c.et, c.er, c.eb, c.el)]
-    G = 4 * rc_cap + sum(4 * sum(c.kind == C.RIGID for c in m.cells) for m in meshes[1:])
+                gs += [sp.spring_of_edge[e + eo] for e in (c.et, c.er, c.eb, c.el)]
+    G = 4 * rc_cap + sum(4 * sum(c.kind == C.RIGID for c in m.cells) for m in pl.meshes[1:])
     gs_edge = np.zeros(G, np.int64)
     gs_mask = np.zeros(G, dtype=bool)
     gs_edge[:len(gs)] = gs
     gs_mask[:len(gs)] = True
-    gs_near = _gs_neighbours(gs, sa, sb, G)
+    return gs_edge, gs_mask, _gs_neighbours(gs, sp.spring_a, sp.spring_b, G)
 
-    # surface cells: robot block indexed by grid cell, then every other object's tree order
-    cell_off = [0]
-    for k, t in enumerate(trees[:-1]):
-        cell_off.append(cell_off[-1] + (rc_cap if k == 0 else len(t.surface)))
-    Ccap = cell_off[-1] + (len(trees[-1].surface) if len(trees) > 1 else rc_cap)
-    cell_pts = np.zeros((Ccap, 4), np.int64)
-    cell_edges = np.zeros((Ccap, 4), np.int64)
-    cell_mask = np.zeros(Ccap, dtype=bool)
-    cell_gxy = np.zeros((Ccap, 2), np.int64)
-    cell_obj = np.zeros(Ccap, np.int64)
-    cell_of = []          # per object: surface position in mesh.cells -> global cell slot
-    for k, (m, t, po, eo) in enumerate(zip(meshes, trees, p_off, e_off)):
+
+class _Cells(NamedTuple):
+    """Surface cells: the robot block by grid cell, then every other object's in tree order."""
+    start: list               # first slot of each object
+    count: list               # slots of each object (the robot: one per grid cell)
+    pts: np.ndarray           # (C, 4) global corner points TL, TR, BR, BL
+    edges: np.ndarray         # (C, 4) global side edges top, right, bottom, left
+    mask: np.ndarray          # (C,)
+    gxy: np.ndarray           # (C, 2)
+    obj: np.ndarray           # (C,) object of each slot
+    slot_of: list             # per object: index in mesh.cells -> slot
+
+
+def _cells(pl, trees, rc_cap, rw):
+    """Lay out every object's surface cells in the padded cell arrays."""
+    count = [rc_cap] + [len(t.surface) for t in trees[1:]]
+    start = [0]
+    for n in count[:-1]:
+        start.append(start[-1] + n)
+    Ccap = sum(count)
+    cells = _Cells(start=start, count=count, pts=np.zeros((Ccap, 4), np.int64),
+                   edges=np.zeros((Ccap, 4), np.int64), mask=np.zeros(Ccap, dtype=bool),
+                   gxy=np.zeros((Ccap, 2), np.int64), obj=np.zeros(Ccap, np.int64), slot_of=[])
+    for k, (m, t, po, eo) in enumerate(zip(pl.meshes, trees, pl.point_offset, pl.edge_offset)):
         table = {}
         for j, ci in enumerate(t.surface):
             c = m.cells[ci]
-            slot = c.y * rw + c.x if k == 0 else cell_off[k] + j
+            slot = c.y * rw + c.x if k == 0 else start[k] + j
             table[ci] = slot
-            cell_pts[slot] = np.array([c.tl, c.tr, c.br, c.bl]) + po
-            cell_edges[slot] = np.array([c.et, c.er, c.eb, c.el]) + eo
-            cell_mask[slot] = True
-            cell_gxy[slot] = (c.x, c.y)
-        cell_obj[cell_off[k]:cell_off[k] + (rc_cap if k == 0 else len(t.surface))] = k
-        cell_of.append(table)
+            cells.pts[slot] = np.array([c.tl, c.tr, c.br, c.bl]) + po
+            cells.edges[slot] = np.array([c.et, c.er, c.eb, c.el]) + eo
+            cells.mask[slot] = True
+            cells.gxy[slot] = (c.x, c.y)
+        cells.obj[start[k]:start[k] + count[k]] = k
+        cells.slot_of.append(table)
+    return cells
 
-    # trees: global node ids, robot block padded to 2 * rc_cap - 1 nodes
+
+class _Paths(NamedTuple):
+    """Every object's tree in one node array, and each cell's path (docs/physics.md §4.2)."""
+    node_child: np.ndarray    # (M, 2) global node ids, -1 for leaves
+    node_cell: np.ndarray     # (M,) cell slot of a leaf, -1 otherwise
+    cell_path: np.ndarray     # (C, D + 1)
+    cell_bits: np.ndarray     # (C, D)
+    cell_depth: np.ndarray    # (C,)
+    depth_cap: list           # longest path per object (the robot's: any tree of its block)
+
+
+def _paths(trees, cells, rc_cap):
+    """Global tree nodes (the robot's padded to 2 * rc_cap - 1) and each cell's path."""
+    n_nodes = [2 * rc_cap - 1] + [len(t.child) for t in trees[1:]]
     node_off = [0]
-    for k, t in enumerate(trees[:-1]):
-        node_off.append(node_off[-1] + (2 * rc_cap - 1 if k == 0 else len(t.child)))
-    M = node_off[-1] + (len(trees[-1].child) if len(trees) > 1 else 2 * rc_cap - 1)
+    for n in n_nodes[:-1]:
+        node_off.append(node_off[-1] + n)
+    M = sum(n_nodes)
     node_child = np.full((M, 2), -1, np.int64)
     node_cell = np.full(M, -1, np.int64)
     depth_cap = [max(rc_cap - 1, 1)] + [max((len(p[0]) - 1 for p in leaf_paths(t).values()),
                                              default=0) for t in trees[1:]]
-    D = max(depth_cap)
+    Ccap, D = len(cells.mask), max(depth_cap)
     cell_path = np.zeros((Ccap, D + 1), np.int64)
     cell_bits = np.zeros((Ccap, D), np.int64)
     cell_depth = np.zeros(Ccap, np.int64)
     for k, t in enumerate(trees):
-        no = node_off[k]
+        no, slot_of = node_off[k], cells.slot_of[k]
         for nd in range(len(t.child)):
             a, b = t.child[nd]
             if a >= 0:
                 node_child[no + nd] = (a + no, b + no)
             else:
-                node_cell[no + nd] = cell_of[k][t.leaf_cell[nd]]
+                node_cell[no + nd] = slot_of[t.leaf_cell[nd]]
         for leaf, (nodes, bits) in leaf_paths(t).items():
-            slot = cell_of[k][t.leaf_cell[leaf]]
+            slot = slot_of[t.leaf_cell[leaf]]
             d = len(bits)
             cell_path[slot, :d + 1] = np.asarray(nodes) + no
             cell_path[slot, d + 1:] = nodes[-1] + no
             cell_bits[slot, :d] = bits
             cell_depth[slot] = d
+    return _Paths(node_child, node_cell, cell_path, cell_bits, cell_depth, depth_cap)
 
-    # candidate pairs
-    n_obj = len(objs)
-    anchored = [bool((o.structure == C.FIXED).any()) for o in objs]
-    movable_obj = [bool((~m.fixed).any()) for m in meshes]
-    cell_movable = np.zeros(Ccap, dtype=bool)
-    cell_movable[cell_mask] = ~fixed[cell_pts[cell_mask]].all(axis=1)
-    init_min = np.zeros((Ccap, 2))
-    init_min[cell_mask] = pos0[cell_pts[cell_mask]].min(axis=1)
 
-    def obj_cells(k):
-        hi = cell_off[k] + (rc_cap if k == 0 else len(trees[k].surface))
-        return np.arange(cell_off[k], hi)
+def _anchored(objs):
+    """Per object: whether it has FIXED voxels."""
+    return [bool((o.structure == C.FIXED).any()) for o in objs]
 
+
+class _Pairs(NamedTuple):
+    """Static candidate cell pairs (docs/physics.md §4.1), and windows for some object pairs."""
+    pair_x: np.ndarray
+    pair_y: np.ndarray
+    pair_rank: np.ndarray
+    pair_mask: np.ndarray
+    robot_self: np.ndarray
+    windows: list
+
+
+def _pair_block(i, j, cells_i, cells_j, anchored, cell_movable, init_min):
+    """The ordered cell pairs kept between objects i <= j (unless a window covers them)."""
+    if i == j:
+        X, Y = np.meshgrid(cells_i, cells_i, indexing="ij")
+        keep = X != Y
+        if i != 0:                         # the robot keeps every ordered pair of slots
+            keep &= cell_movable[X] | cell_movable[Y]
+            if anchored[i]:
+                d = np.abs(init_min[X] - init_min[Y]).max(axis=-1)
+                keep &= d <= SELF_RADIUS * C.CELL + 1e-9
+    else:
+        X, Y = np.meshgrid(cells_i, cells_j, indexing="ij")
+        keep = np.ones(X.shape, dtype=bool)
+        if anchored[i]:
+            d = np.abs(init_min[X] - init_min[Y]).max(axis=-1)
+            keep &= (d <= SELF_RADIUS * C.CELL + 1e-9) & (cell_movable[X] | cell_movable[Y])
+    return X[keep], Y[keep]
+
+
+def _window(drv, fld, rank, obj_cells, init_min, driver_size, robot_size):
+    """The sliding window of anchored object `fld`'s cells around the other object `drv`."""
+    rh, rw = robot_size
+    fc = obj_cells[fld]
+    order = np.argsort(init_min[fc, 0], kind="stable")
+    fc, fx = fc[order], init_min[fc[order], 0]
+    dc = obj_cells[drv]
+    # the driver's own extent: a beam (BeamToppler-v0) outspans a 5x5 robot
+    dsz = (rh, rw) if drv == 0 else driver_size
+    span = (max(rw, rh, *dsz) + 4) * C.CELL + 2 * WINDOW_MARGIN
+    size = int(max(np.sum((fx >= x0 - 1e-9) & (fx <= x0 + span)) for x0 in fx))
+    return Window(field_cells=jnp.asarray(fc, jnp.int32), field_minx=jnp.asarray(fx),
+                  driver_lo=int(dc[0]), driver_hi=int(dc[-1]) + 1, size=min(size, len(fc)),
+                  driver_first=drv < fld, rank=rank, margin=WINDOW_MARGIN)
+
+
+def _pairs(pl, pad, cells, robot_size):
+    """Candidate pairs of the object pairs with a movable object; anchored-loose ones by window."""
+    objs, n_obj = pl.objects, len(pl.objects)
+    anchored = _anchored(objs)
+    movable_obj = [bool((~m.fixed).any()) for m in pl.meshes]
+    cell_movable = np.zeros(len(cells.mask), dtype=bool)
+    cell_movable[cells.mask] = ~pad.fixed[cells.pts[cells.mask]].all(axis=1)
+    init_min = np.zeros((len(cells.mask), 2))
+    init_min[cells.mask] = pad.pos0[cells.pts[cells.mask]].min(axis=1)
+    obj_cells = [np.arange(s, s + n) for s, n in zip(cells.start, cells.count)]
     px, py, prank, pself = [], [], [], []
     windows = []
     for i in range(n_obj):
@@ -350,57 +449,46 @@ def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
             if not (movable_obj[i] or movable_obj[j]):
                 continue
             rank = i * n_obj + j
-            ci, cj = obj_cells(i), obj_cells(j)
-            if i == j:
-                X, Y = np.meshgrid(ci, ci, indexing="ij")
-                keep = X != Y
-                if i == 0:
-                    pass                           # the robot: every ordered pair of slots
-                else:
-                    keep &= cell_movable[X] | cell_movable[Y]
-                    if anchored[i]:
-                        d = np.abs(init_min[X] - init_min[Y]).max(axis=-1)
-                        keep &= d <= SELF_RADIUS * C.CELL + 1e-9
-            elif anchored[i] != anchored[j]:
+            if i != j and anchored[i] != anchored[j]:
                 drv, fld = (i, j) if not anchored[i] else (j, i)
-                fc = obj_cells(fld)
-                order = np.argsort(init_min[fc, 0], kind="stable")
-                fc, fx = fc[order], init_min[fc[order], 0]
-                dc = obj_cells(drv)
-                # the driver's own extent: a beam (BeamToppler-v0) outspans a 5x5 robot
-                dsz = (rh, rw) if drv == 0 else objs[drv].structure.shape
-                span = (max(rw, rh, *dsz) + 4) * C.CELL + 2 * WINDOW_MARGIN
-                size = int(max(np.sum((fx >= x0 - 1e-9) & (fx <= x0 + span)) for x0 in fx))
-                windows.append(Window(field_cells=jnp.asarray(fc, jnp.int32),
-                                      field_minx=jnp.asarray(fx),
-                                      driver_lo=int(dc[0]), driver_hi=int(dc[-1]) + 1,
-                                      size=min(size, len(fc)), driver_first=drv < fld,
-                                      rank=rank, margin=WINDOW_MARGIN))
+                windows.append(_window(drv, fld, rank, obj_cells, init_min,
+                                       objs[drv].structure.shape, robot_size))
                 continue
-            else:
-                X, Y = np.meshgrid(ci, cj, indexing="ij")
-                keep = np.ones(X.shape, dtype=bool)
-                if anchored[i]:
-                    d = np.abs(init_min[X] - init_min[Y]).max(axis=-1)
-                    keep &= (d <= SELF_RADIUS * C.CELL + 1e-9) & (cell_movable[X] | cell_movable[Y])
-            px.append(X[keep])
-            py.append(Y[keep])
-            prank.append(np.full(int(keep.sum()), rank))
-            pself.append(np.full(int(keep.sum()), i == 0 and j == 0))
+            x, y = _pair_block(i, j, obj_cells[i], obj_cells[j], anchored, cell_movable, init_min)
+            px.append(x)
+            py.append(y)
+            prank.append(np.full(len(x), rank))
+            pself.append(np.full(len(x), i == 0 and j == 0))
     pair_x = np.concatenate(px) if px else np.zeros(0, np.int64)
     pair_y = np.concatenate(py) if py else np.zeros(0, np.int64)
     pair_rank = np.concatenate(prank) if prank else np.zeros(0, np.int64)
     pair_is_robot = np.concatenate(pself) if pself else np.zeros(0, dtype=bool)
-    pair_mask = cell_mask[pair_x] & cell_mask[pair_y]
-    gx, gy = cell_gxy[pair_x], cell_gxy[pair_y]
+    pair_mask = cells.mask[pair_x] & cells.mask[pair_y]
+    gx, gy = cells.gxy[pair_x], cells.gxy[pair_y]
     neighbours = (np.abs(gx[:, 0] - gy[:, 0]) < 1.001) & (np.abs(gx[:, 1] - gy[:, 1]) < 1.001)
     robot_self = pair_is_robot & pair_mask & ~neighbours
+    return _Pairs(pair_x, pair_y, pair_rank, pair_mask, robot_self, windows)
 
-    # how many overlapping pairs / contacts to keep per substep (never from the body: static)
-    robot_cell = cell_obj == 0
-    terrain_pairs = int(np.sum(pair_mask & ~robot_cell[pair_x] & ~robot_cell[pair_y]))
-    robot_groups = len(windows) + sum(1 for k in range(1, n_obj) if not anchored[k])
-    active_cap = int(min(len(pair_x) + sum(rc_cap * w.size for w in windows),
+
+class _Capacities(NamedTuple):
+    """The Model's static per-substep capacities (named as its fields)."""
+    active_capacity: int
+    contact_capacity: int
+    fast_rows: int
+    fast_per_row: int
+    fast_contacts: int
+    path_length: int
+
+
+def _capacities(objs, cells, pairs, depth_cap, rc_cap):
+    """How many overlapping pairs / contacts to keep per substep (never from the body: static)."""
+    n_obj = len(objs)
+    anchored = _anchored(objs)
+    robot_cell = cells.obj == 0
+    x, y = pairs.pair_x, pairs.pair_y
+    terrain_pairs = int(np.sum(pairs.pair_mask & ~robot_cell[x] & ~robot_cell[y]))
+    robot_groups = len(pairs.windows) + sum(1 for k in range(1, n_obj) if not anchored[k])
+    active_cap = int(min(len(pairs.pair_x) + sum(rc_cap * w.size for w in pairs.windows),
                          8 * rc_cap + terrain_pairs + 4 * rc_cap * robot_groups + 64))
     # every corner of the robot and of each loose object (packages, Traverser-v0's 27 blocks)
     # can be inside some other cell at once
@@ -416,36 +504,71 @@ def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
     path_length = max(depth_cap[i] + depth_cap[j] for i in range(n_obj) for j in range(i, n_obj))
     if path_length > 62:
         raise ValueError("bounding-box trees too deep for the exact contact order")
+    return _Capacities(active_capacity=active_cap, contact_capacity=contact_cap,
+                       fast_rows=int(fast_rows), fast_per_row=fast_per_row,
+                       fast_contacts=int(fast_contacts), path_length=int(path_length))
 
-    lattice = _lattice(world, objs, meshes, robot_size, rp_cap)
+
+def _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice, robot_size):
+    """The stages' arrays as the Model's device arrays and static fields."""
+    rh, rw = robot_size
+    rp_cap, re_cap = robot_capacities(robot_size)
+    (inc_edge, inc_sign), (act_slot, act_count, n_act), (gs_edge, gs_mask, gs_near) = inc, act, gs
+    mov_idx, spring_idx, robot_mesh = sp.mov_idx, sp.spring_idx, pl.meshes[0]
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     return Model(
-        pos0=jnp.asarray(pos0), point_mask=jnp.asarray(point_mask),
-        mov_idx=i32(mov_idx), mov_mask=jnp.asarray(point_mask[mov_idx] & ~fixed[mov_idx]),
-        pin_pos=jnp.asarray(pos0[np.asarray(pins, np.int64)].reshape(-1, 2)),
-        edge_a=i32(edge_a), edge_b=i32(edge_b), on_surface=jnp.asarray(on_surface),
-        spring_a=i32(sa), spring_b=i32(sb), rest=jnp.asarray(rest[spring_idx]),
-        stiff=jnp.asarray(stiff[spring_idx]), spring_mask=jnp.asarray(edge_mask[spring_idx]),
+        pos0=jnp.asarray(pad.pos0), point_mask=jnp.asarray(pad.point_mask), mov_idx=i32(mov_idx),
+        mov_mask=jnp.asarray(pad.point_mask[mov_idx] & ~pad.fixed[mov_idx]),
+        pin_pos=jnp.asarray(pad.pos0[np.asarray(sp.pins, np.int64)].reshape(-1, 2)),
+        edge_a=i32(pad.edge_a), edge_b=i32(pad.edge_b), on_surface=jnp.asarray(pad.on_surface),
+        spring_a=i32(sp.spring_a), spring_b=i32(sp.spring_b),
+        rest=jnp.asarray(pad.rest[spring_idx]), stiff=jnp.asarray(pad.stiff[spring_idx]),
+        spring_mask=jnp.asarray(pad.edge_mask[spring_idx]),
         act_slot=i32(act_slot), act_count=jnp.asarray(act_count),
         inc_edge=i32(inc_edge), inc_sign=jnp.asarray(inc_sign),
         gs_edge=i32(gs_edge), gs_mask=jnp.asarray(gs_mask), gs_near=i32(gs_near),
-        cell_pts=i32(cell_pts), cell_edges=i32(cell_edges), cell_mask=jnp.asarray(cell_mask),
-        cell_gxy=i32(cell_gxy),
-        node_child=i32(node_child), node_cell=i32(node_cell), cell_path=i32(cell_path),
-        cell_bits=i32(cell_bits), cell_depth=i32(cell_depth),
-        pair_x=i32(pair_x), pair_y=i32(pair_y), pair_rank=i32(pair_rank),
-        pair_mask=jnp.asarray(pair_mask), robot_self=jnp.asarray(robot_self),
-        windows=tuple(windows),
-        fast_blocks=_fast_blocks(pair_x, pair_y, pair_mask, cell_pts, cell_obj),
+        cell_pts=i32(cells.pts), cell_edges=i32(cells.edges), cell_mask=jnp.asarray(cells.mask),
+        cell_gxy=i32(cells.gxy),
+        node_child=i32(paths.node_child), node_cell=i32(paths.node_cell),
+        cell_path=i32(paths.cell_path), cell_bits=i32(paths.cell_bits),
+        cell_depth=i32(paths.cell_depth),
+        pair_x=i32(pairs.pair_x), pair_y=i32(pairs.pair_y), pair_rank=i32(pairs.pair_rank),
+        pair_mask=jnp.asarray(pairs.pair_mask), robot_self=jnp.asarray(pairs.robot_self),
+        windows=tuple(pairs.windows),
+        fast_blocks=_fast_blocks(pairs.pair_x, pairs.pair_y, pairs.pair_mask, cells.pts, cells.obj),
         n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
         n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
-        six=jnp.full((Nm, 2), 6.0), dt=jnp.full((N, 2), C.DT),
+        six=jnp.full((len(mov_idx), 2), 6.0), dt=jnp.full((pl.n_points, 2), C.DT),
         k_friction=jnp.asarray(C.K_FRICTION), mu_d=jnp.asarray(C.MU_D),
         k_ground=jnp.asarray(C.K_GROUND), exact_consts=jnp.asarray(CONSTANT_VALUES),
         lattice=lattice,
-        action_capacity=rc_cap, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
+        action_capacity=rh * rw, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
         robot_size=(rh, rw),
-        objects=tuple((o.name, po, len(m.points)) for o, po, m in zip(objs[1:], p_off[1:], meshes[1:])),
-        active_capacity=active_cap, contact_capacity=contact_cap,
-        fast_rows=int(fast_rows), fast_per_row=fast_per_row, fast_contacts=int(fast_contacts),
-        path_length=int(path_length), tree_depth=int(D))
+        objects=tuple((o.name, po, len(m.points))
+                      for o, po, m in zip(pl.objects[1:], pl.point_offset[1:], pl.meshes[1:])),
+        tree_depth=int(max(paths.depth_cap)), **caps._asdict())
+
+
+def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> Model:
+    """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
+
+    `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
+    always give Models of identical shapes, dtypes and static fields.
+    """
+    require_x64()
+    pl = place(world, body, robot_pos, connections, robot_size)
+    rp_cap, re_cap = robot_capacities(robot_size)
+    rc_cap = robot_size[0] * robot_size[1]
+    trees = [build_tree(m) if k == 0 else _terrain_tree(pl.world, o, m)
+             for k, (o, m) in enumerate(zip(pl.objects, pl.meshes))]
+    pad = _padded(pl)
+    sp = _springs(pad, rp_cap, re_cap)
+    inc = _incidence(sp, pad.edge_mask)
+    act = _actuators(pl.meshes[0], sp)
+    gs = _rigid_sequence(pl, sp, rc_cap)
+    cells = _cells(pl, trees, rc_cap, robot_size[1])
+    paths = _paths(trees, cells, rc_cap)
+    pairs = _pairs(pl, pad, cells, robot_size)
+    caps = _capacities(pl.objects, cells, pairs, paths.depth_cap, rc_cap)
+    lattice = _lattice(pl.world, pl.objects, pl.meshes, robot_size, rp_cap)
+    return _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice, robot_size)
