@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
     import sim
     from sim import lattice as L
-    from jaxvox.structure import sample_body
+    from jaxvox.codesign.structure import sample_body
 
     rng = np.random.default_rng(0)
     B, H, W = a.batch, 5, 5

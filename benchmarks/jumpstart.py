@@ -5,7 +5,7 @@
     python benchmarks/jumpstart.py --parent-cache /tmp/parent.npz       # reuse a trained parent
 
 1. Train the parent body (default the known good Walker
-   [[3,3,3,3,3],[3,3,3,3,3],[3,3,0,3,3],[3,3,0,3,3],[3,3,0,3,3]]) with `jaxvox.ppo` for
+   [[3,3,3,3,3],[3,3,3,3,3],[3,3,0,3,3],[3,3,0,3,3],[3,3,0,3,3]]) with `jaxvox.rl.ppo` for
    `--parent-updates` updates (paper settings otherwise: 4 envs x 128 steps, evaluation every
    `--eval-interval` updates); keep its best evaluation's params and observation statistics
    (`TrainResult.best_params` / `best_obs_stats`), as children inherit them.

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     from sim import constants as C
     from sim import dynamics as D
     from sim import lattice as new
-    from jaxvox.structure import sample_body
+    from jaxvox.codesign.structure import sample_body
 
     old = load_ref(a.ref)
     rng = np.random.default_rng(0)

@@ -6,7 +6,7 @@
 
 throughput: trains a generation of `--bodies` different bodies (evogym's sampler, seeded) on
 `--task` for `--updates` PPO updates of the paper's setting (4 envs x 128 steps per body per
-update) in one jitted `jaxvox.ppo` program, times it after compilation (compile time reported
+update) in one jitted `jaxvox.rl.ppo` program, times it after compilation (compile time reported
 apart), and in the same run times evogym 2.0.0 stepping the same bodies with random actions
 (simulation only, no learning) with one process per core. jaxvox is timed on one device and
 split over every core (`ppo.make_train(cfg, mesh)`, forced host devices on the CPU) in the

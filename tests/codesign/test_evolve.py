@@ -181,7 +181,6 @@ def test_a_nan_robot_leaves_its_run_and_batch_alone(baseline_run, xla_cache, tmp
 
 
 def test_lamarck_crossover_run(tmp_path, xla_cache):
-    pytest.importorskip("jaxvox.inherit")
     out = tmp_path / "lamarck"
     evolve(TINY + ["--method", "lamarck", "--crossover-rate", "0.5", "--budget", "6",
                    "--seed", "5", "--out", str(out)], xla_cache)

@@ -1,4 +1,4 @@
-"""Tests for jaxvox.structure: validity, hashing, sampling, mutation, crossover, schedule.
+"""Tests for jaxvox.codesign.structure: validity, hashing, sampling, mutation, crossover, schedule.
 
 Reference numbers: docs/codesign.md §1-§2.
 """

@@ -67,7 +67,7 @@ import sim.relocate
 import sim.world
 from tests.reference import cases as C
 from tests.reference.recorder import episode_params
-from tests.test_tasks import to_layout
+from tests.envs.test_tasks import to_layout
 
 TASKS = C.OTHER_TASKS
 SLOW = os.environ.get("JAXVOX_SLOW_TESTS", "") == "1"

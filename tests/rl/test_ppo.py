@@ -1,4 +1,4 @@
-"""Padded masked policy (jaxvox.policy) and the batched PPO trainer (jaxvox.ppo).
+"""Padded masked policy (jaxvox.rl.policy) and the batched PPO trainer (jaxvox.rl.ppo).
 
 The Walker learning test is slow on a loaded 2-core CPU; it runs only with
 JAXVOX_SLOW_TESTS=1.

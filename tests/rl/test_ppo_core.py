@@ -1,4 +1,4 @@
-"""Unit tests for jaxvox.ppo_core: normalisers, GAE, PPO losses, masked Gaussian, LR schedule.
+"""Unit tests for jaxvox.rl.ppo_core: normalisers, GAE, PPO losses, masked Gaussian, LR schedule.
 
 References are written out here in plain NumPy (float64): a RunningMeanStd / VecNormalize
 re-implementation, a Python GAE loop, hand-worked GAE numbers and direct loss formulas.
