@@ -267,14 +267,29 @@ def _boxes(Cx, Cy):
 
 
 def _self_near(lat, X, Y, H, W):
-    """At the start of an env step: does any env of the batch have a (A) candidate within
-    SELF_MARGIN? If not, and no point moves more than half the margin, no substep of the step
-    can have one (a box grows by at most the half margin, the point moves at most as much)."""
+    """At the start of an env step: could any env of the batch have an (A) candidate or an
+    overlapping pair of the instability test within SELF_MARGIN? If not, and no point moves
+    more than half the margin, no substep of the step can have one (a box grows by at most the
+    half margin, the point moves at most as much)."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
-    return jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
+    hit = jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
+    ov = _overlaps(box, _pair_mask(surf, H, W), SELF_MARGIN)
+    return hit | jnp.any(ov)
+
+
+def _pair_mask(surf, H, W):
+    """(HW, HW, B) the pairs of the instability test: surface cells that are not neighbours."""
+    return jnp.asarray(_far_pairs(H, W))[..., None] & surf[:, None] & surf[None]
+
+
+def _overlaps(box, pair, pad=0.0):
+    """(HW, HW, B) boxes of the pair overlap (touching counts) when the first is grown by pad."""
+    minx, maxx, miny, maxy = box
+    return ((minx[:, None] - pad <= maxx[None]) & (maxx[:, None] + pad >= minx[None])
+            & (miny[:, None] - pad <= maxy[None]) & (maxy[:, None] + pad >= miny[None]) & pair)
 
 
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
@@ -289,14 +304,14 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     FX, FY = jnp.zeros_like(X), jnp.zeros_like(Y)
     overflow = jnp.zeros((B,), bool)
 
-    # robot self-overlap count (evogym's instability test): non-neighbour surface cell pairs
-    # (dense over all (HW, HW) cell pairs with a static mask: cheaper than gathering the pairs)
-    pair = jnp.asarray(_far_pairs(H, W))[..., None] & surf[:, None] & surf[None]     # (HW, HW, B)
-    ov = ((minx[:, None] <= maxx[None]) & (maxx[:, None] >= minx[None])
-          & (miny[:, None] <= maxy[None]) & (maxy[:, None] >= miny[None]) & pair)
-    nan = jnp.isnan(minx) | jnp.isnan(maxx) | jnp.isnan(miny) | jnp.isnan(maxy)   # (HW, B)
-    nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)   # NaN boxes overlap all
-    self_count = 2 * (jnp.sum(ov, axis=(0, 1)) + nan_ov)
+    def overlap_count():
+        """Robot self-overlap count (evogym's instability test): non-neighbour surface cell
+        pairs, dense over all (HW, HW) pairs with a static mask (cheaper than gathering them)."""
+        pair = _pair_mask(surf, H, W)
+        ov = _overlaps((minx, maxx, miny, maxy), pair)
+        nan = jnp.isnan(minx) | jnp.isnan(maxx) | jnp.isnan(miny) | jnp.isnan(maxy)  # (HW, B)
+        nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)  # NaN: overlap all
+        return 2 * (jnp.sum(ov, axis=(0, 1)) + nan_ov).astype(jnp.int32)
 
     def record_point(j):
         """Gathered data of robot point slots j (K, B): position, vel_true, far ends, code."""
@@ -337,15 +352,21 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
         return lax.fori_loop(0, _passes(packed[3]), self_pass, F)
 
-    if "self" in stages and near is None:
-        FX, FY = self_contacts((FX, FY))
-    elif "self" in stages:
-        # the dense test runs only if some env had a candidate within the margin at the start
-        # of the env step, or a point of the batch has since moved more than half of it
+    def dense(F):
+        F = self_contacts(F) if "self" in stages else F
+        return F + (overlap_count(),)
+
+    if near is None:
+        FX, FY, self_count = dense((FX, FY))
+    else:
+        # the dense tests run only if some env had a candidate within the margin at the start
+        # of the env step, or a point of the batch has since moved more than half of it (or
+        # is NaN: NaN boxes overlap every box)
         X0, Y0, any_near = near
-        moved = jnp.max(jnp.where(lat.slot_mask, jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0)),
-                                  0.0)) > 0.45 * SELF_MARGIN    # half of it, less slack
-        FX, FY = lax.cond(any_near | moved, self_contacts, lambda F: F, (FX, FY))
+        d = jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0))
+        still = jnp.all(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True))  # less slack
+        skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
+        FX, FY, self_count = lax.cond(any_near | ~still, dense, skip, (FX, FY))
 
     # (B) and (C): one narrow phase over both kinds' records, (B)'s first
     on_p, on_v = "terrain_points" in stages, "terrain_vertices" in stages
@@ -514,10 +535,17 @@ def _project_edges(lat, X4, Y4, H, W):
     over = (d - L0 * C.EDGE_HI) / (safe * 2)
     under = (d - L0 * C.EDGE_LO) / (safe * 2)
     is_over, is_under = lat.spring_mask & (r > C.EDGE_HI), lat.spring_mask & (r < C.EDGE_LO)
-    k = jnp.where(is_over, over, 0.0) + jnp.where(is_under, under, 0.0)
-    cx = _to_vertices(_family_to_corners(qx * k * C.EDGE_GAIN), lat.sel, H, W)
-    cy = _to_vertices(_family_to_corners(qy * k * C.EDGE_GAIN), lat.sel, H, W)
-    return X4 + cx, Y4 + cy
+
+    def correct(XY):
+        k = jnp.where(is_over, over, 0.0) + jnp.where(is_under, under, 0.0)
+        cx = _to_vertices(_family_to_corners(qx * k * C.EDGE_GAIN), lat.sel, H, W)
+        cy = _to_vertices(_family_to_corners(qy * k * C.EDGE_GAIN), lat.sel, H, W)
+        return XY[0] + cx, XY[1] + cy
+
+    # the correction is zero unless a spring of the batch is outside its range (or NaN, which
+    # the correction spreads to the spring's ends)
+    off = lat.spring_mask & ~((r <= C.EDGE_HI) & (r >= C.EDGE_LO))
+    return lax.cond(jnp.any(off), correct, lambda XY: XY, (X4, Y4))
 
 
 def _rigid_violated(d, L):
