@@ -37,8 +37,7 @@ _CACHE: dict = {}
 
 
 def _jit(fn, mode):
-    opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" else None
-    return jax.jit(fn, compiler_options=opts)
+    return jax.jit(fn, compiler_options=sim.COMPILER_OPTIONS)
 
 
 def _counted(name, task, mode, fn):
