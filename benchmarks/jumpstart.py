@@ -59,7 +59,6 @@ import jax.numpy as jnp  # noqa: E402
 jax.config.update("jax_enable_x64", True)       # the simulator computes in float64
 
 import jaxvox  # noqa: E402
-import sim  # noqa: E402
 from jaxvox.codesign import inherit  # noqa: E402
 from jaxvox.codesign import structure  # noqa: E402
 from jaxvox.rl import ppo  # noqa: E402
@@ -140,8 +139,7 @@ def main(argv=None):
             print(f"  parent update {int(j):4d}: eval {np.asarray(r)} best {np.asarray(best)} "
                   f"({time.time() - t:.0f} s)", flush=True)
 
-        train = jax.jit(ppo.make_train(dataclasses.replace(pcfg, progress=progress)),
-                        compiler_options=sim.COMPILER_OPTIONS)
+        train = jax.jit(ppo.make_train(dataclasses.replace(pcfg, progress=progress)))
         res = train(jax.random.key(args.seed), pbodies)
         jax.block_until_ready(res.fitness)
         if args.parent_cache:

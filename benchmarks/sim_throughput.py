@@ -122,7 +122,7 @@ def _make_runner(mode, mesh=None, chunk=None):
         (st, n), _ = lax.scan(body, (state, jnp.zeros((), jnp.int32)), acts)
         return st, n
 
-    opts = sim.COMPILER_OPTIONS
+    opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" else None
     if mesh is not None and mesh.devices.size > 1:
         from sim import shard
         # actions arrive batch-major here: (B, S, A)

@@ -9,13 +9,13 @@ The simulator computes in float64: call `sim.enable_x64()` (or
 `jax.config.update("jax_enable_x64", True)`) first; `sim.build` raises `sim.X64Error` otherwise.
 """
 from .build import build, robot_capacities
-from .dynamics import COMPILER_OPTIONS, EXACT_COMPILER_OPTIONS, MODES, actuator_goals, init, step, substep
+from .dynamics import EXACT_COMPILER_OPTIONS, MODES, actuator_goals, init, step, substep
 from .trajectory import Rollout, pad_actions, rollout, rollout_many
 from .types import Model, State
 from .world import World, WorldObject, full_connectivity, load_world, world_names
 from .x64 import X64Error, enable_x64, require_x64
 
 __all__ = ["build", "robot_capacities", "Rollout", "rollout", "rollout_many", "pad_actions", "init", "step",
-           "substep", "actuator_goals", "EXACT_COMPILER_OPTIONS", "COMPILER_OPTIONS", "MODES", "Model", "State",
+           "substep", "actuator_goals", "EXACT_COMPILER_OPTIONS", "MODES", "Model", "State",
            "World", "WorldObject", "load_world", "world_names", "full_connectivity", "X64Error",
            "enable_x64", "require_x64"]

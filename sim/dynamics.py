@@ -23,10 +23,6 @@ from .types import Model, State
 # `step`), so fusion and the default optimisation level stay on. Code outside `step` that
 # must be exact under these options (e.g. observations) needs `no_contraction` too.
 EXACT_COMPILER_OPTIONS = {"xla_disable_hlo_passes": "algsimp"}
-# Fast mode's programs run faster with algsimp off too (Walker-v0 env step 1.34-1.40x, a PPO
-# update 1.20x: benchmarks/README.md), so every program that steps the simulator, in either
-# mode, is compiled with these options (`sim.COMPILER_OPTIONS`).
-COMPILER_OPTIONS = EXACT_COMPILER_OPTIONS
 MODES = ("fast", "exact")
 
 

@@ -11,7 +11,7 @@ from jax import lax
 
 from . import constants as C
 from .build import build
-from .dynamics import COMPILER_OPTIONS, EXACT_COMPILER_OPTIONS, MODES, init, step
+from .dynamics import EXACT_COMPILER_OPTIONS, MODES, init, step
 from .types import Model
 
 
@@ -36,10 +36,9 @@ def _scan(model: Model, actions, mode):
             bad, last.overflow)
 
 
-_fast = jax.jit(functools.partial(_scan, mode="fast"), compiler_options=COMPILER_OPTIONS)
+_fast = jax.jit(functools.partial(_scan, mode="fast"))
 _exact = jax.jit(functools.partial(_scan, mode="exact"), compiler_options=EXACT_COMPILER_OPTIONS)
-_fast_many = jax.jit(jax.vmap(functools.partial(_scan, mode="fast")),
-                     compiler_options=COMPILER_OPTIONS)
+_fast_many = jax.jit(jax.vmap(functools.partial(_scan, mode="fast")))
 _exact_many = jax.jit(jax.vmap(functools.partial(_scan, mode="exact")),
                       compiler_options=EXACT_COMPILER_OPTIONS)
 

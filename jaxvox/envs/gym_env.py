@@ -37,7 +37,8 @@ _CACHE: dict = {}
 
 
 def _jit(fn, mode):
-    return jax.jit(fn, compiler_options=sim.COMPILER_OPTIONS)
+    opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" else None
+    return jax.jit(fn, compiler_options=opts)
 
 
 def _counted(name, task, mode, fn):

@@ -51,7 +51,8 @@ def _compiled(env: Env, batched: bool):
     fn = functools.partial(_episode, env)
     if batched:
         fn = jax.vmap(fn)
-    return jax.jit(fn, compiler_options=sim.COMPILER_OPTIONS)
+    opts = sim.EXACT_COMPILER_OPTIONS if env.mode == "exact" else None
+    return jax.jit(fn, compiler_options=opts)
 
 
 def _finish(env: Env, params: EnvParams, out) -> Rollout:

@@ -2,7 +2,7 @@
 
     cfg = ppo.PPOConfig(task="Walker-v0")                 # frozen; the paper's settings
     bodies = ppo.make_bodies(cfg, [body_a, body_b])       # host side: env params + slot layouts
-    train = jax.jit(ppo.make_train(cfg), compiler_options=sim.COMPILER_OPTIONS)  # pure; jit at the top
+    train = jax.jit(ppo.make_train(cfg))                  # pure; jit at the top
     res = train(jax.random.key(1), bodies)                # TrainResult, leading axis = body
 
 The stages are public functions of a `Setup` (settings, envs, network, optimiser, mesh):
