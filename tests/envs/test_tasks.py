@@ -338,21 +338,25 @@ def test_bidirectional_goals_drawn_and_replayed():
         jaxvox.make("Walker-v0").params(C.ALL_H_ACT, goals=[30])
 
 
+def _packetwise(x):
+    """Eigen's row-wise packet sum of the rows of x, transcribed: x[0], then blocks of four
+    added pairwise, then the rest one by one."""
+    m = len(x)
+    s4, p, i = (m - 1) & ~3, x[0].copy(), 1
+    while i < s4:
+        p = p + ((x[i] + x[i + 1]) + (x[i + 2] + x[i + 3]))
+        i += 4
+    for j in range(i, m):
+        p = p + x[j]
+    return p
+
+
 def np_orientation(pn, po):
     """C++ object_orientation_at_time transcribed in numpy with glibc's acos (math.acos), the
     Eigen orders written out (checked bit-identical to evogym on exact-mode snapshots)."""
     n = len(pn)
-
-    def rowwise(x):
-        s4, p, i = (n - 1) & ~3, x[0].copy(), 1
-        while i < s4:
-            p = p + ((x[i] + x[i + 1]) + (x[i + 2] + x[i + 3]))
-            i += 4
-        for j in range(i, n):
-            p = p + x[j]
-        return p
     full = lambda x: float(cm.eigen_sum(jnp.asarray(x), jnp.int32(n)))
-    dn, do = pn - rowwise(pn) / n, po - rowwise(po) / n
+    dn, do = pn - _packetwise(pn) / n, po - _packetwise(po) / n
     mn = np.sqrt(dn[:, 0] * dn[:, 0] + dn[:, 1] * dn[:, 1])
     mo = np.sqrt(do[:, 0] * do[:, 0] + do[:, 1] * do[:, 1])
     un, uo = dn / mn[:, None], do / mo[:, None]
@@ -390,16 +394,6 @@ def test_orientation_matches_cpp_transcription():
 
 def test_eigen_sums_follow_eigens_order():
     """Eigen's packet reduction orders (the orientation's sums), against a plain transcription."""
-    def packetwise(x):
-        m = len(x)
-        s4, p, i = (m - 1) & ~3, x[0].copy(), 1
-        while i < s4:
-            p = p + ((x[i] + x[i + 1]) + (x[i + 2] + x[i + 3]))
-            i += 4
-        for j in range(i, m):
-            p = p + x[j]
-        return p
-
     def linear(x):
         n = len(x)
         al, al2 = n & ~1, n & ~3
@@ -424,7 +418,7 @@ def test_eigen_sums_follow_eigens_order():
     seq_differs = 0
     for n in range(1, 53):
         x = rng.normal(size=(52, 2)) * 10.0 ** rng.uniform(-3, 3, size=(52, 1))
-        assert np.array_equal(np.asarray(f(x, jnp.int32(n))), packetwise(x[:n]))
+        assert np.array_equal(np.asarray(f(x, jnp.int32(n))), _packetwise(x[:n]))
         assert float(g(x[:, 0], jnp.int32(n))) == linear(x[:n, 0])
         seq_differs += float(g(x[:, 0], jnp.int32(n))) != float(np.cumsum(x[:n, 0])[-1])
     assert seq_differs > 5                   # the orders matter
