@@ -12,7 +12,7 @@ from . import constants as C
 from .bbtree import build_tree, leaf_paths
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
-from .lattice_build import Lattice, robot_lattice, terrain_grid
+from .lattice_build import Lattice, body_lattice, terrain_grid
 from .types import FastBlock, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
 from .x64 import require_x64
@@ -106,22 +106,30 @@ def _gs_neighbours(gs, spring_a, spring_b, G):
     return near
 
 
-def _lattice(world, objs, meshes, robot_size, rp_cap):
+def _lattice(pl, sp, robot_size, rp_cap):
     """The body on fast mode's lattice, or None where the lattice engine does not apply (a
-    world with free objects; a body with more than two points at a vertex)."""
-    key = ("grid", id(world), tuple((o.name, o.pos) for o in objs[1:]))
+    free object with pinned points, or more free objects than it takes; a pinned object that
+    the world may relocate; a body with more than two points at a vertex)."""
+    pinned = [k for k in range(1, len(pl.objects)) if pl.meshes[k].fixed.all()]
+    free = [k for k in range(1, len(pl.objects)) if k not in pinned]
+    if any(pl.objects[k].name in pl.world.relocatable for k in pinned):
+        return None
+    key = ("grid", id(pl.world), tuple((pl.objects[k].name, pl.objects[k].pos) for k in pinned))
     if key not in _TERRAIN_CACHE:
-        _TERRAIN_CACHE[key] = terrain_grid(objs[1:], meshes[1:])[0]
+        _TERRAIN_CACHE[key] = terrain_grid([pl.objects[k] for k in pinned],
+                                           [pl.meshes[k] for k in pinned])[0]
     grid = _TERRAIN_CACHE[key]
     if grid is None:
         return None
-    arrays, _ = robot_lattice(meshes[0], robot_size)
+    parts = []
+    for k in free:
+        e0, ne = pl.edge_offset[k], len(pl.meshes[k].edge_a)
+        parts.append((pl.meshes[k], pl.point_offset[k],
+                      [sp.spring_of_edge[e] for e in range(e0, e0 + ne)]))
+    arrays, _ = body_lattice(pl.meshes[0], parts, robot_size, rp_cap)
     if arrays is None:
         return None
-    own = arrays.pop("_slot_of")
-    slot_of = np.zeros(rp_cap, np.int64)
-    slot_of[:len(own)] = own
-    return Lattice(slot_of_point=jnp.asarray(slot_of, jnp.int32), terrain=grid, **arrays)
+    return Lattice(terrain=grid, **arrays)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -570,5 +578,5 @@ def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> 
     paths = _paths(trees, cells, rc_cap)
     pairs = _pairs(pl, pad, cells, robot_size)
     caps = _capacities(pl.objects, cells, pairs, paths.depth_cap, rc_cap)
-    lattice = _lattice(pl.world, pl.objects, pl.meshes, robot_size, rp_cap)
+    lattice = _lattice(pl, sp, robot_size, rp_cap)
     return _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice, robot_size)

@@ -276,13 +276,15 @@ def _self_near(lat, X, Y, H, W):
     has_main = (lat.point_code >> 8) != 0
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
     hit = jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
-    ov = _overlaps(box, _pair_mask(surf, H, W), SELF_MARGIN)
+    ov = _overlaps(box, _pair_mask(lat, surf, H, W), SELF_MARGIN)
     return hit | jnp.any(ov)
 
 
-def _pair_mask(surf, H, W):
-    """(HW, HW, B) the pairs of the instability test: surface cells that are not neighbours."""
-    return jnp.asarray(_far_pairs(H, W))[..., None] & surf[:, None] & surf[None]
+def _pair_mask(lat, surf, H, W):
+    """(HW, HW, B) the pairs of the instability test: robot surface cells that are not
+    neighbours."""
+    rob = surf & (lat.cell_obj == 0)
+    return jnp.asarray(_far_pairs(H, W))[..., None] & rob[:, None] & rob[None]
 
 
 def _overlaps(box, pair, pad=0.0):
@@ -307,7 +309,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     def overlap_count():
         """Robot self-overlap count (evogym's instability test): non-neighbour surface cell
         pairs, dense over all (HW, HW) pairs with a static mask (cheaper than gathering them)."""
-        pair = _pair_mask(surf, H, W)
+        pair = _pair_mask(lat, surf, H, W)
         ov = _overlaps((minx, maxx, miny, maxy), pair)
         nan = jnp.isnan(minx) | jnp.isnan(maxx) | jnp.isnan(miny) | jnp.isnan(maxy)  # (HW, B)
         nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)  # NaN: overlap all
@@ -333,7 +335,9 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         FY = _scatter_add(FY, s, jnp.where(ok, fr[1], 0.0).reshape(-1, B))
         return FX, FY
 
-    # (A) a robot point inside another robot cell (evogym resolves it twice: weight 2)
+    # (A) a point inside a cell of the robot or a free object that it is not a corner of
+    # (evogym resolves a same-object pair in both traversal orders: weight 2; a pair of two
+    # objects once)
     def self_contacts(F):
         hit = _self_hits(lat, X, Y, (minx, maxx, miny, maxy), surf, has_main)    # (S, HW, B)
         packed = _set_bits(hit.reshape(S * H * W, B))
@@ -344,8 +348,9 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             p, vp, q, pc = record_point(j)
             R, RV = record_cell(i)
             ok = ok & _inside(p[0], p[1], R)
+            same = _take(lat.slot_obj, j) == _take(lat.cell_obj, i)
             fp, fr = _resolve(p, vp, q, pc, R, RV, _take(lat.side_code, i),
-                              jnp.where(ok, 2.0, 0.0))
+                              jnp.where(ok, jnp.where(same, 2.0, 1.0), 0.0))
             FX = _scatter_add(F[0], j, jnp.where(ok, fp[0], 0.0))
             FY = _scatter_add(F[1], j, jnp.where(ok, fp[1], 0.0))
             return scatter_cell(FX, FY, i, fr, ok)
@@ -652,8 +657,8 @@ def _substep(lat, carry, goals, H, W, stages=STAGES, near=None):
 
 
 def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
-    """The batched core: robot blocks P, V, VT (Rp, 2, B) in evogym order, goals (6, H, W, B)
-    -> new P, V, VT, unstable (B,), overflow (B,)."""
+    """The batched core: blocks P, V, VT (M, 2, B) of the moving points (`Lattice.block_point`),
+    goals (6, H, W, B) -> new P, V, VT, unstable (B,), overflow (B,)."""
     H, W = lat.sel.shape[1:3]
     B = P.shape[-1]
     valid = lat.slot_mask
@@ -665,9 +670,7 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near), None)
     carry, _ = lax.scan(body, carry, None, length=n_sub)
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
-    Rp = P.shape[0]
-    real = jnp.arange(Rp)[:, None] < jnp.sum(valid, axis=0)[None, :]
-    back = lambda A, old: jnp.where(real, _take(A, lat.slot_of_point), old)
+    back = lambda A, old: jnp.where(lat.block_mask, _take(A, lat.slot_of_point), old)
     newP = jnp.stack([back(X, P[:, 0]), back(Y, P[:, 1])], axis=1)
     newV = jnp.stack([back(VX, V[:, 0]), back(VY, V[:, 1])], axis=1)
     newVT = jnp.stack([back(VTX, VT[:, 0]), back(VTY, VT[:, 1])], axis=1)
@@ -713,12 +716,13 @@ def advance(model, state, goals, n_sub, stages=STAGES):
     """`n_sub` substeps from `state` (goals in spring order) -> (pos, vel, vel_true, unstable,
     overflow) of the whole point set in evogym's order. `stages`: a subset of STAGES (all by
     default; fewer only to measure what a stage costs)."""
-    Rp = model.robot_point_capacity
-    ex = lambda a: a[:Rp, :, None]
+    idx = model.lattice.block_point
+    ex = lambda a: a[idx][..., None]
     lat = jax.tree.map(lambda a: a[..., None], model.lattice)
-    P, V, VT, bad, over = _core(n_sub, tuple(stages))(lat, ex(state.pos), ex(state.vel), ex(state.vel_true),
-                                       lattice_goals(model, goals)[..., None])
-    put = lambda full, blk: full.at[:Rp].set(blk[..., 0])
+    P, V, VT, bad, over = _core(n_sub, tuple(stages))(lat, ex(state.pos), ex(state.vel),
+                                                      ex(state.vel_true),
+                                                      lattice_goals(model, goals)[..., None])
+    put = lambda full, blk: full.at[idx].set(blk[..., 0])
     return put(state.pos, P), put(state.vel, V), put(state.vel_true, VT), bad[0], over[0]
 
 
@@ -726,14 +730,13 @@ def contact_forces(model, state):
     """(N, 2) fast mode's contact forces from `state` (zero on pinned terrain points)."""
     lat = model.lattice
     H, W = lat.sel.shape[1:]
-    Rp = model.robot_point_capacity
     valid = lat.slot_mask[:, None]
+    blk = lambda A: A[lat.block_point]
     to_lat = lambda A: jnp.where(valid, A[lat.point_of_slot][:, None], 0.0)
-    X, Y = to_lat(state.pos[:Rp, 0]), to_lat(state.pos[:Rp, 1])
-    VX, VY = to_lat(state.vel_true[:Rp, 0]), to_lat(state.vel_true[:Rp, 1])
+    P, VT = blk(state.pos), blk(state.vel_true)
+    X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(VT[:, 0]), to_lat(VT[:, 1])
     lat1 = jax.tree.map(lambda a: a[..., None], lat)
     FX, FY, _, _ = _contacts(lat1, X, Y, VX, VY, H, W)
-    n = model.n_robot_points
-    real = jnp.arange(Rp) < n
     f = jnp.stack([FX[lat.slot_of_point, 0], FY[lat.slot_of_point, 0]], axis=-1)
-    return jnp.zeros_like(state.pos).at[:Rp].set(jnp.where(real[:, None], f, 0.0))
+    f = jnp.where(lat.block_mask[:, None], f, 0.0)
+    return jnp.zeros_like(state.pos).at[lat.block_point].set(f)

@@ -10,6 +10,7 @@ See docs/engine.md for the layout and the contact categories.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import jax.numpy as jnp
@@ -17,6 +18,7 @@ import numpy as np
 from flax import struct
 
 from . import constants as C
+from .mesh import Mesh
 
 # corners TL, TR, BL, BR: vertex offsets (row, col)
 CORNERS = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -60,11 +62,19 @@ class Static:
 
 @struct.dataclass
 class Lattice:
-    """One body on the capacity lattice. S = 2 (H+1)(W+1) point slots, flat index
-    slot * (H+1)(W+1) + row * (W+1) + col; voxels (H, W), row 0 = top."""
-    point_of_slot: jnp.ndarray   # (S,) int32 robot point (evogym order) held by the slot, 0 if none
-    slot_of_point: jnp.ndarray   # (Rp,) int32 slot of each robot point, 0 for padding
-    slot_mask: jnp.ndarray       # (S,) bool real robot point
+    """One body on its world's lattice. S = 2 (H+1)(W+1) point slots, flat index
+    slot * (H+1)(W+1) + row * (W+1) + col; voxels (H, W), row 0 = top. The robot's capacity
+    takes the first columns; each free object of the world (a package, a beam) follows after
+    an empty column (`free_layout`)."""
+    block_point: jnp.ndarray     # (M,) int32 Model point of each block entry: the robot's Rp
+    #                              points, then every free object's points (the same for all
+    #                              bodies of a world); the engine moves these points only
+    block_mask: jnp.ndarray      # (M,) bool the entry is a real point (not robot padding)
+    point_of_slot: jnp.ndarray   # (S,) int32 block entry held by the slot, 0 if none
+    slot_of_point: jnp.ndarray   # (M,) int32 slot of each block entry, 0 for padding
+    slot_mask: jnp.ndarray       # (S,) bool real point
+    slot_obj: jnp.ndarray        # (S,) int32 object of the slot's point: 0 robot, k free object k
+    cell_obj: jnp.ndarray        # (H*W,) int32 object of each voxel (-1 empty)
     sel: jnp.ndarray             # (4, H, W) bool corner k (TL, TR, BL, BR) of the voxel is in slot 1
     corner_slot: jnp.ndarray     # (4, H*W) int32 flat slot of each voxel corner
     spring_edge: jnp.ndarray     # (6, H, W) int32 evogym spring index of each family member
@@ -80,7 +90,7 @@ class Lattice:
     #                              this point as its corner
     dir_slot: jnp.ndarray        # (4, S) int32 flat slot at the other end of direction d's edge
     not_corner: jnp.ndarray      # (S, H*W) bool the point is not one of the cell's four points
-    n_surface: jnp.ndarray       # () int32 robot surface cells
+    n_surface: jnp.ndarray       # () int32 robot surface cells (the instability test's bound)
     terrain: Static = struct.field(pytree_node=False)   # pinned terrain grid (see _terrain)
 
 
@@ -88,8 +98,100 @@ def _fail(msg):
     return None, msg
 
 
-def robot_lattice(mesh, robot_size):
-    """Per-body lattice arrays of a robot mesh (local indices = global: the robot is first)."""
+FREE_CELLS = 40      # free objects on the lattice: at most this many voxels in all ...
+FREE_OBJECTS = 2     # ... and this many objects (Traverser-v0's 27 blocks keep the earlier path)
+
+
+def free_layout(robot_size, shapes):
+    """Lattice size (H, W) and each free object's first column: the robot's capacity in
+    columns 0..W_r-1, then each object (shape (h, w)) after one empty column, top rows."""
+    H, W = robot_size
+    cols = []
+    for h, w in shapes:
+        cols.append(W + 1)
+        H, W = max(H, h), W + 1 + w
+    return (H, W), cols
+
+
+def combine(meshes, cols):
+    """Meshes (the robot's first) placed at columns `cols` of one lattice -> one Mesh whose
+    indices run over all of them in order (cells in each object's scan order)."""
+    cells, points, fixed, ea, eb, rest, stiff, on_surface, surface = [], [], [], [], [], [], [], [], []
+    for m, c0 in zip(meshes, cols):
+        po, eo, co = len(points), len(ea), len(cells)
+        for c in m.cells:
+            moved = dataclasses.replace(c, x=c.x + c0, flags=list(c.flags))
+            for f in ("tl", "tr", "bl", "br"):
+                setattr(moved, f, getattr(c, f) + po)
+            for f in ("et", "eb", "el", "er"):
+                setattr(moved, f, getattr(c, f) + eo)
+            cells.append(moved)
+        points += list(m.points)
+        fixed += list(m.fixed)
+        ea += list(np.asarray(m.edge_a) + po)
+        eb += list(np.asarray(m.edge_b) + po)
+        rest += list(m.rest)
+        stiff += list(m.stiff)
+        on_surface += list(m.on_surface)
+        surface += [co + i for i in m.surface]
+    arr = np.asarray
+    return Mesh(w=0, h=0, points=arr(points).reshape(-1, 2), fixed=arr(fixed, bool),
+                edge_a=arr(ea, np.int64), edge_b=arr(eb, np.int64), rest=arr(rest, float),
+                stiff=arr(stiff, float), on_surface=arr(on_surface, bool), cells=cells,
+                surface=surface)
+
+
+def body_lattice(robot_mesh, free, robot_size, rp_cap):
+    """Lattice arrays (`Lattice` fields but `terrain`) of a robot and the world's free objects,
+    or (None, reason). `free`: (mesh, first Model point, Model spring of each mesh edge) per
+    free object."""
+    if len(free) > FREE_OBJECTS or sum(len(m.cells) for m, _, _ in free) > FREE_CELLS:
+        return _fail(f"{len(free)} free objects: more than the lattice engine takes")
+    if any(m.fixed.any() for m, _, _ in free):
+        return _fail("a free object with pinned points")
+    size, cols = free_layout(robot_size, [(m.h, m.w) for m, _, _ in free])
+    meshes = [robot_mesh] + [m for m, _, _ in free]
+    arrays, why = mesh_lattice(combine(meshes, [0] + cols), size)
+    if arrays is None:
+        return None, why
+    # combined indices -> block entries and Model edges
+    n_r = len(robot_mesh.points)
+    block_point = list(range(rp_cap))
+    block_of, edge_of = list(range(n_r)), list(range(len(robot_mesh.edge_a)))
+    for m, p0, springs in free:
+        block_of += list(range(len(block_point), len(block_point) + len(m.points)))
+        block_point += list(range(p0, p0 + len(m.points)))
+        edge_of += list(springs)
+    block_of, edge_of = np.asarray(block_of), np.asarray(edge_of)
+    own = arrays.pop("_slot_of")
+    M = len(block_point)
+    slot_of_point = np.zeros(M, np.int64)
+    slot_of_point[block_of] = own
+    block_mask = np.zeros(M, bool)
+    block_mask[block_of] = True
+    obj_of = np.concatenate([np.full(len(m.points), k) for k, m in enumerate(meshes)])
+    slot_obj = np.zeros(arrays["slot_mask"].shape[0], np.int64)
+    slot_obj[own] = obj_of
+    H, W = size
+    cell_obj = np.full(H * W, -1, np.int64)
+    k_of_cell = np.concatenate([np.full(len(m.cells), k) for k, m in enumerate(meshes)])
+    for c, k in zip(combine(meshes, [0] + cols).cells, k_of_cell):
+        cell_obj[c.y * W + c.x] = k
+    i32 = lambda a: jnp.asarray(a, jnp.int32)
+    mask = np.asarray(arrays["spring_mask"])
+    arrays.update(
+        point_of_slot=i32(np.where(np.asarray(arrays["slot_mask"]),
+                                   block_of[np.asarray(arrays["point_of_slot"])], 0)),
+        spring_edge=i32(np.where(mask, edge_of[np.asarray(arrays["spring_edge"])], 0)),
+        n_surface=i32(len(robot_mesh.surface)),
+        block_point=i32(block_point), block_mask=jnp.asarray(block_mask),
+        slot_of_point=i32(slot_of_point), slot_obj=i32(slot_obj), cell_obj=i32(cell_obj))
+    return arrays, None
+
+
+def mesh_lattice(mesh, robot_size):
+    """Lattice arrays of a mesh (`combine`'s) on a lattice of `robot_size` voxels, indices the
+    mesh's own."""
     H, W = robot_size
     V = (H + 1) * (W + 1)
     cells = mesh.cells

@@ -41,6 +41,7 @@ class World:
     width: int                   # grid_width of the JSON file
     height: int
     objects: tuple[WorldObject, ...]   # terrain objects, JSON order
+    relocatable: tuple[str, ...] = ()  # objects a task moves between episodes (sim.relocate)
 
 
 def _file_names() -> list[str]:
@@ -87,7 +88,8 @@ def catcher_world(offset=(0, 0)) -> World:
         raise ValueError(f"Catcher-v0 offset {offset!r} outside evogym's -6..4 x 0..5")
     base = load_world("Walker-v0")
     parts = tuple(placed(n, _single(f), (x + dx, y + dy)) for n, f, (x, y) in CATCHER_PARTS)
-    return World("Catcher-v0", base.width, base.height, base.objects + parts)
+    return World("Catcher-v0", base.width, base.height, base.objects + parts,
+                 relocatable=tuple(n for n, _, _ in CATCHER_PARTS))
 
 
 def _traverser_world() -> World:
