@@ -108,7 +108,8 @@ def _load_parent(path, like):
 
 def make_evaluate(cfg: ppo.PPOConfig):
     """Batched deterministic episode (raw return), statistics frozen: ppo's own evaluation."""
-    return jax.jit(jax.vmap(functools.partial(ppo.evaluate, ppo.setup(cfg))))
+    return jax.jit(jax.vmap(functools.partial(ppo.evaluate, ppo.setup(cfg))),
+                   compiler_options=ppo.compiler_options(cfg))
 
 
 def main(argv=None):
@@ -139,7 +140,8 @@ def main(argv=None):
             print(f"  parent update {int(j):4d}: eval {np.asarray(r)} best {np.asarray(best)} "
                   f"({time.time() - t:.0f} s)", flush=True)
 
-        train = jax.jit(ppo.make_train(dataclasses.replace(pcfg, progress=progress)))
+        train = jax.jit(ppo.make_train(dataclasses.replace(pcfg, progress=progress)),
+                        compiler_options=ppo.compiler_options(pcfg))
         res = train(jax.random.key(args.seed), pbodies)
         jax.block_until_ready(res.fitness)
         if args.parent_cache:
@@ -194,7 +196,7 @@ def main(argv=None):
     # ---- 4b. after update 0 (ppo's own first evaluation) ---------------------------------------
     t = time.time()
     ccfg = dataclasses.replace(pcfg, num_updates=1, eval_interval=1, eval_min_episodes=0)
-    ctrain = jax.jit(ppo.make_train(ccfg))
+    ctrain = jax.jit(ppo.make_train(ccfg), compiler_options=ppo.compiler_options(ccfg))
     tkeys = jax.random.split(jax.random.key(args.seed + 2), B)
     cres = ctrain(jnp.concatenate([tkeys, tkeys]), bodies2, params2)
     r = np.asarray(cres.eval_returns[:, 0])

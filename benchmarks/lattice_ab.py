@@ -64,7 +64,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"{a.task} is not on the lattice engine")
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
     st = jax.vmap(sim.init)(batch)
-    step = jax.jit(jax.vmap(sim.step))
+    opts = sim.compiler_options("fast", a.task)
+    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
     key = jax.random.key(0)
     for _ in range(10):
         key, k = jax.random.split(key)
@@ -73,7 +74,8 @@ def main(argv=None) -> int:
     goals = jax.vmap(D.actuator_goals)(batch, jnp.full((B, batch.action_capacity), 1.3))
     progs = {}
     for name, L in ((f"ref {a.ref}", old), ("this checkout", new)):
-        f = jax.jit(jax.vmap(lambda m, s, g, L=L: L.advance(m, s, g, C.SUBSTEPS)[0]))
+        f = jax.jit(jax.vmap(lambda m, s, g, L=L: L.advance(m, s, g, C.SUBSTEPS)[0]),
+                    compiler_options=opts)
         t = time.perf_counter()
         progs[name] = f.lower(batch, st, goals).compile()
         print(f"{name}: lower + compile {time.perf_counter() - t:.1f} s", flush=True)

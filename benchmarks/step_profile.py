@@ -46,6 +46,7 @@ LATTICE_VARIANTS = {"full": None, "no_self": ("self",), "no_terrain_points": ("t
 def make_lattice_step(off=None):
     import jax
 
+    import sim
     from sim import constants as C
     from sim import lattice as L
 
@@ -54,7 +55,8 @@ def make_lattice_step(off=None):
     def run(model, state, goals):
         return L.advance(model, state, goals, C.SUBSTEPS, stages)[0]
 
-    return jax.jit(jax.vmap(run))
+    # the lattice engine's programs compile with XLA's algebraic simplifier off
+    return jax.jit(jax.vmap(run), compiler_options=sim.EXACT_COMPILER_OPTIONS)
 
 
 def make_step(contacts=True, rigid=True, edges=True):

@@ -87,7 +87,8 @@ def _train_program(cfg, bodies, n_devices=1):
     b = ppo.make_bodies(cfg, list(bodies))
     keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(0), i) for i in range(len(bodies))])
     t = time.perf_counter()
-    compiled = jax.jit(ppo.make_train(cfg, _mesh(n_devices))).lower(keys, b).compile()
+    compiled = jax.jit(ppo.make_train(cfg, _mesh(n_devices)),
+                       compiler_options=ppo.compiler_options(cfg)).lower(keys, b).compile()
     return compiled, keys, b, time.perf_counter() - t
 
 

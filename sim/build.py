@@ -10,6 +10,7 @@ import numpy as np
 
 from . import constants as C
 from .bbtree import build_tree, leaf_paths
+from .dynamics import EXACT_COMPILER_OPTIONS
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
 from .lattice_build import Lattice, robot_lattice, terrain_grid
@@ -104,6 +105,34 @@ def _gs_neighbours(gs, spring_a, spring_b, G):
             raise AssertionError(f"RIGID edge {i} meets {len(ks)} Gauss-Seidel entries")
         near[i, :len(ks)] = ks
     return near
+
+
+def on_lattice(world, robot_size=C.ROBOT_SIZE) -> bool:
+    """Whether fast mode steps bodies of `world` (a name or a `World`) on the lattice engine:
+    every object of the world is pinned terrain. (A body whose custom connections put more
+    than two points at a vertex still takes the earlier path: its `Model.lattice` is None.)"""
+    if isinstance(world, str):
+        world = _world(world)
+    key = ("on_lattice", id(world), tuple(robot_size))
+    if key not in _TERRAIN_CACHE:
+        n_p, n_e = robot_capacities(robot_size)
+        objs, meshes = load_order(None, world), []
+        for o in objs:
+            meshes.append(_terrain_mesh(world, o, n_p, n_e))
+            n_p, n_e = n_p + len(meshes[-1].points), n_e + len(meshes[-1].edge_a)
+        _TERRAIN_CACHE[key] = terrain_grid(objs, meshes)[0] is not None
+    return _TERRAIN_CACHE[key]
+
+
+def compiler_options(mode: str, world) -> dict | None:
+    """XLA options for a jitted program that steps `world` in `mode`. Exact mode always needs
+    `EXACT_COMPILER_OPTIONS`. Fast mode takes them too where it runs the lattice engine, which
+    is 1.2-1.4x faster with XLA's algebraic simplifier off (docs/engine.md); the earlier fast
+    path of worlds with free objects keeps XLA's defaults (there, one contact decision on a
+    point resting on an edge goes the other way with them, docs/engine.md)."""
+    if mode == "exact" or on_lattice(world):
+        return EXACT_COMPILER_OPTIONS
+    return None
 
 
 def _lattice(world, objs, meshes, robot_size, rp_cap):

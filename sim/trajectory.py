@@ -36,11 +36,13 @@ def _scan(model: Model, actions, mode):
             bad, last.overflow)
 
 
-_fast = jax.jit(functools.partial(_scan, mode="fast"))
-_exact = jax.jit(functools.partial(_scan, mode="exact"), compiler_options=EXACT_COMPILER_OPTIONS)
-_fast_many = jax.jit(jax.vmap(functools.partial(_scan, mode="fast")))
-_exact_many = jax.jit(jax.vmap(functools.partial(_scan, mode="exact")),
-                      compiler_options=EXACT_COMPILER_OPTIONS)
+@functools.lru_cache(maxsize=None)
+def _program(mode: str, on_lattice: bool, many: bool):
+    """The jitted rollout of `mode` (vmapped over bodies if `many`), with the XLA options of
+    `sim.compiler_options`: exact mode's, also for fast mode on the lattice engine."""
+    fn = functools.partial(_scan, mode=mode)
+    opts = EXACT_COMPILER_OPTIONS if mode == "exact" or on_lattice else None
+    return jax.jit(jax.vmap(fn) if many else fn, compiler_options=opts)
 
 
 def pad_actions(model: Model, actions) -> np.ndarray:
@@ -73,7 +75,7 @@ def rollout(world, body, robot_pos, actions, mode: str = "fast", connections=Non
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     model = build(world, body, robot_pos, connections)
     acts = pad_actions(model, actions)
-    run = _exact if mode == "exact" else _fast
+    run = _program(mode, model.lattice is not None, False)
     return _unpad(model, *jax.device_get(run(model, jnp.asarray(acts))))
 
 
@@ -91,6 +93,9 @@ def rollout_many(world, bodies, robot_pos, actions, mode: str = "fast") -> list[
     if len({a.shape[0] for a in acts}) > 1:
         raise ValueError("every body needs the same number of steps")
     batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
-    run = _exact_many if mode == "exact" else _fast_many
+    if len({m.lattice is None for m in models}) > 1:
+        raise ValueError("bodies with custom connections that leave the lattice engine cannot "
+                         "share a batch with bodies on it")
+    run = _program(mode, models[0].lattice is not None, True)
     out = jax.device_get(run(batch, jnp.asarray(np.stack(acts))))
     return [_unpad(m, *(o[i] for o in out)) for i, m in enumerate(models)]

@@ -78,6 +78,11 @@ class Env:
     def action_size(self) -> int:
         return C.ROBOT_SIZE[0] * C.ROBOT_SIZE[1]
 
+    @property
+    def compiler_options(self) -> dict | None:
+        """XLA options for jitting a program that steps this env (`sim.compiler_options`)."""
+        return sim.compiler_options(self.mode, self.task.world)
+
     # --- per body ---------------------------------------------------------------------------
     def params(self, body, connections=None, goals=None, **episode) -> EnvParams:
         """Padded params of `body` ((h, w) ints, row 0 = top, h, w <= 5).

@@ -36,9 +36,8 @@ TRACE_COUNTS: collections.Counter = collections.Counter()
 _CACHE: dict = {}
 
 
-def _jit(fn, mode):
-    opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" else None
-    return jax.jit(fn, compiler_options=opts)
+def _jit(fn, env):
+    return jax.jit(fn, compiler_options=env.compiler_options)
 
 
 def _counted(name, task, mode, fn):
@@ -69,8 +68,8 @@ def _single_fns(task: str, mode: str):
             obs, st, r, term, _, info = env.step(jax.random.PRNGKey(0), state, action, params)
             return obs, st, r, term, info["unstable"], info["overflow"]
 
-        _CACHE[k] = (_jit(_counted("reset", task, mode, reset), mode),
-                     _jit(_counted("step", task, mode, step), mode))
+        _CACHE[k] = (_jit(_counted("reset", task, mode, reset), env),
+                     _jit(_counted("step", task, mode, step), env))
     return _CACHE[k]
 
 
@@ -103,8 +102,8 @@ def _vector_fns(task: str, mode: str, autoreset: AutoresetMode):
 
         reset = jax.vmap(reset_one)
         step = jax.vmap(step_one, in_axes=(0, 0, 0, 0, 0, 0, None))
-        _CACHE[k] = (_jit(_counted("vreset", task, mode, reset), mode),
-                     _jit(_counted(f"vstep-{autoreset.value}", task, mode, step), mode))
+        _CACHE[k] = (_jit(_counted("vreset", task, mode, reset), env),
+                     _jit(_counted(f"vstep-{autoreset.value}", task, mode, step), env))
     return _CACHE[k]
 
 

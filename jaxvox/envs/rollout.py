@@ -51,8 +51,7 @@ def _compiled(env: Env, batched: bool):
     fn = functools.partial(_episode, env)
     if batched:
         fn = jax.vmap(fn)
-    opts = sim.EXACT_COMPILER_OPTIONS if env.mode == "exact" else None
-    return jax.jit(fn, compiler_options=opts)
+    return jax.jit(fn, compiler_options=env.compiler_options)
 
 
 def _finish(env: Env, params: EnvParams, out) -> Rollout:

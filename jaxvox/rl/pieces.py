@@ -32,9 +32,10 @@ class Pieces:
         self.cfg = cfg
         su = ppo.setup(cfg, mesh)
         self.devices = su.devices
-        self._init = jax.jit(functools.partial(ppo.init, su))
-        self._advance = jax.jit(functools.partial(ppo.advance, su), static_argnums=3)
-        self._finish = jax.jit(functools.partial(ppo.finish, su))
+        jit = functools.partial(jax.jit, compiler_options=su.compiler_options)
+        self._init = jit(functools.partial(ppo.init, su))
+        self._advance = jit(functools.partial(ppo.advance, su), static_argnums=3)
+        self._finish = jit(functools.partial(ppo.finish, su))
         self._sharding = su.sharding
 
     def _place(self, tree):

@@ -2,7 +2,8 @@
 
     cfg = ppo.PPOConfig(task="Walker-v0")                 # frozen; the paper's settings
     bodies = ppo.make_bodies(cfg, [body_a, body_b])       # host side: env params + slot layouts
-    train = jax.jit(ppo.make_train(cfg))                  # pure; jit at the top
+    train = jax.jit(ppo.make_train(cfg),                  # pure; jit at the top
+                    compiler_options=ppo.compiler_options(cfg))   # XLA options for the task
     res = train(jax.random.key(1), bodies)                # TrainResult, leading axis = body
 
 The stages are public functions of a `Setup` (settings, envs, network, optimiser, mesh):
@@ -189,11 +190,22 @@ class Setup:
         return 1 if self.mesh is None else int(self.mesh.devices.size)
 
     @property
+    def compiler_options(self) -> dict | None:
+        """XLA options for jitting the stages (`sim.compiler_options` of the task)."""
+        return self.env.compiler_options
+
+    @property
     def sharding(self):
         """The body axis split over the mesh's devices (None on one device)."""
         if self.devices == 1:
             return None
         return NamedSharding(self.mesh, P(self.mesh.axis_names[0]))
+
+
+def compiler_options(cfg: PPOConfig) -> dict | None:
+    """XLA options for jitting `make_train(cfg)` or a stage (`sim.compiler_options` of the
+    task): the lattice engine's worlds run faster with XLA's algebraic simplifier off."""
+    return make(cfg.task, cfg.mode).compiler_options
 
 
 def setup(cfg: PPOConfig, mesh=None) -> Setup:

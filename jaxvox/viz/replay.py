@@ -50,7 +50,8 @@ def best_robot(run: Path) -> tuple[int, int]:
 def _episode_program(cfg: EvolveConfig):
     """The PPO setup of a run's training and its jitted recorded evaluation episode."""
     su = ppo.setup(cfg.ppo_config())
-    return su, jax.jit(functools.partial(ppo.evaluate_episode, su))
+    return su, jax.jit(functools.partial(ppo.evaluate_episode, su),
+                       compiler_options=su.compiler_options)
 
 
 def robot_episode(run: Path, gen: int, slot: int):

@@ -206,7 +206,7 @@ TINY = ppo.PPOConfig(num_envs=2, num_steps=8, num_updates=3, update_epochs=2, nu
 
 @pytest.fixture(scope="module")
 def tiny_train():
-    return jax.jit(ppo.make_train(TINY))
+    return jax.jit(ppo.make_train(TINY), compiler_options=ppo.compiler_options(TINY))
 
 
 @pytest.mark.xdist_group("ppo-tiny-train")   # one compilation of tiny_train
@@ -242,7 +242,7 @@ def test_a_body_trains_the_same_beside_any_other(tiny_train):
                     reason="slow: set JAXVOX_SLOW_TESTS=1")
 def test_short_training_improves_walker():
     cfg = ppo.PPOConfig(num_updates=41, eval_interval=10, max_episode_steps=128)
-    train = jax.jit(ppo.make_train(cfg))
+    train = jax.jit(ppo.make_train(cfg), compiler_options=ppo.compiler_options(cfg))
     res = train(jax.random.key(1), ppo.make_bodies(cfg, [WALKER_BODY]))
     ev = np.asarray(res.eval_returns[0])
     assert np.isfinite(ev[1]) and ev[-1] > ev[1] + 0.1, ev

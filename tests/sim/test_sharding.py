@@ -71,8 +71,9 @@ PPO_SCRIPT = textwrap.dedent("""
     rng = np.random.default_rng(5)
     bodies = [sample_body(rng) for _ in range(3)]
     keys = jax.random.split(jax.random.key(7), 3)
-    sharded = jax.jit(ppo.make_train(cfg, shard.batch_mesh(devs)))
-    plain = jax.jit(ppo.make_train(cfg))
+    opts = ppo.compiler_options(cfg)
+    sharded = jax.jit(ppo.make_train(cfg, shard.batch_mesh(devs)), compiler_options=opts)
+    plain = jax.jit(ppo.make_train(cfg), compiler_options=opts)
     got = jax.device_get(sharded(keys, ppo.make_bodies(cfg, bodies)))
     assert got.fitness.shape == (3,) and got.eval_returns.shape == (3, 2), got.eval_returns.shape
     assert got.eval_updates.shape == (2,)

@@ -29,6 +29,24 @@ def test_world_files_and_names():
     assert sorted(o.name for o in w.objects) == ["ground", "package"]
 
 
+def test_on_lattice_and_compiler_options_follow_the_world():
+    """`sim.on_lattice(world)` says what `sim.build` does for a body with full connectivity,
+    on every task's world; `sim.compiler_options` gives exact mode's options to exact mode and
+    to fast mode on the lattice engine only (the earlier path keeps XLA's defaults)."""
+    from jaxvox.envs.tasks import TASKS
+    worlds = sorted({t.world: t.robot_pos for t in TASKS.values()}.items())
+    kinds = set()
+    for world, pos in worlds:
+        on = sim.on_lattice(world)
+        assert on == (sim.build(world, SMALL, pos).lattice is not None), world
+        assert sim.compiler_options("exact", world) == sim.EXACT_COMPILER_OPTIONS
+        assert sim.compiler_options("fast", world) == (sim.EXACT_COMPILER_OPTIONS if on else None)
+        kinds.add(on)
+    assert kinds == {True, False}
+    assert sim.on_lattice("Walker-v0") and not sim.on_lattice("BridgeWalker-v0")
+    assert sim.on_lattice(sim.load_world("Walker-v0"))
+
+
 def test_models_of_different_bodies_have_identical_shapes():
     a = sim.build("Pusher-v0", WALKER, (1, 1))
     b = sim.build("Pusher-v0", SMALL, (1, 1))
