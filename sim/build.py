@@ -10,9 +10,10 @@ import numpy as np
 
 from . import constants as C
 from .bbtree import build_tree, leaf_paths
+from .dynamics import EXACT_COMPILER_OPTIONS
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
-from .lattice_build import Lattice, body_lattice, terrain_grid
+from .lattice_build import FREE_CELLS, FREE_OBJECTS, Lattice, body_lattice, mesh_lattice, terrain_grid
 from .types import FastBlock, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
 from .x64 import require_x64
@@ -106,21 +107,65 @@ def _gs_neighbours(gs, spring_a, spring_b, G):
     return near
 
 
-def _lattice(pl, sp, robot_size, rp_cap):
-    """The body on fast mode's lattice, or None where the lattice engine does not apply (a
-    free object with pinned points, or more free objects than it takes; a pinned object that
-    the world may relocate; a body with more than two points at a vertex)."""
-    pinned = [k for k in range(1, len(pl.objects)) if pl.meshes[k].fixed.all()]
-    free = [k for k in range(1, len(pl.objects)) if k not in pinned]
-    if any(pl.objects[k].name in pl.world.relocatable for k in pinned):
+def _world_lattice(world, objs, meshes):
+    """The world's part of the lattice engine's terms: (the pinned terrain's grid, the indices
+    of the free objects among `objs`), or None. `objs`, `meshes`: the world's objects in load
+    order. Free objects must have no pinned point, be few (`FREE_OBJECTS`, `FREE_CELLS`) and
+    pinned ones must stay where they are (`World.relocatable`)."""
+    pinned = [k for k, m in enumerate(meshes) if m.fixed.all()]
+    free = [k for k in range(len(objs)) if k not in pinned]
+    if any(objs[k].name in world.relocatable for k in pinned):
         return None
-    key = ("grid", id(pl.world), tuple((pl.objects[k].name, pl.objects[k].pos) for k in pinned))
+    if len(free) > FREE_OBJECTS or sum(len(meshes[k].cells) for k in free) > FREE_CELLS:
+        return None
+    if any(meshes[k].fixed.any() for k in free):
+        return None
+    key = ("grid", id(world), tuple((objs[k].name, objs[k].pos) for k in pinned))
     if key not in _TERRAIN_CACHE:
-        _TERRAIN_CACHE[key] = terrain_grid([pl.objects[k] for k in pinned],
-                                           [pl.meshes[k] for k in pinned])[0]
+        _TERRAIN_CACHE[key] = terrain_grid([objs[k] for k in pinned],
+                                           [meshes[k] for k in pinned])[0]
     grid = _TERRAIN_CACHE[key]
-    if grid is None:
+    return None if grid is None else (grid, free)
+
+
+def on_lattice(world, robot_size=C.ROBOT_SIZE) -> bool:
+    """Whether fast mode steps bodies of `world` (a name or a `World`) on the lattice engine
+    (docs/engine.md). (A body whose custom connections put more than two points at a vertex
+    still takes the earlier path: its `Model.lattice` is None.)"""
+    if isinstance(world, str):
+        world = _world(world)
+    key = ("on_lattice", id(world), tuple(robot_size))
+    if key not in _TERRAIN_CACHE:
+        n_p, n_e = robot_capacities(robot_size)
+        objs, meshes = load_order(None, world), []
+        for o in objs:
+            meshes.append(_terrain_mesh(world, o, n_p, n_e))
+            n_p, n_e = n_p + len(meshes[-1].points), n_e + len(meshes[-1].edge_a)
+        w = _world_lattice(world, objs, meshes)
+        _TERRAIN_CACHE[key] = w is not None and all(
+            mesh_lattice(meshes[k], (meshes[k].h, meshes[k].w))[0] is not None for k in w[1])
+    return _TERRAIN_CACHE[key]
+
+
+def compiler_options(mode: str, world) -> dict | None:
+    """XLA options for a jitted program that steps `world` in `mode`. Exact mode always needs
+    `EXACT_COMPILER_OPTIONS`. Fast mode takes them too where it runs the lattice engine, which
+    is 1.2-1.4x faster with XLA's algebraic simplifier off (docs/engine.md); the earlier fast
+    path keeps XLA's defaults (there, one contact decision on a point resting on an edge goes
+    the other way without them, docs/engine.md)."""
+    if mode == "exact" or on_lattice(world):
+        return EXACT_COMPILER_OPTIONS
+    return None
+
+
+def _lattice(pl, sp, robot_size, rp_cap):
+    """The body on fast mode's lattice, or None where the lattice engine does not apply
+    (`_world_lattice`; a body with more than two points at a vertex)."""
+    w = _world_lattice(pl.world, pl.objects[1:], pl.meshes[1:])
+    if w is None:
         return None
+    grid, free = w
+    free = [k + 1 for k in free]
     parts = []
     for k in free:
         e0, ne = pl.edge_offset[k], len(pl.meshes[k].edge_a)

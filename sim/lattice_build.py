@@ -98,8 +98,9 @@ def _fail(msg):
     return None, msg
 
 
-FREE_CELLS = 40      # free objects on the lattice: at most this many voxels in all ...
-FREE_OBJECTS = 2     # ... and this many objects (Traverser-v0's 27 blocks keep the earlier path)
+FREE_CELLS = 40      # free objects on the lattice (no pinned point): at most this many voxels
+FREE_OBJECTS = 2     # in all and this many objects (Traverser-v0's 27 blocks keep the earlier
+#                      path)
 
 
 def free_layout(robot_size, shapes):
@@ -145,10 +146,6 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     """Lattice arrays (`Lattice` fields but `terrain`) of a robot and the world's free objects,
     or (None, reason). `free`: (mesh, first Model point, Model spring of each mesh edge) per
     free object."""
-    if len(free) > FREE_OBJECTS or sum(len(m.cells) for m, _, _ in free) > FREE_CELLS:
-        return _fail(f"{len(free)} free objects: more than the lattice engine takes")
-    if any(m.fixed.any() for m, _, _ in free):
-        return _fail("a free object with pinned points")
     size, cols = free_layout(robot_size, [(m.h, m.w) for m, _, _ in free])
     meshes = [robot_mesh] + [m for m, _, _ in free]
     arrays, why = mesh_lattice(combine(meshes, [0] + cols), size)
