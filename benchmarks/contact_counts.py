@@ -35,16 +35,17 @@ def main(argv=None) -> int:
     from jaxvox.codesign.structure import sample_body
 
     rng = np.random.default_rng(0)
-    B, H, W = a.batch, 5, 5
+    B = a.batch
     models = [sim.build(a.task, sample_body(rng), ROBOT_POS[a.task]) for _ in range(B)]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
     lat = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), batch.lattice)   # batch on the minor axis
-    Rp = models[0].robot_point_capacity
+    H, W = lat.sel.shape[1:3]
+    blk = np.asarray(models[0].lattice.block_point)          # the points the engine moves
 
     @jax.jit
     def counts(state):
         to_lat = lambda A: jnp.where(lat.slot_mask, jnp.take_along_axis(A.T, lat.point_of_slot, 0), 0.0)
-        X, Y = to_lat(state.pos[:, :Rp, 0]), to_lat(state.pos[:, :Rp, 1])
+        X, Y = to_lat(state.pos[:, blk, 0]), to_lat(state.pos[:, blk, 1])
         has_main = (lat.point_code >> 8) != 0
         mask_p, _ = L._terrain_point_candidates(lat, X, Y, has_main)
         box = L._boxes(L._cell_corners(lat, X, H, W), L._cell_corners(lat, Y, H, W))

@@ -560,16 +560,19 @@ def _rigid_violated(d, L):
 
 def _project_rigid(lat, X4, Y4, H, W):
     """evogym's Gauss-Seidel pass over RIGID voxels in scan order (top, right, bottom, left),
-    run only when some RIGID side of the batch is outside +-3 % (otherwise it changes nothing)."""
+    run only when some RIGID side of the batch is outside +-3 % (otherwise it changes nothing).
+    It visits `lat.gs_cells` only (objects share no point, so their order does not matter)."""
     cx, cy = _corners(X4, lat.sel, H, W), _corners(Y4, lat.sel, H, W)
     bad = False
     for s, (a, b) in enumerate(SIDES):
         qx, qy = cx[a] - cx[b], cy[a] - cy[b]
         bad = bad | (lat.rigid & _rigid_violated(jnp.sqrt(qx * qx + qy * qy), lat.gs_rest[s]))
     B = X4.shape[-1]
+    cells = jnp.asarray(lat.gs_cells)
 
-    def one_voxel(v, XY):
+    def one_voxel(n, XY):
         X4, Y4 = XY
+        v = cells[n]
         r, c = v // W, v % W
         blk = [lax.dynamic_slice(A, (0, r, c, 0), (2, 2, 2, B)) for A in (X4, Y4)]
         sel = lax.dynamic_slice(lat.sel, (0, r, c, 0), (4, 1, 1, B))[:, 0, 0]
@@ -597,7 +600,7 @@ def _project_rigid(lat, X4, Y4, H, W):
         return (lax.dynamic_update_slice(X4, out[0], (0, r, c, 0)),
                 lax.dynamic_update_slice(Y4, out[1], (0, r, c, 0)))
 
-    run = lambda XY: lax.fori_loop(0, H * W, one_voxel, XY)
+    run = lambda XY: lax.fori_loop(0, len(lat.gs_cells), one_voxel, XY)
     return lax.cond(jnp.any(bad), run, lambda XY: XY, (X4, Y4))
 
 

@@ -92,6 +92,8 @@ class Lattice:
     not_corner: jnp.ndarray      # (S, H*W) bool the point is not one of the cell's four points
     n_surface: jnp.ndarray       # () int32 robot surface cells (the instability test's bound)
     terrain: Static = struct.field(pytree_node=False)   # pinned terrain grid (see _terrain)
+    gs_cells: tuple = struct.field(pytree_node=False)   # voxels the RIGID pass visits, scan
+    #                              order: the robot's capacity and the free objects' RIGID ones
 
 
 def _fail(msg):
@@ -181,6 +183,9 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
                                    block_of[np.asarray(arrays["point_of_slot"])], 0)),
         spring_edge=i32(np.where(mask, edge_of[np.asarray(arrays["spring_edge"])], 0)),
         n_surface=i32(len(robot_mesh.surface)),
+        gs_cells=tuple(r * W + c for r in range(robot_size[0]) for c in range(robot_size[1]))
+        + tuple(c.y * W + c.x for c in combine(meshes, [0] + cols).cells[len(robot_mesh.cells):]
+                if c.kind == C.RIGID),
         block_point=i32(block_point), block_mask=jnp.asarray(block_mask),
         slot_of_point=i32(slot_of_point), slot_obj=i32(slot_obj), cell_obj=i32(cell_obj))
     return arrays, None
