@@ -506,9 +506,12 @@ def _spring_forces(lat, X4, Y4, rest_eq, H, W):
     qx, qy = _springs(cx, cy)
     d = jnp.sqrt(qx * qx + qy * qy)
     safe = jnp.where(lat.spring_mask, d, 1.0)
+    # a slot pair without a spring adds nothing, also where its ends are NaN (the empty column
+    # between the robot and a free object joins two objects: NaN must not cross it)
     s = ((d - rest_eq) * lat.stiff) / safe
-    fx = _to_vertices(_family_to_corners(qx * s), lat.sel, H, W)
-    fy = _to_vertices(_family_to_corners(qy * s), lat.sel, H, W)
+    m = lat.spring_mask
+    fx = _to_vertices(_family_to_corners(jnp.where(m, qx * s, 0.0)), lat.sel, H, W)
+    fy = _to_vertices(_family_to_corners(jnp.where(m, qy * s, 0.0)), lat.sel, H, W)
     return fx, fy
 
 
@@ -543,12 +546,15 @@ def _project_edges(lat, X4, Y4, H, W):
 
     def correct(XY):
         k = jnp.where(is_over, over, 0.0) + jnp.where(is_under, under, 0.0)
-        cx = _to_vertices(_family_to_corners(qx * k * C.EDGE_GAIN), lat.sel, H, W)
-        cy = _to_vertices(_family_to_corners(qy * k * C.EDGE_GAIN), lat.sel, H, W)
+        use = is_over | is_under          # evogym's correction of a NaN spring is zero, too
+        cx = _to_vertices(_family_to_corners(jnp.where(use, qx * k * C.EDGE_GAIN, 0.0)),
+                          lat.sel, H, W)
+        cy = _to_vertices(_family_to_corners(jnp.where(use, qy * k * C.EDGE_GAIN, 0.0)),
+                          lat.sel, H, W)
         return XY[0] + cx, XY[1] + cy
 
-    # the correction is zero unless a spring of the batch is outside its range (or NaN, which
-    # the correction spreads to the spring's ends)
+    # the correction is zero unless a spring of the batch is outside its range (a NaN spring
+    # runs it too, for simplicity; it adds nothing there)
     off = lat.spring_mask & ~((r <= C.EDGE_HI) & (r >= C.EDGE_LO))
     return lax.cond(jnp.any(off), correct, lambda XY: XY, (X4, Y4))
 
