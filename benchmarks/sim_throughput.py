@@ -46,7 +46,7 @@ WORKER = HERE / "evogym_worker.py"
 RESULTS = HERE / "results"
 
 ROBOT_POS = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "ObstacleTraverser-v1": (2, 4),
-             "Carrier-v0": (1, 1)}
+             "Carrier-v0": (1, 1), "Carrier-v1": (1, 4), "Pusher-v0": (1, 1)}
 DEFAULT_TASKS = ("Walker-v0", "BridgeWalker-v0", "ObstacleTraverser-v1", "Carrier-v0")
 DEFAULT_BATCHES = (1, 16, 64, 256, 1024)
 ACTION_LEN = 64   # L: rows of the per-body action table, cycled
