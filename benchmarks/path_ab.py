@@ -1,0 +1,79 @@
+"""Same-process A/B of fast mode's two paths on one world: the earlier path against the lattice.
+
+    python benchmarks/path_ab.py --task Carrier-v0            # B = 64, medians of 7
+    python benchmarks/path_ab.py --task Pusher-v0 --batch 256
+
+Builds a batch of sampled bodies (seeded), walks it 10 random-action env steps into a contact
+state, then compiles one env step (`sim.step`, vmapped) of the same batch twice: with
+`lattice=None` (the earlier fast path, XLA's default options) and as built (the lattice
+engine, `sim.compiler_options("fast", task)`), and times them interleaved. Prints compile
+times, the largest position difference after the step, and the median time per batched env
+step. Only ratios mean anything on a shared machine.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="Carrier-v0")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--reps", type=int, default=7)
+    a = p.parse_args(argv)
+
+    sys.path.insert(0, str(ROOT))
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sim
+    from jaxvox.codesign.structure import sample_body
+    from jaxvox.envs.tasks import TASKS
+
+    sim.enable_x64()
+    task, B = TASKS[a.task], a.batch
+    if not sim.on_lattice(task.world):
+        raise SystemExit(f"{a.task} is not on the lattice engine")
+    rng = np.random.default_rng(0)
+    models = [sim.build(task.world, sample_body(rng), task.robot_pos) for _ in range(min(B, 32))]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
+    earlier = batch.replace(lattice=None)
+    step = lambda opts: jax.jit(jax.vmap(sim.step), compiler_options=opts)   # noqa: E731
+    warm = step(None)
+    st = jax.vmap(sim.init)(batch)
+    key = jax.random.key(0)
+    for _ in range(10):
+        key, k = jax.random.split(key)
+        st, _ = warm(earlier, st, jax.random.uniform(k, (B, batch.action_capacity),
+                                                     minval=0.6, maxval=1.6))
+    act = jax.random.uniform(key, (B, batch.action_capacity), minval=0.6, maxval=1.6)
+    progs = {}
+    for name, m, opts in (("earlier path", earlier, None),
+                          ("lattice", batch, sim.compiler_options("fast", task.world))):
+        t = time.perf_counter()
+        progs[name] = (step(opts).lower(m, st, act).compile(), m)
+        print(f"{name}: lower + compile {time.perf_counter() - t:.1f} s", flush=True)
+    out = {n: jax.block_until_ready(f(m, st, act)) for n, (f, m) in progs.items()}
+    d = np.abs(np.asarray(out["lattice"][0].pos) - np.asarray(out["earlier path"][0].pos)).max()
+    print(f"largest position difference after one env step: {d:.3g} m")
+    times = {n: [] for n in progs}
+    for _ in range(a.reps):
+        for n, (f, m) in progs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(m, st, act))
+            times[n].append(time.perf_counter() - t)
+    med = {n: float(np.median(v)) * 1e3 for n, v in times.items()}
+    for n, v in med.items():
+        print(f"{n}: median {v:.1f} ms per batched env step (B = {B})")
+    print(f"speed-up {med['earlier path'] / med['lattice']:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
