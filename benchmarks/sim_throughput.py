@@ -102,7 +102,7 @@ def bench_evogym(python, task, bodies, actions, n_procs, envs_per_proc, duration
 
 # --------------------------------------------------------------------------- jaxvox side
 
-def _make_runner(mode, mesh=None, chunk=None, on_lattice=False):
+def _make_runner(mode, opts, mesh=None, chunk=None):
     import jax
     import jax.numpy as jnp
     from jax import lax
@@ -122,8 +122,6 @@ def _make_runner(mode, mesh=None, chunk=None, on_lattice=False):
         (st, n), _ = lax.scan(body, (state, jnp.zeros((), jnp.int32)), acts)
         return st, n
 
-    # sim.compiler_options: exact mode's options, also for fast mode on the lattice engine
-    opts = sim.EXACT_COMPILER_OPTIONS if mode == "exact" or on_lattice else None
     if mesh is not None and mesh.devices.size > 1:
         from sim import shard
         # actions arrive batch-major here: (B, S, A)
@@ -153,7 +151,7 @@ def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None, chu
             a = np.concatenate([a, np.ones(a.shape[:2] + (A - tab.shape[2],))], axis=2)
         return jnp.asarray(np.ascontiguousarray(a.transpose(1, 0, 2)))
 
-    f = _make_runner(mode, mesh, chunk, models_all.lattice is not None)
+    f = _make_runner(mode, sim.compiler_options(mode, models_all), mesh, chunk)
     sharded = mesh is not None and mesh.devices.size > 1
     if sharded:
         from sim import shard

@@ -148,14 +148,18 @@ def on_lattice(world, robot_size=C.ROBOT_SIZE) -> bool:
 
 
 def compiler_options(mode: str, world) -> dict | None:
-    """XLA options for a jitted program that steps `world` in `mode`. Exact mode always needs
-    `EXACT_COMPILER_OPTIONS`. Fast mode takes them too where it runs the lattice engine, which
-    is 1.2-1.4x faster with XLA's algebraic simplifier off (docs/engine.md); the earlier fast
-    path keeps XLA's defaults (there, one contact decision on a point resting on an edge goes
-    the other way without them, docs/engine.md)."""
-    if mode == "exact" or on_lattice(world):
-        return EXACT_COMPILER_OPTIONS
-    return None
+    """XLA options for a jitted program that steps `world` (a name, a `World`, or a built
+    `Model`, batched or not) in `mode`. Exact mode always needs `EXACT_COMPILER_OPTIONS`. Fast
+    mode takes them too where it runs the lattice engine, which is 1.2-1.4x faster with XLA's
+    algebraic simplifier off (docs/engine.md); the earlier fast path keeps XLA's defaults
+    (there, one contact decision on a point resting on an edge goes the other way without
+    them, docs/engine.md)."""
+    lattice = world.lattice is not None if isinstance(world, Model) else on_lattice(world)
+    return _options(mode, lattice)
+
+
+def _options(mode: str, lattice: bool) -> dict | None:
+    return EXACT_COMPILER_OPTIONS if mode == "exact" or lattice else None
 
 
 def _lattice(pl, sp, robot_size, rp_cap):

@@ -150,7 +150,8 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     free object."""
     size, cols = free_layout(robot_size, [(m.h, m.w) for m, _, _ in free])
     meshes = [robot_mesh] + [m for m, _, _ in free]
-    arrays, why = mesh_lattice(combine(meshes, [0] + cols), size)
+    whole = combine(meshes, [0] + cols)
+    arrays, why = mesh_lattice(whole, size)
     if arrays is None:
         return None, why
     # combined indices -> block entries and Model edges
@@ -174,7 +175,7 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     H, W = size
     cell_obj = np.full(H * W, -1, np.int64)
     k_of_cell = np.concatenate([np.full(len(m.cells), k) for k, m in enumerate(meshes)])
-    for c, k in zip(combine(meshes, [0] + cols).cells, k_of_cell):
+    for c, k in zip(whole.cells, k_of_cell):
         cell_obj[c.y * W + c.x] = k
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     mask = np.asarray(arrays["spring_mask"])
@@ -184,8 +185,7 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
         spring_edge=i32(np.where(mask, edge_of[np.asarray(arrays["spring_edge"])], 0)),
         n_surface=i32(len(robot_mesh.surface)),
         gs_cells=tuple(r * W + c for r in range(robot_size[0]) for c in range(robot_size[1]))
-        + tuple(c.y * W + c.x for c in combine(meshes, [0] + cols).cells[len(robot_mesh.cells):]
-                if c.kind == C.RIGID),
+        + tuple(c.y * W + c.x for c in whole.cells[len(robot_mesh.cells):] if c.kind == C.RIGID),
         block_point=i32(block_point), block_mask=jnp.asarray(block_mask),
         slot_of_point=i32(slot_of_point), slot_obj=i32(slot_obj), cell_obj=i32(cell_obj))
     return arrays, None

@@ -10,8 +10,8 @@ import numpy as np
 from jax import lax
 
 from . import constants as C
-from .build import build
-from .dynamics import EXACT_COMPILER_OPTIONS, MODES, init, step
+from .build import _options, build
+from .dynamics import MODES, init, step
 from .types import Model
 
 
@@ -41,8 +41,7 @@ def _program(mode: str, on_lattice: bool, many: bool):
     """The jitted rollout of `mode` (vmapped over bodies if `many`), with the XLA options of
     `sim.compiler_options`: exact mode's, also for fast mode on the lattice engine."""
     fn = functools.partial(_scan, mode=mode)
-    opts = EXACT_COMPILER_OPTIONS if mode == "exact" or on_lattice else None
-    return jax.jit(jax.vmap(fn) if many else fn, compiler_options=opts)
+    return jax.jit(jax.vmap(fn) if many else fn, compiler_options=_options(mode, on_lattice))
 
 
 def pad_actions(model: Model, actions) -> np.ndarray:

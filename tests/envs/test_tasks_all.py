@@ -337,11 +337,18 @@ def test_one_rollout_exact_matches_evogym(recorded, task):
     assert np.array_equal(term, res["terminated"]), f"{task}: terminated"
 
 
-# fast mode as users run it, with the XLA options of its world (`sim.compiler_options`)
-# (algebraic simplifier off on the lattice engine), keyed by `sim.on_lattice(world)`
-_PHYSICS_FAST = {on: jax.jit(functools.partial(_physics, mode="fast"),
-                             compiler_options=sim.EXACT_COMPILER_OPTIONS if on else None)
-                 for on in (False, True)}
+_PHYSICS_FAST: dict = {}
+
+
+def _physics_fast(world):
+    """Fast mode as users run it, with its world's XLA options (`sim.compiler_options`); one
+    program per option set."""
+    opts = sim.compiler_options("fast", world)
+    key = None if opts is None else tuple(sorted(opts.items()))
+    if key not in _PHYSICS_FAST:
+        _PHYSICS_FAST[key] = jax.jit(functools.partial(_physics, mode="fast"),
+                                     compiler_options=opts)
+    return _PHYSICS_FAST[key]
 # objects whose trajectory no non-bit-exact simulation can follow (docs/tasks.md): Traverser-v0's
 # 27 loose blocks start exactly touching, and exact mode with every movable x moved by one ulp
 # is 4.2e-2 voxel units off its own run after 2 steps; the robot and its observations are not
@@ -361,7 +368,7 @@ def test_one_rollout_fast_matches_evogym(recorded, task):
     params = _params(env, case, res)
     model = env.model(params, env.reset(KEY, params)[1].task)
     acts = jnp.asarray(env.pad_action(case["actions"][:T_FAST], params))
-    run = _PHYSICS_FAST[sim.on_lattice(env.task.world)]
+    run = _physics_fast(env.task.world)
     P, V, bad, overflow = jax.device_get(run(model, acts))
     assert not overflow, f"{task}: contact capacity overflow"
     pos = np.transpose(P[:, np.asarray(model.point_mask)], (0, 2, 1)) / 0.1   # voxel units

@@ -173,11 +173,10 @@ def _fast_program(model, acts, states):
 
 
 _EXACT = jax.jit(jax.vmap(_exact_program), compiler_options=sim.EXACT_COMPILER_OPTIONS)
-# fast mode as users run it: XLA's algebraic simplifier off on the lattice engine
-# (`sim.compiler_options`), keyed by whether the models run it
-_FAST = {on: jax.jit(jax.vmap(_fast_program),
-                     compiler_options=sim.EXACT_COMPILER_OPTIONS if on else None)
-         for on in (False, True)}
+def _fast(models):
+    """Fast mode as users run it: with the models' XLA options (`sim.compiler_options`)."""
+    return jax.jit(jax.vmap(_fast_program),
+                   compiler_options=sim.compiler_options("fast", models[0]))
 _COMPILED: dict = {}
 
 
@@ -273,8 +272,7 @@ def measure(task: str, bodies, results, n_nudged: int = N_NUDGED, n_state_nudged
     P_ex, states, sub_ex, of_ex = _timed("exact", _EXACT, _stack(ex_models),
                                          jnp.asarray(np.stack(ex_acts)), seconds=seconds)
     states = jax.tree.map(lambda x: x[::R], states)          # the unperturbed rollouts
-    fast = _FAST[models[0].lattice is not None]
-    P_fa, sub_fa, of_fa = jax.device_get(_timed("fast", fast, _stack(models),
+    P_fa, sub_fa, of_fa = jax.device_get(_timed("fast", _fast(models), _stack(models),
                                                 jnp.asarray(np.stack(acts)), states,
                                                 seconds=seconds))
     P_ex, states, sub_ex, of_ex = jax.device_get((P_ex, states, sub_ex, of_ex))

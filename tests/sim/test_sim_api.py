@@ -38,9 +38,11 @@ def test_on_lattice_and_compiler_options_follow_the_world():
     kinds = set()
     for world, pos in worlds:
         on = sim.on_lattice(world)
-        assert on == (sim.build(world, SMALL, pos).lattice is not None), world
+        model = sim.build(world, SMALL, pos)
+        assert on == (model.lattice is not None), world
         assert sim.compiler_options("exact", world) == sim.EXACT_COMPILER_OPTIONS
         assert sim.compiler_options("fast", world) == (sim.EXACT_COMPILER_OPTIONS if on else None)
+        assert sim.compiler_options("fast", model) == sim.compiler_options("fast", world)
         kinds.add(on)
     assert kinds == {True, False}
     assert sim.on_lattice("Walker-v0") and not sim.on_lattice("BridgeWalker-v0")
