@@ -1,14 +1,17 @@
-"""Same-process A/B of fast mode's two paths on one world: the earlier path against the lattice.
+"""Same-process A/B of fast mode on one world: the lattice engine against the earlier path,
+or against itself with its contact tests over the whole lattice.
 
     python benchmarks/path_ab.py --task Carrier-v0            # B = 64, medians of 7
     python benchmarks/path_ab.py --task Pusher-v0 --batch 256
+    python benchmarks/path_ab.py --task Carrier-v0 --versus whole
 
 Builds a batch of sampled bodies (seeded), walks it 10 random-action env steps into a contact
-state, then compiles one env step (`sim.step`, vmapped) of the same batch twice: with
-`lattice=None` (the earlier fast path, XLA's default options) and as built (the lattice
-engine, `sim.compiler_options("fast", task)`), and times them interleaved. Prints compile
-times, the largest position difference after the step, and the median time per batched env
-step. Only ratios mean anything on a shared machine.
+state, then compiles one env step (`sim.step`, vmapped) of the same batch twice: as built (the
+lattice engine, `sim.compiler_options("fast", task)`) and either with `lattice=None` (`--versus
+earlier`: the earlier fast path, XLA's default options) or with `lattice_build.whole` (`--versus
+whole`: contact tests over every slot and voxel, the same options), and times them
+interleaved. Prints compile times, the largest position difference after the step, and the
+median time per batched env step. Only ratios mean anything on a shared machine.
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="Carrier-v0")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--reps", type=int, default=7)
+    p.add_argument("--versus", choices=("earlier", "whole"), default="earlier")
     a = p.parse_args(argv)
 
     sys.path.insert(0, str(ROOT))
@@ -34,6 +38,7 @@ def main(argv=None) -> int:
 
     import sim
     from jaxvox.codesign.structure import sample_body
+    from sim.lattice_build import whole
     from jaxvox.envs.tasks import TASKS
 
     sim.enable_x64()
@@ -54,13 +59,15 @@ def main(argv=None) -> int:
                                                      minval=0.6, maxval=1.6))
     act = jax.random.uniform(key, (B, batch.action_capacity), minval=0.6, maxval=1.6)
     progs = {}
-    for name, m, opts in (("earlier path", earlier, None),
-                          ("lattice", batch, sim.compiler_options("fast", task.world))):
+    lat_opts = sim.compiler_options("fast", task.world)
+    base = (("earlier path", earlier, None) if a.versus == "earlier"
+            else ("whole lattice", batch.replace(lattice=whole(batch.lattice)), lat_opts))
+    for name, m, opts in (base, ("lattice", batch, lat_opts)):
         t = time.perf_counter()
         progs[name] = (step(opts).lower(m, st, act).compile(), m)
         print(f"{name}: lower + compile {time.perf_counter() - t:.1f} s", flush=True)
     out = {n: jax.block_until_ready(f(m, st, act)) for n, (f, m) in progs.items()}
-    d = np.abs(np.asarray(out["lattice"][0].pos) - np.asarray(out["earlier path"][0].pos)).max()
+    d = np.abs(np.asarray(out["lattice"][0].pos) - np.asarray(out[base[0]][0].pos)).max()
     print(f"largest position difference after one env step: {d:.3g} m")
     times = {n: [] for n in progs}
     for _ in range(a.reps):
@@ -71,7 +78,7 @@ def main(argv=None) -> int:
     med = {n: float(np.median(v)) * 1e3 for n, v in times.items()}
     for n, v in med.items():
         print(f"{n}: median {v:.1f} ms per batched env step (B = {B})")
-    print(f"speed-up {med['earlier path'] / med['lattice']:.2f}x")
+    print(f"speed-up {med[base[0]] / med['lattice']:.2f}x")
     return 0
 
 

@@ -245,13 +245,34 @@ def _scatter_add(acc, idx, val):
 
 # --------------------------------------------------------------------------- contacts
 
+def _rows(a, idx):
+    """Rows `idx` (a static tuple; None: all) of a."""
+    return a if idx is None else a[np.asarray(idx)]
+
+
 def _self_hits(lat, X, Y, box, surf, has_main, pad=0.0):
-    """(A) candidates: robot point slot j inside the box of surface cell i (grown by `pad` on
-    every side) that it is not a corner of: (S, HW, B)."""
-    minx, maxx, miny, maxy = box
+    """(A) candidates: the point of contact slot a inside the box of surface contact cell c
+    (grown by `pad` on every side) that it is not a corner of: (Sa, Ca, B)."""
+    X, Y, has_main, real = (_rows(a, lat.contact_slots) for a in (X, Y, has_main, lat.slot_mask))
+    minx, maxx, miny, maxy, surf = (_rows(a, lat.contact_cells) for a in (*box, surf))
     return ((X[:, None] >= minx[None] - pad) & (X[:, None] <= maxx[None] + pad)
             & (Y[:, None] >= miny[None] - pad) & (Y[:, None] <= maxy[None] + pad)
-            & lat.not_corner & surf[None] & has_main[:, None] & lat.slot_mask[:, None])
+            & lat.not_corner & surf[None] & has_main[:, None] & real[:, None])
+
+
+def _lookup(table, i):
+    """Entries i of a static index table (None: the identity)."""
+    return i if table is None else jnp.asarray(table, jnp.int32)[i]
+
+
+def _n(table, n):
+    return n if table is None else len(table)
+
+
+def _hit_index(lat, idx, H, W):
+    """Flat (A) candidate indices of `_self_hits` -> (slot, cell) on the lattice."""
+    nc = _n(lat.contact_cells, H * W)
+    return _lookup(lat.contact_slots, idx // nc), _lookup(lat.contact_cells, idx % nc)
 
 
 def _cell_corners(lat, A, H, W):
@@ -276,15 +297,21 @@ def _self_near(lat, X, Y, H, W):
     has_main = (lat.point_code >> 8) != 0
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
     hit = jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
-    ov = _overlaps(box, _pair_mask(lat, surf, H, W), SELF_MARGIN)
+    ov = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
     return hit | jnp.any(ov)
 
 
+def _robot(lat, box):
+    """The robot capacity's voxels (`lat.robot_cells`) of per-voxel arrays (HW, B)."""
+    return tuple(_rows(a, lat.robot_cells) for a in box)
+
+
 def _pair_mask(lat, surf, H, W):
-    """(HW, HW, B) the pairs of the instability test: robot surface cells that are not
-    neighbours."""
-    rob = surf & (lat.cell_obj == 0)
-    return jnp.asarray(_far_pairs(H, W))[..., None] & rob[:, None] & rob[None]
+    """(Cr, Cr, B) the pairs of the instability test among the robot capacity's voxels: robot
+    surface cells that are not neighbours."""
+    rob, = _robot(lat, (surf & (lat.cell_obj == 0),))
+    cells = tuple(range(H * W)) if lat.robot_cells is None else lat.robot_cells
+    return jnp.asarray(_far_pairs(cells, W))[..., None] & rob[:, None] & rob[None]
 
 
 def _overlaps(box, pair, pad=0.0):
@@ -310,8 +337,9 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         """Robot self-overlap count (evogym's instability test): non-neighbour surface cell
         pairs, dense over all (HW, HW) pairs with a static mask (cheaper than gathering them)."""
         pair = _pair_mask(lat, surf, H, W)
-        ov = _overlaps((minx, maxx, miny, maxy), pair)
-        nan = jnp.isnan(minx) | jnp.isnan(maxx) | jnp.isnan(miny) | jnp.isnan(maxy)  # (HW, B)
+        box = _robot(lat, (minx, maxx, miny, maxy))
+        ov = _overlaps(box, pair)
+        nan = functools.reduce(jnp.logical_or, [jnp.isnan(b) for b in box])          # (Cr, B)
         nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)  # NaN: overlap all
         return 2 * (jnp.sum(ov, axis=(0, 1)) + nan_ov).astype(jnp.int32)
 
@@ -339,12 +367,13 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     # (evogym resolves a same-object pair in both traversal orders: weight 2; a pair of two
     # objects once)
     def self_contacts(F):
-        hit = _self_hits(lat, X, Y, (minx, maxx, miny, maxy), surf, has_main)    # (S, HW, B)
-        packed = _set_bits(hit.reshape(S * H * W, B))
+        hit = _self_hits(lat, X, Y, (minx, maxx, miny, maxy), surf, has_main)  # (Sa, Ca, B)
+        n_hit = hit.shape[0] * hit.shape[1]
+        packed = _set_bits(hit.reshape(n_hit, B))
 
         def self_pass(n, F):
-            idx, ok = _kth(packed, _chunk(n), S * H * W)
-            j, i = idx // (H * W), idx % (H * W)
+            idx, ok = _kth(packed, _chunk(n), n_hit)
+            j, i = _hit_index(lat, idx, H, W)
             p, vp, q, pc = record_point(j)
             R, RV = record_cell(i)
             ok = ok & _inside(p[0], p[1], R)
@@ -413,8 +442,10 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
 
 def _terrain_point_candidates(lat, X, Y, has_main):
-    """(B) a robot point inside a pinned terrain cell: candidate flags (4 S, B) over the 2 x 2
-    cells around each point's nearest grid vertex, and their cells' bounds and side codes."""
+    """(B) a point of a contact slot inside a pinned terrain cell: candidate flags (4 Sa, B)
+    over the 2 x 2 cells around each point's nearest grid vertex, and their cells' bounds and
+    side codes."""
+    X, Y, has_main, real = (_rows(a, lat.contact_slots) for a in (X, Y, has_main, lat.slot_mask))
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -429,7 +460,7 @@ def _terrain_point_candidates(lat, X, Y, has_main):
         cc = cell_tab[(vy + di) * Gw + vx + dj]
         x0, x1, y0, y1 = gxs[1 + dj], gxs[2 + dj], gys[1 + di], gys[2 + di]
         inb = ((cc & 1) == 1) & (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
-        cands.append(inb & has_main & lat.slot_mask)
+        cands.append(inb & has_main & real)
         feats.append(jnp.stack([x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]))
     return jnp.concatenate(cands), jnp.concatenate(feats, axis=1)
 
@@ -437,7 +468,7 @@ def _terrain_point_candidates(lat, X, Y, has_main):
 def _terrain_point_records(lat, idx, ok, feats, S, record_point):
     """`_resolve`'s arguments for candidates idx (K, B) of (B) (the terrain's forces are
     dropped), with the point slots `j` and validity."""
-    j = idx % S
+    j = _lookup(lat.contact_slots, idx % _n(lat.contact_slots, S))
     x0, x1, y0, y1, sides = _take_rows(feats, idx)
     p, vp, q, pc = record_point(j)
     R = (jnp.stack([x0, x1, x0, x1]), jnp.stack([y1, y1, y0, y0]))
@@ -447,9 +478,11 @@ def _terrain_point_records(lat, idx, ok, feats, S, record_point):
 
 
 def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
-    """(C) a terrain vertex inside a robot cell: candidate flags (4 HW, B) over the 2 x 2 grid
-    vertices at the low corner of each surface cell's box, their grid indices and codes, and
-    the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
+    """(C) a terrain vertex inside a contact cell: candidate flags (4 Ca, B) over the 2 x 2
+    grid vertices at the low corner of each surface cell's box, their grid indices and codes,
+    and the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
+    minx, maxx, miny, maxy, surf = (_rows(a, lat.contact_cells)
+                                    for a in (minx, maxx, miny, maxy, surf))
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -477,7 +510,7 @@ def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell):
     sides), with the cells `i` and validity."""
     T = lat.terrain
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
-    i = idx % (H * W)
+    i = _lookup(lat.contact_cells, idx % _n(lat.contact_cells, H * W))
     gx, gy, vcode = _take_rows(feats, idx)
     R, RV = record_cell(i)
     p = (xs[gx], ys[gy])
@@ -492,10 +525,10 @@ def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell):
 
 
 @functools.lru_cache(maxsize=None)
-def _far_pairs(H, W):
-    """(HW, HW) bool: the unordered pairs a < b of voxels that are not grid neighbours
-    (instability test)."""
-    a, b = np.arange(H * W)[:, None], np.arange(H * W)[None]
+def _far_pairs(cells, W):
+    """(n, n) bool: the unordered pairs a < b of the voxels `cells` (a tuple of flat indices on
+    a lattice W voxels wide) that are not grid neighbours (instability test)."""
+    a, b = np.asarray(cells)[:, None], np.asarray(cells)[None]
     return (a < b) & ((np.abs(a // W - b // W) > 1) | (np.abs(a % W - b % W) > 1))
 
 

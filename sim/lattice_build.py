@@ -89,11 +89,17 @@ class Lattice:
     #                              that edge's a end, 8-11 cell AROUND[c] is a surface cell with
     #                              this point as its corner
     dir_slot: jnp.ndarray        # (4, S) int32 flat slot at the other end of direction d's edge
-    not_corner: jnp.ndarray      # (S, H*W) bool the point is not one of the cell's four points
+    not_corner: jnp.ndarray      # (Sa, Ca) bool the point of contact slot a is not one of the
+    #                              four points of contact cell c
     n_surface: jnp.ndarray       # () int32 robot surface cells (the instability test's bound)
     terrain: Static = struct.field(pytree_node=False)   # pinned terrain grid (see _terrain)
     gs_cells: tuple = struct.field(pytree_node=False)   # voxels the RIGID pass visits, scan
     #                              order: the robot's capacity and the free objects' RIGID ones
+    # the (A) test's slots and voxels: the robot's capacity and the free objects' (ascending;
+    # None: all), and the instability test's voxels: the robot's capacity (None: all)
+    contact_slots: tuple | None = struct.field(pytree_node=False)
+    contact_cells: tuple | None = struct.field(pytree_node=False)
+    robot_cells: tuple | None = struct.field(pytree_node=False)
 
 
 def _fail(msg):
@@ -177,18 +183,41 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     k_of_cell = np.concatenate([np.full(len(m.cells), k) for k, m in enumerate(meshes)])
     for c, k in zip(whole.cells, k_of_cell):
         cell_obj[c.y * W + c.x] = k
+    # the slots and voxels a body of this world can use (the robot's capacity, the free
+    # objects' own): the (A) test runs on these only, the instability test on the robot's
+    Hr, Wr = robot_size
+    robot_cells = tuple(r * W + c for r in range(Hr) for c in range(Wr))
+    V = (H + 1) * (W + 1)
+    slots = sorted({s * V + r * (W + 1) + c for s in (0, 1) for r in range(Hr + 1)
+                    for c in range(Wr + 1)} | {int(s) for s in own[n_r:]})
+    cells = sorted(set(robot_cells) | {c.y * W + c.x for c in whole.cells[len(robot_mesh.cells):]})
+    full = len(slots) == 2 * V and len(cells) == H * W
+    arrays["not_corner"] = jnp.asarray(np.asarray(arrays["not_corner"])[np.ix_(slots, cells)])
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     mask = np.asarray(arrays["spring_mask"])
     arrays.update(
+        contact_slots=None if full else tuple(slots), contact_cells=None if full else tuple(cells),
+        robot_cells=None if len(robot_cells) == H * W else robot_cells,
         point_of_slot=i32(np.where(np.asarray(arrays["slot_mask"]),
                                    block_of[np.asarray(arrays["point_of_slot"])], 0)),
         spring_edge=i32(np.where(mask, edge_of[np.asarray(arrays["spring_edge"])], 0)),
         n_surface=i32(len(robot_mesh.surface)),
-        gs_cells=tuple(r * W + c for r in range(robot_size[0]) for c in range(robot_size[1]))
+        gs_cells=robot_cells
         + tuple(c.y * W + c.x for c in whole.cells[len(robot_mesh.cells):] if c.kind == C.RIGID),
         block_point=i32(block_point), block_mask=jnp.asarray(block_mask),
         slot_of_point=i32(slot_of_point), slot_obj=i32(slot_obj), cell_obj=i32(cell_obj))
     return arrays, None
+
+
+def whole(lat: Lattice) -> Lattice:
+    """`lat` with its contact tests over the whole lattice (every slot and voxel), as before
+    `contact_slots`, `contact_cells` and `robot_cells` existed: the same forces, for A/B
+    timing (`benchmarks/path_ab.py --versus whole`). Batched or not."""
+    cs = lat.corner_slot                                       # (..., 4, HW)
+    S = lat.slot_mask.shape[-1]
+    hit = cs[..., :, None, :] == jnp.arange(S, dtype=cs.dtype)[:, None]   # (..., 4, S, HW)
+    return lat.replace(not_corner=~jnp.any(hit, axis=-3), contact_slots=None,
+                       contact_cells=None, robot_cells=None)
 
 
 def mesh_lattice(mesh, robot_size):

@@ -49,6 +49,39 @@ def test_on_lattice_and_compiler_options_follow_the_world():
     assert sim.on_lattice(sim.load_world("Walker-v0"))
 
 
+def test_contact_tests_cover_every_slot_and_voxel_a_body_uses():
+    """The (A) test runs on the lattice's contact slots and voxels only, the instability test on
+    the robot capacity's voxels: on every lattice world, for sampled and edge-shape bodies, they
+    hold every real point, every surface voxel and every robot surface voxel, and they are the
+    same for every body of the world (no retrace)."""
+    from jaxvox.codesign.structure import sample_body
+    from jaxvox.envs.tasks import TASKS
+    rng = np.random.default_rng(11)
+    bodies = [WALKER, SMALL, C.CORNER_TOUCH, C.U_SHAPE, C.RING, C.ONE_COLUMN]
+    bodies += [sample_body(rng) for _ in range(3)]
+    worlds = sorted({t.world: t.robot_pos for t in TASKS.values() if sim.on_lattice(t.world)}.items())
+    strict = set()
+    for world, pos in worlds:
+        statics = set()
+        for body in bodies:
+            lat = sim.build(world, body, pos).lattice
+            S, HW = lat.slot_mask.shape[0], lat.cell_obj.shape[0]
+            every = lambda t, n: np.arange(n) if t is None else np.asarray(t)
+            slots, cells = every(lat.contact_slots, S), every(lat.contact_cells, HW)
+            robot = every(lat.robot_cells, HW)
+            assert np.all(np.diff(slots) > 0) and np.all(np.diff(cells) > 0)
+            assert set(np.flatnonzero(np.asarray(lat.slot_mask))) <= set(slots), world
+            surf = np.asarray(lat.surface).reshape(-1)
+            assert set(np.flatnonzero(surf)) <= set(cells), world
+            assert set(np.flatnonzero(surf & (np.asarray(lat.cell_obj) == 0))) <= set(robot), world
+            assert lat.not_corner.shape == (len(slots), len(cells))
+            statics.add((lat.contact_slots, lat.contact_cells, lat.robot_cells))
+            if len(slots) < S and len(cells) < HW and len(robot) < HW:
+                strict.add(world)
+        assert len(statics) == 1, world
+    assert {"Carrier-v0", "Carrier-v1", "Pusher-v0"} <= strict
+
+
 def test_models_of_different_bodies_have_identical_shapes():
     a = sim.build("Pusher-v0", WALKER, (1, 1))
     b = sim.build("Pusher-v0", SMALL, (1, 1))
