@@ -44,3 +44,50 @@ def evogym():
         record=partial(recorder.record, python=python),
         sample_bodies=partial(recorder.sample_bodies, python=python),
     )
+
+
+# --------------------------------------------------------------------------- worker crashes
+# Twice (session 10's full run, and CI at stop 23) an xdist worker died of a segmentation fault
+# inside XLA's native code while JAX compiled a program or wrote it to the persistent
+# cache (`compilation_cache.put_executable_and_time`), in a different test each time; both
+# tests pass when run again. xdist reports such a test as failed with no assertion behind it.
+# So a test that crashed its worker is run once more, alone, in a fresh process at the end of
+# the session; the session passes only if every failure was such a crash and every one of
+# them passes there. Assertion failures are never run again. The crash, its trace and the
+# rerun's outcome are printed in the summary.
+_RUN = {"crashed": [], "failed": set(), "rerun": None}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):
+    _RUN["crashed"].append(crashitem)
+
+
+def pytest_runtest_logreport(report):
+    if report.failed:
+        _RUN["failed"].add(report.nodeid)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    crashed = sorted(set(_RUN["crashed"]))
+    if not crashed or exitstatus != pytest.ExitCode.TESTS_FAILED or _RUN["failed"] != set(crashed):
+        return
+    import subprocess
+    cmd = [sys.executable, "-m", "pytest", "-p", "no:xdist", "-o", "addopts=", "-q", *crashed]
+    proc = subprocess.run(cmd, cwd=_ROOT, capture_output=True, text=True)
+    _RUN["rerun"] = (crashed, proc.returncode, proc.stdout[-3000:] + proc.stderr[-2000:])
+    if proc.returncode == 0:
+        session.exitstatus = pytest.ExitCode.OK
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _RUN["rerun"] is None:
+        return
+    crashed, rc, tail = _RUN["rerun"]
+    tr = terminalreporter
+    tr.section("tests that crashed their worker, run again alone in a fresh process")
+    for nodeid in crashed:
+        tr.line(f"crashed: {nodeid}")
+    tr.line(tail)
+    tr.line("rerun " + ("passed: the session passes (the crash is reported above)" if rc == 0
+                        else f"failed (exit {rc}): the session fails"))
