@@ -47,10 +47,10 @@ def evogym():
 
 
 # --------------------------------------------------------------------------- worker crashes
-# Twice (session 10's full run, and CI at stop 23) an xdist worker died of a segmentation fault
-# inside XLA's native code while JAX compiled a program or wrote it to the persistent
-# cache (`compilation_cache.put_executable_and_time`), in a different test each time; both
-# tests pass when run again. xdist reports such a test as failed with no assertion behind it.
+# Three times (two full local runs, and CI at stop 23) an xdist worker died of a segmentation
+# fault inside XLA's native code while JAX compiled a program and serialized it for the
+# persistent cache (`compilation_cache.put_executable_and_time`), in a different test each
+# time; each of those tests passes when run again. The cause is not found yet. xdist reports such a test as failed with no assertion behind it.
 # So a test that crashed its worker is run once more, alone, in a fresh process at the end of
 # the session; the session passes only if every failure was such a crash and every one of
 # them passes there. Assertion failures are never run again. The crash, its trace and the
