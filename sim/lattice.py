@@ -266,6 +266,7 @@ def _lookup(table, i):
 
 
 def _n(table, n):
+    """Entries of a static index table over n rows (None: all n)."""
     return n if table is None else len(table)
 
 
@@ -335,7 +336,8 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
     def overlap_count():
         """Robot self-overlap count (evogym's instability test): non-neighbour surface cell
-        pairs, dense over all (HW, HW) pairs with a static mask (cheaper than gathering them)."""
+        pairs, dense over the robot capacity's (Cr, Cr) pairs with a static mask (cheaper than
+        gathering them)."""
         pair = _pair_mask(lat, surf, H, W)
         box = _robot(lat, (minx, maxx, miny, maxy))
         ov = _overlaps(box, pair)

@@ -1,5 +1,6 @@
 """Shared pytest fixtures, and one XLA compilation cache for the whole run."""
 import os
+import subprocess
 import sys
 import types
 from functools import partial
@@ -50,11 +51,11 @@ def evogym():
 # Three times (two full local runs, and CI at stop 23) an xdist worker died of a segmentation
 # fault inside XLA's native code while JAX compiled a program and serialized it for the
 # persistent cache (`compilation_cache.put_executable_and_time`), in a different test each
-# time; each of those tests passes when run again. The cause is not found yet. xdist reports such a test as failed with no assertion behind it.
-# So a test that crashed its worker is run once more, alone, in a fresh process at the end of
-# the session; the session passes only if every failure was such a crash and every one of
-# them passes there. Assertion failures are never run again. The crash, its trace and the
-# rerun's outcome are printed in the summary.
+# time; each of those tests passes when run again. The cause is not found yet. xdist reports
+# such a test as failed with no assertion behind it. So a test that crashed its worker is run
+# once more, alone, in a fresh process at the end of the session; the session passes only if
+# every failure was such a crash and every one of them passes there. Assertion failures are
+# never run again. The crash, its trace and the rerun's outcome are printed in the summary.
 _RUN = {"crashed": [], "failed": set(), "rerun": None}
 
 
@@ -72,7 +73,6 @@ def pytest_sessionfinish(session, exitstatus):
     crashed = sorted(set(_RUN["crashed"]))
     if not crashed or exitstatus != pytest.ExitCode.TESTS_FAILED or _RUN["failed"] != set(crashed):
         return
-    import subprocess
     cmd = [sys.executable, "-m", "pytest", "-p", "no:xdist", "-o", "addopts=", "-q", *crashed]
     proc = subprocess.run(cmd, cwd=_ROOT, capture_output=True, text=True)
     _RUN["rerun"] = (crashed, proc.returncode, proc.stdout[-3000:] + proc.stderr[-2000:])
