@@ -82,7 +82,7 @@ def replay(g: Golden, mode: str) -> list:
         pad[:len(a), :a.shape[1]] = a
         acts.append(pad)
     batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
-    run = trajectory._exact_many if mode == "exact" else trajectory._fast_many
+    run = trajectory._program(mode, models[0].lattice is not None, True)
     out = jax.device_get(run(batch, jnp.asarray(np.stack(acts))))
     return [trajectory._unpad(m, *(o[i] for o in out)) for i, m in enumerate(models)]
 

@@ -1,5 +1,6 @@
-"""`python -m sim check` without its replays (CI runs the command itself): the golden files,
-the action codes, and the comparison's verdicts on doctored rollouts."""
+"""`python -m sim check`: the golden files, the action codes, the comparison's verdicts on
+doctored rollouts, and one real replay (fast mode on Walker-v0's goldens: the whole command,
+exact mode included, is what CI runs after the suite)."""
 from __future__ import annotations
 
 import numpy as np
@@ -69,3 +70,11 @@ def test_cli_keeps_its_rollout_use_and_adds_check(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0 and "--world" in capsys.readouterr().out
+
+
+def test_fast_replay_of_walker_goldens_is_within_the_check_limit():
+    # the replay path itself (it once named programs `sim.trajectory` no longer had, which
+    # only `python -m sim check` in CI, after the suite, could show)
+    g = check.load_golden()[1]
+    c = check.compare(g, check.replay(g, "fast"))
+    assert c["bad"] == [] and 0.0 <= c["pos"] <= check.FAST_LIMIT
