@@ -599,49 +599,69 @@ def _rigid_violated(d, L):
     return ~(r < C.RIGID_HI) | ~(r > C.RIGID_LO)
 
 
+@functools.lru_cache(maxsize=None)
+def _gs_waves(cells, H, W):
+    """The RIGID pass's voxels `cells` (flat, scan order) in waves: voxel (r, c) goes to wave
+    c + 2 r. A voxel shares a point only with its 8 neighbours, and the ones before it in scan
+    order ((r, c-1) and the three above) are in earlier waves, the ones after it in later
+    waves, so the waves in order give the scan order's result; the voxels of one wave share no
+    vertex. Per wave: the voxels' (y, x) and their corners' flat slots (slot 0 and 1 of the
+    corner vertices TL, TR, BL, BR), as numpy arrays."""
+    V = (H + 1) * (W + 1)
+    waves = {}
+    for v in cells:
+        r, c = divmod(v, W)
+        waves.setdefault(c + 2 * r, []).append((r, c))
+    out = []
+    for t in sorted(waves):
+        rc = np.asarray(waves[t])
+        vert = np.stack([(rc[:, 0] + dr) * (W + 1) + rc[:, 1] + dc for dr, dc in CORNERS])
+        out.append((rc[:, 0], rc[:, 1], vert, vert + V))      # (n,), (n,), (4, n), (4, n)
+    return tuple(out)
+
+
 def _project_rigid(lat, X4, Y4, H, W):
     """evogym's Gauss-Seidel pass over RIGID voxels in scan order (top, right, bottom, left),
     run only when some RIGID side of the batch is outside +-3 % (otherwise it changes nothing).
-    It visits `lat.gs_cells` only (objects share no point, so their order does not matter)."""
+    It visits `lat.gs_cells` only (objects share no point, so their order does not matter),
+    a wave of voxels that share no vertex at a time (`_gs_waves`): the same operations on the
+    same values as the voxel-by-voxel loop, in far fewer (vectorised) steps."""
     cx, cy = _corners(X4, lat.sel, H, W), _corners(Y4, lat.sel, H, W)
     bad = False
     for s, (a, b) in enumerate(SIDES):
         qx, qy = cx[a] - cx[b], cy[a] - cy[b]
         bad = bad | (lat.rigid & _rigid_violated(jnp.sqrt(qx * qx + qy * qy), lat.gs_rest[s]))
     B = X4.shape[-1]
-    cells = jnp.asarray(lat.gs_cells)
+    S = 2 * (H + 1) * (W + 1)
 
-    def one_voxel(n, XY):
-        X4, Y4 = XY
-        v = cells[n]
-        r, c = v // W, v % W
-        blk = [lax.dynamic_slice(A, (0, r, c, 0), (2, 2, 2, B)) for A in (X4, Y4)]
-        sel = lax.dynamic_slice(lat.sel, (0, r, c, 0), (4, 1, 1, B))[:, 0, 0]
-        rig = lax.dynamic_slice(lat.rigid, (r, c, 0), (1, 1, B))[0, 0]
-        L = lax.dynamic_slice(lat.gs_rest, (0, r, c, 0), (4, 1, 1, B))[:, 0, 0]
-        pts = [[jnp.where(sel[k], A[1, dr, dc], A[0, dr, dc]) for k, (dr, dc) in enumerate(CORNERS)]
-               for A in blk]
-        for s, (a, b) in enumerate(SIDES):
-            qx, qy = pts[0][a] - pts[0][b], pts[1][a] - pts[1][b]
-            d = jnp.sqrt(qx * qx + qy * qy)
-            rr = d / L[s]
-            over = (d - L[s] * C.RIGID_HI) / (d * 2)
-            under = (d - L[s] * C.RIGID_LO) / (d * 2)
-            use_o, use_u = ~(rr < C.RIGID_HI) & rig, ~(rr > C.RIGID_LO) & rig
-            kx = (jnp.where(use_o, qx * over, 0.0) + jnp.where(use_u, qx * under, 0.0)) * C.RIGID_GAIN
-            ky = (jnp.where(use_o, qy * over, 0.0) + jnp.where(use_u, qy * under, 0.0)) * C.RIGID_GAIN
-            pts[0][a], pts[0][b] = pts[0][a] - kx, pts[0][b] + kx
-            pts[1][a], pts[1][b] = pts[1][a] - ky, pts[1][b] + ky
-        out = []
-        for A, P in zip(blk, pts):
-            for k, (dr, dc) in enumerate(CORNERS):
-                A = A.at[1, dr, dc].set(jnp.where(sel[k], P[k], A[1, dr, dc]))
-                A = A.at[0, dr, dc].set(jnp.where(sel[k], A[0, dr, dc], P[k]))
-            out.append(A)
-        return (lax.dynamic_update_slice(X4, out[0], (0, r, c, 0)),
-                lax.dynamic_update_slice(Y4, out[1], (0, r, c, 0)))
+    def run(XY):
+        X, Y = (A.reshape(S, B) for A in XY)
+        for r, c, s0, s1 in _gs_waves(lat.gs_cells, H, W):
+            n = len(r)
+            sel = lat.sel[:, r, c]                                        # (4, n, B)
+            rig = lat.rigid[r, c]                                         # (n, B)
+            L = lat.gs_rest[:, r, c]                                      # (4, n, B)
+            rows = np.concatenate([s0.reshape(-1), s1.reshape(-1)])       # (8 n,)
+            old = [A[rows].reshape(2, 4, n, B) for A in (X, Y)]
+            # the corners as (x, y) pairs, (2, n, B) each: fewer, larger operations
+            pts = [jnp.where(sel[k], jnp.stack([old[0][1, k], old[1][1, k]]),
+                             jnp.stack([old[0][0, k], old[1][0, k]])) for k in range(4)]
+            for s, (a, b) in enumerate(SIDES):
+                q = pts[a] - pts[b]
+                d = jnp.sqrt(q[0] * q[0] + q[1] * q[1])
+                rr = d / L[s]
+                over = (d - L[s] * C.RIGID_HI) / (d * 2)
+                under = (d - L[s] * C.RIGID_LO) / (d * 2)
+                use_o, use_u = ~(rr < C.RIGID_HI) & rig, ~(rr > C.RIGID_LO) & rig
+                k = (jnp.where(use_o, q * over, 0.0) + jnp.where(use_u, q * under, 0.0)) * C.RIGID_GAIN
+                pts[a], pts[b] = pts[a] - k, pts[b] + k
+            p = jnp.stack(pts, axis=1)                                    # (2 xy, 4, n, B)
+            new = [jnp.concatenate([jnp.where(sel, o[0], p[i]).reshape(4 * n, B),
+                                    jnp.where(sel, p[i], o[1]).reshape(4 * n, B)])
+                   for i, o in enumerate(old)]
+            X, Y = X.at[rows].set(new[0]), Y.at[rows].set(new[1])
+        return X.reshape(X4.shape), Y.reshape(Y4.shape)
 
-    run = lambda XY: lax.fori_loop(0, len(lat.gs_cells), one_voxel, XY)
     return lax.cond(jnp.any(bad), run, lambda XY: XY, (X4, Y4))
 
 
