@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ROBOT_POS = {"Walker-v0": (1, 1), "ObstacleTraverser-v1": (2, 4), "UpStepper-v0": (1, 1)}
+ROBOT_POS = {"Walker-v0": (1, 1), "ObstacleTraverser-v1": (2, 4), "UpStepper-v0": (1, 1),
+             "Carrier-v0": (1, 1), "Pusher-v0": (1, 1)}
 
 
 def load_ref(commit: str):

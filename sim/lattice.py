@@ -25,9 +25,11 @@ from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 
 SELF_MARGIN = 0.3 * C.CELL     # (A) candidates are looked for once per env step within this
 #                                margin (a point moves about 0.006 m in an env step when walking)
-K_CHUNK = 4     # contact records resolved per env and pass; passes repeat until every env's
+K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
 #                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
-#                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each)
+#                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each;
+#                 1 beat 4 by 1.08-1.11x on Walker-v0 at B = 16-256 and ObstacleTraverser-v1,
+#                 0.99x on Carrier-v0: benchmarks/README.md, session 12)
 # the stages of a substep; benchmarks/step_profile.py switches some off to measure their share
 STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
 
