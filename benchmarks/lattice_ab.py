@@ -21,8 +21,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ROBOT_POS = {"Walker-v0": (1, 1), "ObstacleTraverser-v1": (2, 4), "UpStepper-v0": (1, 1),
-             "Carrier-v0": (1, 1), "Pusher-v0": (1, 1)}
 
 
 def load_ref(commit: str):
@@ -41,7 +39,7 @@ def load_ref(commit: str):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ref", required=True, help="git commit of the engine to compare with")
-    p.add_argument("--task", default="Walker-v0", choices=sorted(ROBOT_POS))
+    p.add_argument("--task", default="Walker-v0", help="a task whose world is on the lattice engine")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--repeats", type=int, default=7)
     a = p.parse_args(argv)
@@ -56,11 +54,15 @@ def main(argv=None) -> int:
     from sim import dynamics as D
     from sim import lattice as new
     from jaxvox.codesign.structure import sample_body
+    from jaxvox.envs.tasks import TASKS
 
     old = load_ref(a.ref)
     rng = np.random.default_rng(0)
     B = a.batch
-    models = [sim.build(a.task, sample_body(rng), ROBOT_POS[a.task]) for _ in range(min(B, 32))]
+    if a.task not in TASKS:
+        raise SystemExit(f"unknown task {a.task!r}")
+    pos = TASKS[a.task].robot_pos
+    models = [sim.build(a.task, sample_body(rng), pos) for _ in range(min(B, 32))]
     if models[0].lattice is None:
         raise SystemExit(f"{a.task} is not on the lattice engine")
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
