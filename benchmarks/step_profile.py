@@ -1,10 +1,9 @@
 """Where fast mode's time goes: one env step (30 substeps) with stages switched off.
 
-Worlds on the lattice engine (`model.lattice`, e.g. Walker-v0, ObstacleTraverser-v1) are
-profiled through `sim.lattice.advance(..., stages=...)`: each contact kind (robot self, robot
-point in terrain, terrain vertex in robot), both projections, and springs + RK4 alone. Worlds
-with free objects (BridgeWalker-v0, Carrier-v0) still run the earlier fast path, profiled as
-below.
+Worlds on the lattice engine (`model.lattice`, e.g. Walker-v0, BridgeWalker-v0, Carrier-v0)
+are profiled through `sim.lattice.advance(..., stages=...)`: each contact kind (robot self,
+robot point in terrain, terrain vertex in robot), both projections, and springs + RK4 alone.
+Worlds on the earlier fast path (Traverser-v0, Catcher-v0, ...) are profiled as below.
 
     python benchmarks/step_profile.py                       # Walker-v0, batches 16,64,256
     python benchmarks/step_profile.py --task Carrier-v0 --batch-sizes 64

@@ -13,7 +13,8 @@ from .bbtree import build_tree, leaf_paths
 from .dynamics import EXACT_COMPILER_OPTIONS
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
-from .lattice_build import FREE_CELLS, FREE_OBJECTS, Lattice, body_lattice, mesh_lattice, terrain_grid
+from .lattice_build import (FREE_CELLS, FREE_OBJECTS, Lattice, body_lattice, mesh_lattice, pieces,
+                            terrain_grid, vertex_of_points)
 from .types import FastBlock, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
 from .x64 import require_x64
@@ -109,23 +110,29 @@ def _gs_neighbours(gs, spring_a, spring_b, G):
 
 def _world_lattice(world, objs, meshes):
     """The world's part of the lattice engine's terms: (the pinned terrain's grid, the indices
-    of the free objects among `objs`), or None. `objs`, `meshes`: the world's objects in load
-    order. Free objects must have no pinned point, be few (`FREE_OBJECTS`, `FREE_CELLS`) and
-    pinned ones must stay where they are (`World.relocatable`)."""
+    of the free objects among `objs`, those of the objects with pinned and free points), or
+    None. `objs`, `meshes`: the world's objects in load order. Free objects must have no pinned
+    point and be few (`FREE_OBJECTS`, `FREE_CELLS`); an object with pinned and free points
+    (BridgeWalker-v0's bridge) splits into pinned terrain and pieces (`lattice_build.pieces`),
+    and is not combined with free objects; pinned ones must stay where they are
+    (`World.relocatable`)."""
     pinned = [k for k, m in enumerate(meshes) if m.fixed.all()]
-    free = [k for k in range(len(objs)) if k not in pinned]
-    if any(objs[k].name in world.relocatable for k in pinned):
+    mixed = [k for k, m in enumerate(meshes) if m.fixed.any() and not m.fixed.all()]
+    free = [k for k in range(len(objs)) if k not in pinned and k not in mixed]
+    if any(objs[k].name in world.relocatable for k in pinned + mixed):
         return None
     if len(free) > FREE_OBJECTS or sum(len(meshes[k].cells) for k in free) > FREE_CELLS:
         return None
-    if any(meshes[k].fixed.any() for k in free):
+    if mixed and free:
         return None
-    key = ("grid", id(world), tuple((objs[k].name, objs[k].pos) for k in pinned))
+    terr = pinned + mixed
+    owners = [0] * len(pinned) + [1 + len(free) + n for n in range(len(mixed))]
+    key = ("grid", id(world), tuple((objs[k].name, objs[k].pos) for k in terr))
     if key not in _TERRAIN_CACHE:
-        _TERRAIN_CACHE[key] = terrain_grid([objs[k] for k in pinned],
-                                           [meshes[k] for k in pinned])[0]
+        _TERRAIN_CACHE[key] = terrain_grid([objs[k] for k in terr], [meshes[k] for k in terr],
+                                           owners)[0]
     grid = _TERRAIN_CACHE[key]
-    return None if grid is None else (grid, free)
+    return None if grid is None else (grid, free, mixed)
 
 
 def on_lattice(world, robot_size=C.ROBOT_SIZE) -> bool:
@@ -142,8 +149,10 @@ def on_lattice(world, robot_size=C.ROBOT_SIZE) -> bool:
             meshes.append(_terrain_mesh(world, o, n_p, n_e))
             n_p, n_e = n_p + len(meshes[-1].points), n_e + len(meshes[-1].edge_a)
         w = _world_lattice(world, objs, meshes)
+        parts = [] if w is None else [p for k in w[2] for p, _, _ in pieces(meshes[k])]
         _TERRAIN_CACHE[key] = w is not None and all(
-            mesh_lattice(meshes[k], (meshes[k].h, meshes[k].w))[0] is not None for k in w[1])
+            mesh_lattice(m, (m.h, m.w))[0] is not None
+            for m in [meshes[k] for k in w[1]] + parts)
     return _TERRAIN_CACHE[key]
 
 
@@ -168,14 +177,23 @@ def _lattice(pl, sp, robot_size, rp_cap):
     w = _world_lattice(pl.world, pl.objects[1:], pl.meshes[1:])
     if w is None:
         return None
-    grid, free = w
-    free = [k + 1 for k in free]
-    parts = []
+    grid, free, mixed = w
+    objs = []
     for k in free:
+        k += 1
         e0, ne = pl.edge_offset[k], len(pl.meshes[k].edge_a)
-        parts.append((pl.meshes[k], pl.point_offset[k],
-                      [sp.spring_of_edge[e] for e in range(e0, e0 + ne)]))
-    arrays, _ = body_lattice(pl.meshes[0], parts, robot_size, rp_cap)
+        objs.append((pl.meshes[k], pl.point_offset[k],
+                     [sp.spring_of_edge[e] for e in range(e0, e0 + ne)]))
+    parts, vertex = [], {}
+    for n, k in enumerate(mixed):
+        k += 1
+        p0, e0 = pl.point_offset[k], pl.edge_offset[k]
+        for q, v in vertex_of_points(pl.objects[k], pl.meshes[k]).items():
+            vertex[p0 + q] = v
+        for m, pts, edges in pieces(pl.meshes[k]):
+            parts.append((m, p0 + pts, [sp.spring_of_edge[e0 + e] for e in edges],
+                          1 + len(free) + n))
+    arrays, _ = body_lattice(pl.meshes[0], objs, robot_size, rp_cap, parts, vertex, grid)
     if arrays is None:
         return None
     return Lattice(terrain=grid, **arrays)

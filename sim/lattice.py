@@ -20,9 +20,10 @@ from jax import lax
 from jax.custom_batching import custom_vmap
 
 from . import constants as C
-from . import stability
+from . import lattice_build, stability
 from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 
+WINDOW_COLS, WINDOW_SLACK = lattice_build.WINDOW_COLS, lattice_build.WINDOW_SLACK
 SELF_MARGIN = 0.3 * C.CELL     # (A) candidates are looked for once per env step within this
 #                                margin (a point moves about 0.006 m in an env step when walking)
 K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
@@ -252,14 +253,75 @@ def _rows(a, idx):
     return a if idx is None else a[np.asarray(idx)]
 
 
-def _self_hits(lat, X, Y, box, surf, has_main, pad=0.0):
-    """(A) candidates: the point of contact slot a inside the box of surface contact cell c
-    (grown by `pad` on every side) that it is not a corner of: (Sa, Ca, B)."""
-    X, Y, has_main, real = (_rows(a, lat.contact_slots) for a in (X, Y, has_main, lat.slot_mask))
-    minx, maxx, miny, maxy, surf = (_rows(a, lat.contact_cells) for a in (*box, surf))
+def _group(lat, pieces=False):
+    """The (A) test's slots, voxels and not-corner table: the robot's and free objects'
+    (`contact_slots`, `contact_cells`) or the pieces' (`piece_slots`, `piece_cells`)."""
+    if pieces:
+        return lat.piece_slots, lat.piece_cells, lat.not_corner_p
+    return lat.contact_slots, lat.contact_cells, lat.not_corner
+
+
+def _self_hits(lat, X, Y, box, surf, has_main, pad=0.0, pieces=False):
+    """(A) candidates: the point of slot a inside the box of surface cell c (grown by `pad` on
+    every side) that it is not a corner of, over a group (`_group`): (Sa, Ca, B)."""
+    slots, cells, not_corner = _group(lat, pieces)
+    X, Y, has_main, real = (_rows(a, slots) for a in (X, Y, has_main, lat.slot_mask))
+    minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (*box, surf))
     return ((X[:, None] >= minx[None] - pad) & (X[:, None] <= maxx[None] + pad)
             & (Y[:, None] >= miny[None] - pad) & (Y[:, None] <= maxy[None] + pad)
-            & lat.not_corner & surf[None] & has_main[:, None] & real[:, None])
+            & not_corner & surf[None] & has_main[:, None] & real[:, None])
+
+
+def _merged(a, b):
+    """Two static index tables as one ascending tuple (b None: a)."""
+    return a if b is None else tuple(sorted(set(a) | set(b)))
+
+
+def _window(lat, X, Y, VX, VY, box, surf, has_main):
+    """Robot-piece (A) candidates in a window of the pieces' rest columns around the robot:
+    robot point a in window cell c ((Sa, Wc, B)), window point q in robot cell r ((Wq, Ca,
+    B)), the window's slots (Wq, B) and voxels (Wc, B) (-1 none), and the envs whose robot or
+    piece points left what the window covers (overflow). A piece cell at rest column c keeps
+    within WINDOW_SLACK of its columns, so only columns near the robot's x-range can touch it."""
+    T = lat.window
+    col_slots, col_cells = jnp.asarray(T.col_slots), jnp.asarray(T.col_cells)
+    gx0 = int(T.gx0[0])
+    ncv, ncc = col_slots.shape[0], col_cells.shape[0]
+    Kc = min(WINDOW_COLS - 1, ncc)
+    Kv = min(Kc + 1, ncv)
+    slots, cells, _ = _group(lat)
+    real = _rows(lat.slot_mask, slots)
+    Xr = _rows(X, slots)
+    xmin = jnp.min(jnp.where(real, Xr, jnp.inf), axis=0) / C.CELL
+    xmax = jnp.max(jnp.where(real, Xr, -jnp.inf), axis=0) / C.CELL
+    w0 = jnp.clip(jnp.floor(xmin).astype(jnp.int32) - 2 - gx0, 0, ncc - Kc)          # (B,)
+    right = jnp.minimum(jnp.floor(xmax + WINDOW_SLACK).astype(jnp.int32) - gx0, ncc - 1)
+    over = (w0 + Kc <= right) | jnp.isnan(xmin) | jnp.isnan(xmax)
+    # every piece point within WINDOW_SLACK of its rest column
+    ps = np.asarray(lat.piece_slots)
+    col_of = np.zeros(lat.slot_mask.shape[0], np.float64)
+    for v, row in enumerate(np.asarray(T.col_slots)):
+        col_of[row[row >= 0]] = v + gx0
+    dx = jnp.abs(X[ps] / C.CELL - jnp.asarray(col_of[ps])[:, None])
+    over |= ~jnp.all(dx <= WINDOW_SLACK, axis=0)
+    B = X.shape[-1]
+    flat = lambda t: jnp.transpose(t, (0, 2, 1)).reshape(-1, B)        # (K, B, R) -> (K R, B)
+    ws = flat(col_slots[w0[None] + jnp.arange(Kv)[:, None]])                           # (Wq, B)
+    wc = flat(col_cells[w0[None] + jnp.arange(Kc)[:, None]])                           # (Wc, B)
+    sok, cok = ws >= 0, wc >= 0
+    ws, wc = jnp.maximum(ws, 0), jnp.maximum(wc, 0)
+    minx, maxx, miny, maxy = (_take(b, wc) for b in box)
+    c_surf = _take(surf, wc) & cok
+    Xa, Ya, a_main = (_rows(a, slots) for a in (X, Y, has_main))
+    hit_a = ((Xa[:, None] >= minx[None]) & (Xa[:, None] <= maxx[None])
+             & (Ya[:, None] >= miny[None]) & (Ya[:, None] <= maxy[None])
+             & c_surf[None] & (a_main & real)[:, None])
+    Xq, Yq, q_main = _take(X, ws), _take(Y, ws), _take(has_main, ws) & sok
+    rminx, rmaxx, rminy, rmaxy, r_surf = (_rows(a, cells) for a in (*box, surf))
+    hit_q = ((Xq[:, None] >= rminx[None]) & (Xq[:, None] <= rmaxx[None])
+             & (Yq[:, None] >= rminy[None]) & (Yq[:, None] <= rmaxy[None])
+             & r_surf[None] & q_main[:, None])
+    return hit_a, hit_q, ws, wc, over
 
 
 def _lookup(table, i):
@@ -301,7 +363,11 @@ def _self_near(lat, X, Y, H, W):
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
     hit = jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
     ov = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
-    return hit | jnp.any(ov)
+    if lat.piece_slots is None:
+        return hit | jnp.any(ov)
+    # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
+    return jnp.stack([hit | jnp.any(ov),
+                      jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN, True))])
 
 
 def _robot(lat, box):
@@ -367,17 +433,26 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         FY = _scatter_add(FY, s, jnp.where(ok, fr[1], 0.0).reshape(-1, B))
         return FX, FY
 
-    # (A) a point inside a cell of the robot or a free object that it is not a corner of
-    # (evogym resolves a same-object pair in both traversal orders: weight 2; a pair of two
-    # objects once)
-    def self_contacts(F):
-        hit = _self_hits(lat, X, Y, (minx, maxx, miny, maxy), surf, has_main)  # (Sa, Ca, B)
-        n_hit = hit.shape[0] * hit.shape[1]
-        packed = _set_bits(hit.reshape(n_hit, B))
+    # (A) a point inside a cell of the robot, a free object or a piece that it is not a corner
+    # of (evogym resolves a same-object pair in both traversal orders: weight 2; a pair of two
+    # objects once). Candidates come in parts: (flags (n, B), their (slot, cell) records).
+    def self_contacts(F, parts):
+        masks = [m for m, _ in parts]
+        flags = masks[0] if len(masks) == 1 else jnp.concatenate(masks)
+        n_hit = flags.shape[0]
+        packed = _set_bits(flags)
 
         def self_pass(n, F):
             idx, ok = _kth(packed, _chunk(n), n_hit)
-            j, i = _hit_index(lat, idx, H, W)
+            if len(parts) == 1:
+                j, i = parts[0][1](idx)
+            else:
+                off = 0
+                for m, decode in parts:
+                    jk, ik = decode(jnp.clip(idx - off, 0, m.shape[0] - 1))
+                    j, i = (jk, ik) if off == 0 else (jnp.where(idx >= off, jk, j),
+                                                      jnp.where(idx >= off, ik, i))
+                    off += m.shape[0]
             p, vp, q, pc = record_point(j)
             R, RV = record_cell(i)
             ok = ok & _inside(p[0], p[1], R)
@@ -390,33 +465,84 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
         return lax.fori_loop(0, _passes(packed[3]), self_pass, F)
 
-    def dense(F):
-        F = self_contacts(F) if "self" in stages else F
-        return F + (overlap_count(),)
+    box = (minx, maxx, miny, maxy)
 
-    if near is None:
-        FX, FY, self_count = dense((FX, FY))
-    else:
-        # the dense tests run only if some env had a candidate within the margin at the start
-        # of the env step, or a point of the batch has since moved more than half of it (or
-        # is NaN: NaN boxes overlap every box)
-        X0, Y0, any_near = near
+    def group_hits(pieces=False):
+        return _self_hits(lat, X, Y, box, surf, has_main, pieces=pieces).reshape(-1, B)
+
+    def group_records(pieces=False):
+        slots, cells, _ = _group(lat, pieces)
+        nc = _n(cells, H * W)
+        return lambda idx: (_lookup(slots, idx // nc), _lookup(cells, idx % nc))
+
+    def moved_little(slots):
+        X0, Y0 = near[0], near[1]
         d = jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0))
-        still = jnp.all(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True))  # less slack
-        skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
-        FX, FY, self_count = lax.cond(any_near | ~still, dense, skip, (FX, FY))
+        return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
 
-    # (B) and (C): one narrow phase over both kinds' records, (B)'s first
+    if lat.piece_slots is None:
+        def dense(F):
+            F = self_contacts(F, [(group_hits(), group_records())]) if "self" in stages else F
+            return F + (overlap_count(),)
+
+        if near is None:
+            FX, FY, self_count = dense((FX, FY))
+        else:
+            # the dense tests run only if some env had a candidate within the margin at the
+            # start of the env step, or a point of the batch has since moved more than half of
+            # it (or is NaN: NaN boxes overlap every box)
+            skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
+            FX, FY, self_count = lax.cond(near[2] | ~moved_little(None), dense, skip, (FX, FY))
+    else:
+        # the robot's group and the pieces' are gated apart; robot-piece pairs come from the
+        # pieces' window around the robot (`_window`)
+        def robot_group():
+            return group_hits(), overlap_count()
+
+        def piece_group():
+            return group_hits(True)
+
+        if near is None:
+            m0, self_count = robot_group()
+            mp = piece_group()
+        else:
+            n0 = _n(lat.contact_slots, S) * _n(lat.contact_cells, H * W)
+            m0, self_count = lax.cond(near[2][0] | ~moved_little(lat.contact_slots), robot_group,
+                                      lambda: (jnp.zeros((n0, B), bool), jnp.zeros((B,), jnp.int32)))
+            mp = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
+                          lambda: jnp.zeros((len(lat.piece_slots) * len(lat.piece_cells), B), bool))
+        hit_a, hit_q, ws, wc, wide = _window(lat, X, Y, VX, VY, box, surf, has_main)
+        overflow |= wide
+        if "self" in stages:
+            nwc, nca = hit_a.shape[1], hit_q.shape[1]
+            parts = [(m0, group_records()), (mp, group_records(True)),
+                     (hit_a.reshape(-1, B),
+                      lambda idx: (_lookup(lat.contact_slots, idx // nwc), _take(wc, idx % nwc))),
+                     (hit_q.reshape(-1, B),
+                      lambda idx: (_take(ws, idx // nca), _lookup(lat.contact_cells, idx % nca)))]
+            FX, FY = self_contacts((FX, FY), parts)
+
+    FX, FY, wide = _terrain_contacts(lat, (FX, FY), X, Y, has_main, box, surf, H, W, stages,
+                                     record_point, record_cell, scatter_cell)
+    overflow |= wide
+    return FX, FY, self_count, overflow
+
+
+def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_point, record_cell,
+                      scatter_cell):
+    """(B) and (C): one narrow phase over both kinds' records, (B)'s first -> forces F (x, y)
+    plus theirs, and the envs with a cell box too wide for (C) (overflow)."""
+    S, B = X.shape
+    FX, FY = F
+    wide = jnp.zeros((B,), bool)
     on_p, on_v = "terrain_points" in stages, "terrain_vertices" in stages
     if on_p or on_v:
         if on_p:
             mask_p, feat_p = _terrain_point_candidates(lat, X, Y, has_main)
             packed_p = _set_bits(mask_p)
         if on_v:
-            mask_v, feat_v, wide = _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf,
-                                                              H, W)
+            mask_v, feat_v, wide = _terrain_vertex_candidates(lat, *box, surf, H, W)
             packed_v = _set_bits(mask_v)
-            overflow |= wide
         n_pass = _passes(*([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else []))
 
         def terrain_pass(n, F):
@@ -432,24 +558,43 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
             args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
             kp = K_CHUNK if on_p else 0
-            fp, fr = _resolve(*args, p_part=slice(0, kp), ref_part=slice(kp, None))
+            # with pieces, a terrain vertex may be a pinned piece point: its force counts too
+            to_vertex = on_v and lat.window is not None
+            fp, fr = _resolve(*args, p_part=slice(0, None if to_vertex else kp),
+                              ref_part=slice(0 if lat.window is not None else kp, None))
+            if lat.window is not None:
+                if on_p:            # (B)'s terrain cell corners that are pinned piece points
+                    cs, ok = recs[0]["cslots"], recs[0]["ok"]
+                    use = (cs >= 0) & ok[None]
+                    cs = jnp.maximum(cs, 0).reshape(-1, B)
+                    FX = _scatter_add(FX, cs, jnp.where(use, fr[0][:, :kp], 0.0).reshape(-1, B))
+                    FY = _scatter_add(FY, cs, jnp.where(use, fr[1][:, :kp], 0.0).reshape(-1, B))
+                fr = (fr[0][:, kp:], fr[1][:, kp:])
             if on_p:
                 j, ok = recs[0]["j"], recs[0]["ok"]
-                FX = _scatter_add(FX, j, jnp.where(ok, fp[0], 0.0))
-                FY = _scatter_add(FY, j, jnp.where(ok, fp[1], 0.0))
+                FX = _scatter_add(FX, j, jnp.where(ok, fp[0][:kp], 0.0))
+                FY = _scatter_add(FY, j, jnp.where(ok, fp[1][:kp], 0.0))
             if on_v:
                 FX, FY = scatter_cell(FX, FY, recs[-1]["i"], fr, recs[-1]["ok"])
+            if to_vertex:
+                vs, ok = recs[-1]["vslot"], recs[-1]["ok"] & (recs[-1]["vslot"] >= 0)
+                vs = jnp.maximum(vs, 0)
+                FX = _scatter_add(FX, vs, jnp.where(ok, fp[0][kp:], 0.0))
+                FY = _scatter_add(FY, vs, jnp.where(ok, fp[1][kp:], 0.0))
             return FX, FY
 
         FX, FY = lax.fori_loop(0, n_pass, terrain_pass, (FX, FY))
-    return FX, FY, self_count, overflow
+    return FX, FY, wide
 
 
 def _terrain_point_candidates(lat, X, Y, has_main):
     """(B) a point of a contact slot inside a pinned terrain cell: candidate flags (4 Sa, B)
     over the 2 x 2 cells around each point's nearest grid vertex, and their cells' bounds and
     side codes."""
-    X, Y, has_main, real = (_rows(a, lat.contact_slots) for a in (X, Y, has_main, lat.slot_mask))
+    slots = _bc_slots(lat)
+    X, Y, has_main, real = (_rows(a, slots) for a in (X, Y, has_main, lat.slot_mask))
+    if lat.piece_slots is not None:
+        real = real & ~_rows(lat.pinned, slots)      # nothing on a pinned point or the terrain
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -465,28 +610,59 @@ def _terrain_point_candidates(lat, X, Y, has_main):
         x0, x1, y0, y1 = gxs[1 + dj], gxs[2 + dj], gys[1 + di], gys[2 + di]
         inb = ((cc & 1) == 1) & (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
         cands.append(inb & has_main & real)
-        feats.append(jnp.stack([x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]))
+        f = [x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]
+        if lat.window is not None:                # the cell's BL grid vertex (flat)
+            f.append(((vy + di) * (Gw + 1) + vx + dj).astype(x0.dtype))
+        feats.append(jnp.stack(f))
     return jnp.concatenate(cands), jnp.concatenate(feats, axis=1)
+
+
+def _bc_slots(lat):
+    """The (B) test's slots: the (A) groups' together."""
+    return _merged(lat.contact_slots, lat.piece_slots)
+
+
+def _bc_cells(lat):
+    """The (C) test's voxels: the (A) groups' together."""
+    return _merged(lat.contact_cells, lat.piece_cells)
+
+
+def _same_object(lat, owner, obj):
+    """Weight of a terrain contact: 2 where the terrain cell or vertex belongs to the object
+    of the lattice point or cell (an object with pinned and free points: evogym resolves a
+    same-object pair in both orders), 1 elsewhere."""
+    if lat.piece_slots is None:
+        return 1.0
+    return jnp.where((owner != 0) & (owner == obj), 2.0, 1.0)
 
 
 def _terrain_point_records(lat, idx, ok, feats, S, record_point):
     """`_resolve`'s arguments for candidates idx (K, B) of (B) (the terrain's forces are
     dropped), with the point slots `j` and validity."""
-    j = _lookup(lat.contact_slots, idx % _n(lat.contact_slots, S))
-    x0, x1, y0, y1, sides = _take_rows(feats, idx)
+    slots = _bc_slots(lat)
+    j = _lookup(slots, idx % _n(slots, S))
+    x0, x1, y0, y1, sides, *bl = _take_rows(feats, idx)
     p, vp, q, pc = record_point(j)
     R = (jnp.stack([x0, x1, x0, x1]), jnp.stack([y1, y1, y0, y0]))
     zero = jnp.zeros_like(R[0])
-    return dict(p=p, vp=vp, q=q, code=pc, R=R, RV=(zero, zero), sides=sides.astype(jnp.int32),
-                weight=jnp.where(ok, 1.0, 0.0), j=j, ok=ok)
+    sides = sides.astype(jnp.int32)
+    w = _same_object(lat, sides >> 4, _take(lat.slot_obj, j))
+    cslots = None
+    if bl:      # the cell's corners TL TR BL BR where they are pinned piece points (-1: none)
+        v = bl[0].astype(jnp.int32)
+        Vw = lat.terrain.vert.shape[1]
+        cslots = jnp.asarray(lat.window.vert_slot, jnp.int32)[jnp.stack([v + Vw, v + Vw + 1, v,
+                                                                         v + 1])]
+    return dict(p=p, vp=vp, q=q, code=pc, R=R, RV=(zero, zero), sides=sides,
+                weight=jnp.where(ok, w, 0.0), j=j, ok=ok, cslots=cslots)
 
 
 def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
     """(C) a terrain vertex inside a contact cell: candidate flags (4 Ca, B) over the 2 x 2
     grid vertices at the low corner of each surface cell's box, their grid indices and codes,
     and the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
-    minx, maxx, miny, maxy, surf = (_rows(a, lat.contact_cells)
-                                    for a in (minx, maxx, miny, maxy, surf))
+    cells = _bc_cells(lat)
+    minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (minx, maxx, miny, maxy, surf))
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -504,6 +680,11 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
             v = vert_tab[gy * Vw + gx]
             px, py = xs[gx], ys[gy]
             inb = (px >= minx) & (px <= maxx) & (py >= miny) & (py <= maxy)
+            if lat.piece_slots is not None:
+                # a pinned corner of a piece cell is that terrain vertex's point: evogym skips
+                # a cell's own points
+                own = _rows(lat.corner_gv.reshape(4, H * W, -1).swapaxes(0, 1), cells)
+                inb = inb & ~jnp.any(own == (gy * Vw + gx)[:, None], axis=1)
             vmask.append(inb & surf & ((v & 15) != 0))
             vfeat.append(jnp.stack([gx, gy, v]))
     return jnp.concatenate(vmask), jnp.concatenate(vfeat, axis=1), wide
@@ -514,7 +695,8 @@ def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell):
     sides), with the cells `i` and validity."""
     T = lat.terrain
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
-    i = _lookup(lat.contact_cells, idx % _n(lat.contact_cells, H * W))
+    cells = _bc_cells(lat)
+    i = _lookup(cells, idx % _n(cells, H * W))
     gx, gy, vcode = _take_rows(feats, idx)
     R, RV = record_cell(i)
     p = (xs[gx], ys[gy])
@@ -524,8 +706,12 @@ def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell):
     # terrain vertex code -> point code layout: a-end flags to bits 4-7, cells to bits 8-11
     pcode = ((vcode >> 4) & 15) << 4 | (vcode & 15) << 8
     zero = jnp.zeros_like(p[0])
+    w = _same_object(lat, vcode >> 8, _take(lat.cell_obj, i))
+    # the vertex's point where it is a pinned piece point (-1: terrain only, force dropped)
+    vslot = (None if lat.window is None
+             else jnp.asarray(lat.window.vert_slot, jnp.int32)[gy * (T.vert.shape[1]) + gx])
     return dict(p=p, vp=(zero, zero), q=q, code=pcode, R=R, RV=RV, sides=_take(lat.side_code, i),
-                weight=jnp.where(ok, 1.0, 0.0), i=i, ok=ok)
+                weight=jnp.where(ok, w, 0.0), i=i, ok=ok, vslot=vslot)
 
 
 @functools.lru_cache(maxsize=None)
@@ -588,6 +774,9 @@ def _project_edges(lat, X4, Y4, H, W):
                           lat.sel, H, W)
         cy = _to_vertices(_family_to_corners(jnp.where(use, qy * k * C.EDGE_GAIN, 0.0)),
                           lat.sel, H, W)
+        if lat.piece_slots is not None:          # evogym moves no pinned point here
+            keep = lat.pinned.reshape(cx.shape)
+            cx, cy = jnp.where(keep, 0.0, cx), jnp.where(keep, 0.0, cy)
         return XY[0] + cx, XY[1] + cy
 
     # the correction is zero unless a spring of the batch is outside its range (a NaN spring
@@ -691,6 +880,8 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
     z = jnp.zeros_like(X4)
     out = lax.fori_loop(0, 4, stage, (z,) * 8)
     m = lat.slot_mask.reshape(X4.shape)
+    if lat.piece_slots is not None:              # pinned points never move
+        m = m & ~lat.pinned.reshape(X4.shape)
     upd = lambda a, acc: jnp.where(m, a + acc / 6.0, a)
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
 

@@ -92,6 +92,12 @@ class Lattice:
     not_corner: jnp.ndarray      # (Sa, Ca) bool the point of contact slot a is not one of the
     #                              four points of contact cell c
     n_surface: jnp.ndarray       # () int32 robot surface cells (the instability test's bound)
+    pinned: jnp.ndarray          # (S,) bool the slot's point is pinned (a piece's corner on a
+    #                              FIXED voxel): it never moves
+    corner_gv: jnp.ndarray       # (4, H*W) int32 flat terrain vertex of a pinned piece corner,
+    #                              -1 elsewhere
+    not_corner_p: jnp.ndarray    # (Sp, Cp) bool `not_corner` over the pieces' slots and voxels
+    #                              ((1, 1) where the world has no piece)
     terrain: Static = struct.field(pytree_node=False)   # pinned terrain grid (see _terrain)
     gs_cells: tuple = struct.field(pytree_node=False)   # voxels the RIGID pass visits, scan
     #                              order: the robot's capacity and the free objects' RIGID ones
@@ -100,6 +106,11 @@ class Lattice:
     contact_slots: tuple | None = struct.field(pytree_node=False)
     contact_cells: tuple | None = struct.field(pytree_node=False)
     robot_cells: tuple | None = struct.field(pytree_node=False)
+    # the pieces of objects with pinned and free points (`pieces`): their slots and voxels
+    # (None: no piece) and window tables (`_piece_tables`)
+    piece_slots: tuple | None = struct.field(pytree_node=False, default=None)
+    piece_cells: tuple | None = struct.field(pytree_node=False, default=None)
+    window: Static | None = struct.field(pytree_node=False, default=None)
 
 
 def _fail(msg):
@@ -122,14 +133,90 @@ def free_layout(robot_size, shapes):
     return (H, W), cols
 
 
-def combine(meshes, cols):
-    """Meshes (the robot's first) placed at columns `cols` of one lattice -> one Mesh whose
-    indices run over all of them in order (cells in each object's scan order)."""
+def pieces(mesh):
+    """The free part of an object that has pinned points: its cells with a free corner, split
+    into pieces that share no point. Per piece: (Mesh of the piece with local indices and its
+    cells moved to its bounding box, the object's points, the object's edges) in scan order of
+    the first cell. A piece keeps its pinned corners (its springs pull on them; they never
+    move) and the springs of its cells only; the object's other cells are pinned terrain
+    (`pinned_cells`)."""
+    pinned = set(pinned_cells(mesh))
+    cells = [c for i, c in enumerate(mesh.cells) if i not in pinned]
+    parent = list(range(len(cells)))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+    owner = {}
+    for i, c in enumerate(cells):
+        for p in (c.tl, c.tr, c.bl, c.br):
+            if p in owner:
+                parent[root(i)] = root(owner[p])
+            owner.setdefault(p, i)
+    groups = {}
+    for i in range(len(cells)):
+        groups.setdefault(root(i), []).append(cells[i])
+    surf_pos = {id(mesh.cells[i]) for i in mesh.surface}
+    out = []
+    for cs in groups.values():
+        pts = sorted({p for c in cs for p in (c.tl, c.tr, c.bl, c.br)})
+        local = {p: k for k, p in enumerate(pts)}
+        corner_sets = [{c.tl, c.tr, c.bl, c.br} for c in cs]
+        edges = [e for e in range(len(mesh.edge_a))
+                 if any({int(mesh.edge_a[e]), int(mesh.edge_b[e])} <= q for q in corner_sets)]
+        eloc = {e: k for k, e in enumerate(edges)}
+        x0, y0 = min(c.x for c in cs), min(c.y for c in cs)
+        moved = []
+        for c in cs:
+            m = dataclasses.replace(c, x=c.x - x0, y=c.y - y0, flags=list(c.flags))
+            for f in ("tl", "tr", "bl", "br"):
+                setattr(m, f, local[getattr(c, f)])
+            for f in ("et", "eb", "el", "er"):
+                setattr(m, f, eloc[getattr(c, f)])
+            moved.append(m)
+        ea, eb = np.asarray(edges, np.int64), np.asarray(pts)
+        sub = Mesh(w=max(c.x for c in moved) + 1, h=max(c.y for c in moved) + 1,
+                   points=mesh.points[eb], fixed=mesh.fixed[eb],
+                   edge_a=np.asarray([local[int(mesh.edge_a[e])] for e in edges], np.int64),
+                   edge_b=np.asarray([local[int(mesh.edge_b[e])] for e in edges], np.int64),
+                   rest=mesh.rest[ea], stiff=mesh.stiff[ea], on_surface=mesh.on_surface[ea],
+                   cells=moved, surface=[k for k, c in enumerate(cs) if id(c) in surf_pos])
+        out.append((sub, eb, ea))
+    return out
+
+
+def pack(taken, shapes, col0, height):
+    """First-fit places (row, col) for rectangles `shapes` ((h, w) voxels) at columns >= col0
+    and rows < `height`, each one empty voxel away from the others and from `taken` ((row, col,
+    h, w) rectangles), so that no two share a vertex. Columns first, then rows."""
+    taken = list(taken)
+    out = []
+    for h, w in shapes:
+        c = col0
+        while True:
+            r = next((r for r in range(height - h + 1)
+                      if all(r >= r2 + h2 + 1 or r2 >= r + h + 1 or c >= c2 + w2 + 1
+                             or c2 >= c + w + 1 for r2, c2, h2, w2 in taken)), None)
+            if r is not None:
+                break
+            c += 1
+        taken.append((r, c, h, w))
+        out.append((r, c))
+    return out
+
+
+def combine(meshes, cols, rows=None):
+    """Meshes (the robot's first) placed at columns `cols` (and rows `rows`, 0 by default) of
+    one lattice -> one Mesh whose indices run over all of them in order (cells in each
+    object's scan order)."""
+    rows = rows or [0] * len(meshes)
     cells, points, fixed, ea, eb, rest, stiff, on_surface, surface = [], [], [], [], [], [], [], [], []
-    for m, c0 in zip(meshes, cols):
+    for m, c0, r0 in zip(meshes, cols, rows):
         po, eo, co = len(points), len(ea), len(cells)
         for c in m.cells:
-            moved = dataclasses.replace(c, x=c.x + c0, flags=list(c.flags))
+            moved = dataclasses.replace(c, x=c.x + c0, y=c.y + r0, flags=list(c.flags))
             for f in ("tl", "tr", "bl", "br"):
                 setattr(moved, f, getattr(c, f) + po)
             for f in ("et", "eb", "el", "er"):
@@ -150,13 +237,29 @@ def combine(meshes, cols):
                 surface=surface)
 
 
-def body_lattice(robot_mesh, free, robot_size, rp_cap):
-    """Lattice arrays (`Lattice` fields but `terrain`) of a robot and the world's free objects,
-    or (None, reason). `free`: (mesh, first Model point, Model spring of each mesh edge) per
-    free object."""
+WINDOW_COLS = 15    # vertex columns of the pieces' window around the robot (robot-piece contacts)
+WINDOW_SLACK = 0.95  # a piece point may leave its rest column by this much (voxels; overflow beyond)
+
+
+def body_lattice(robot_mesh, free, robot_size, rp_cap, parts=(), vertex=None, terrain=None):
+    """Lattice arrays (`Lattice` fields but `terrain`) of a robot, the world's free objects and
+    the pieces of its objects with pinned and free points, or (None, reason).
+    `free`: (mesh, first Model point, Model spring of each mesh edge) per free object;
+    `parts`: (piece mesh, its Model points, Model spring of each edge, lattice object >= 1) per
+    piece (`pieces`); `vertex`: (gx, gy) world grid vertex per Model point of the pieces, and
+    `terrain` the grid, for the pieces' window tables and their pinned corners."""
     size, cols = free_layout(robot_size, [(m.h, m.w) for m, _, _ in free])
-    meshes = [robot_mesh] + [m for m, _, _ in free]
-    whole = combine(meshes, [0] + cols)
+    rows = [0] * (1 + len(free))
+    if parts:
+        Hr, Wr = robot_size
+        height = max([size[0]] + [m.h for m, *_ in parts])
+        taken = [(0, 0, Hr, Wr)] + [(0, c, m.h, m.w) for (m, _, _), c in zip(free, cols)]
+        at = pack(taken, [(m.h, m.w) for m, *_ in parts], size[1] + 1, height)
+        size = (height, max([size[1]] + [c + m.w for (m, *_), (_, c) in zip(parts, at)]))
+        cols = cols + [c for _, c in at]
+        rows = rows + [r for r, _ in at]
+    meshes = [robot_mesh] + [m for m, _, _ in free] + [m for m, *_ in parts]
+    whole = combine(meshes, [0] + cols, rows)
     arrays, why = mesh_lattice(whole, size)
     if arrays is None:
         return None, why
@@ -164,9 +267,11 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     n_r = len(robot_mesh.points)
     block_point = list(range(rp_cap))
     block_of, edge_of = list(range(n_r)), list(range(len(robot_mesh.edge_a)))
-    for m, p0, springs in free:
+    entries = [(m, np.arange(p0, p0 + len(m.points)), springs) for m, p0, springs in free]
+    entries += [(m, np.asarray(pts), springs) for m, pts, springs, _ in parts]
+    for m, pts, springs in entries:
         block_of += list(range(len(block_point), len(block_point) + len(m.points)))
-        block_point += list(range(p0, p0 + len(m.points)))
+        block_point += [int(q) for q in pts]
         edge_of += list(springs)
     block_of, edge_of = np.asarray(block_of), np.asarray(edge_of)
     own = arrays.pop("_slot_of")
@@ -175,29 +280,50 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     slot_of_point[block_of] = own
     block_mask = np.zeros(M, bool)
     block_mask[block_of] = True
-    obj_of = np.concatenate([np.full(len(m.points), k) for k, m in enumerate(meshes)])
-    slot_obj = np.zeros(arrays["slot_mask"].shape[0], np.int64)
+    objs = list(range(1 + len(free))) + [o for *_, o in parts]
+    obj_of = np.concatenate([np.full(len(m.points), k) for k, m in zip(objs, meshes)])
+    S = arrays["slot_mask"].shape[0]
+    slot_obj = np.zeros(S, np.int64)
     slot_obj[own] = obj_of
+    pinned = np.zeros(S, bool)
+    pinned[own] = whole.fixed
     H, W = size
     cell_obj = np.full(H * W, -1, np.int64)
-    k_of_cell = np.concatenate([np.full(len(m.cells), k) for k, m in enumerate(meshes)])
+    k_of_cell = np.concatenate([np.full(len(m.cells), k) for k, m in zip(objs, meshes)])
     for c, k in zip(whole.cells, k_of_cell):
         cell_obj[c.y * W + c.x] = k
     # the slots and voxels a body of this world can use (the robot's capacity, the free
-    # objects' own): the (A) test runs on these only, the instability test on the robot's
+    # objects' own): the (A) test runs on these only, the instability test on the robot's;
+    # the pieces' go to a test of their own, and to the (B) and (C) tests
     Hr, Wr = robot_size
     robot_cells = tuple(r * W + c for r in range(Hr) for c in range(Wr))
     V = (H + 1) * (W + 1)
+    n_free_pts = n_r + sum(len(m.points) for m, _, _ in free)
+    n_free_cells = len(robot_mesh.cells) + sum(len(m.cells) for m, _, _ in free)
     slots = sorted({s * V + r * (W + 1) + c for s in (0, 1) for r in range(Hr + 1)
-                    for c in range(Wr + 1)} | {int(s) for s in own[n_r:]})
-    cells = sorted(set(robot_cells) | {c.y * W + c.x for c in whole.cells[len(robot_mesh.cells):]})
+                    for c in range(Wr + 1)} | {int(s) for s in own[n_r:n_free_pts]})
+    cells = sorted(set(robot_cells) | {c.y * W + c.x
+                                       for c in whole.cells[len(robot_mesh.cells):n_free_cells]})
+    p_slots = tuple(sorted(int(s) for s in own[n_free_pts:]))
+    p_cells = tuple(sorted(c.y * W + c.x for c in whole.cells[n_free_cells:]))
     full = len(slots) == 2 * V and len(cells) == H * W
-    arrays["not_corner"] = jnp.asarray(np.asarray(arrays["not_corner"])[np.ix_(slots, cells)])
+    nc = np.asarray(arrays["not_corner"])
+    arrays["not_corner"] = jnp.asarray(nc[np.ix_(slots, cells)])
+    # (1, 1) where there is no piece: a batched (0, 0) array could not be folded
+    arrays["not_corner_p"] = jnp.asarray(nc[np.ix_(p_slots, p_cells)] if p_slots
+                                         else np.zeros((1, 1), bool))
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     mask = np.asarray(arrays["spring_mask"])
+    window, corner_gv = None, np.full((4, H * W), -1, np.int64)
+    if parts:
+        window, corner_gv = _piece_tables(whole, own, n_free_pts, n_free_cells, block_point,
+                                          len(block_point) - sum(len(m.points) for m, *_ in parts),
+                                          vertex, terrain, W, H * W)
     arrays.update(
         contact_slots=None if full else tuple(slots), contact_cells=None if full else tuple(cells),
         robot_cells=None if len(robot_cells) == H * W else robot_cells,
+        piece_slots=p_slots or None, piece_cells=p_cells or None, window=window,
+        pinned=jnp.asarray(pinned), corner_gv=i32(corner_gv),
         point_of_slot=i32(np.where(np.asarray(arrays["slot_mask"]),
                                    block_of[np.asarray(arrays["point_of_slot"])], 0)),
         spring_edge=i32(np.where(mask, edge_of[np.asarray(arrays["spring_edge"])], 0)),
@@ -209,10 +335,48 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap):
     return arrays, None
 
 
+def _piece_tables(whole, own, n_pts0, n_cells0, block_point, b0, vertex, terrain, W, HW):
+    """The pieces' window tables (a `Static`: per rest vertex column the slots of its piece
+    points, per rest cell column the lattice voxels of its piece cells, -1 where none; the
+    first column `gx0`; per flat terrain vertex the slot of the pinned piece point there, -1
+    where none: evogym's contact forces on it act within RK4's stages) and, per lattice voxel corner, the flat terrain vertex of a pinned
+    piece corner (-1 elsewhere: kind (C) skips a terrain vertex that is the cell's own point)."""
+    ox, oy = terrain.origin
+    Vw = terrain.vert.shape[1]
+    pts = range(n_pts0, len(whole.points))
+    gv = {int(own[k]): vertex[block_point[b0 + k - n_pts0]] for k in pts}
+    gxs = sorted({v[0] for v in gv.values()})
+    gys = sorted({v[1] for v in gv.values()})
+    gx0, ncol = gxs[0], gxs[-1] - gxs[0] + 1
+    col_slots = np.full((ncol, len(gys)), -1, np.int64)
+    for s_, (vx, vy) in gv.items():
+        col_slots[vx - gx0, gys.index(vy)] = s_
+    # a cell's world column is its BL corner's
+    cell_rows = sorted({gv[int(own[c.bl])][1] for c in whole.cells[n_cells0:]})
+    col_cells = np.full((max(ncol - 1, 1), len(cell_rows)), -1, np.int64)
+    corner_gv = np.full((4, HW), -1, np.int64)
+    vert_slot = np.full(terrain.vert.size, -1, np.int64)
+    for s_, (vx, vy) in gv.items():
+        if whole.fixed[np.flatnonzero(own == s_)[0]]:
+            vert_slot[(vy - oy) * Vw + (vx - ox)] = s_
+    for c in whole.cells[n_cells0:]:
+        vx, vy = gv[int(own[c.bl])]
+        col_cells[vx - gx0, cell_rows.index(vy)] = c.y * W + c.x
+        for k, p in enumerate((c.tl, c.tr, c.bl, c.br)):
+            if whole.fixed[p]:
+                qx, qy = gv[int(own[p])]
+                corner_gv[k, c.y * W + c.x] = (qy - oy) * Vw + (qx - ox)
+    return Static(col_slots=col_slots, col_cells=col_cells, gx0=np.array([gx0]),
+                  vert_slot=vert_slot), corner_gv
+
+
 def whole(lat: Lattice) -> Lattice:
     """`lat` with its contact tests over the whole lattice (every slot and voxel), as before
     `contact_slots`, `contact_cells` and `robot_cells` existed: the same forces, for A/B
-    timing (`benchmarks/path_ab.py --versus whole`). Batched or not."""
+    timing (`benchmarks/path_ab.py --versus whole`). Batched or not; not for a world with
+    pieces (their own test group would then count twice)."""
+    if lat.piece_slots is not None:
+        raise ValueError("whole(): the world has pieces (an object with pinned and free points)")
     cs = lat.corner_slot                                       # (..., 4, HW)
     S = lat.slot_mask.shape[-1]
     hit = cs[..., :, None, :] == jnp.arange(S, dtype=cs.dtype)[:, None]   # (..., 4, S, HW)
@@ -341,8 +505,30 @@ def mesh_lattice(mesh, robot_size):
                 _slot_of=slot_of), None
 
 
-def terrain_grid(objs, meshes):
-    """Static grid of the pinned terrain surface cells, or (None, reason).
+def pinned_cells(mesh):
+    """Positions in `mesh.cells` of the cells whose four corners are pinned (all of a terrain
+    object's; the FIXED part of an object that also has free points)."""
+    f = mesh.fixed
+    return [i for i, c in enumerate(mesh.cells) if f[c.tl] and f[c.tr] and f[c.bl] and f[c.br]]
+
+
+def vertex_of_points(obj, mesh):
+    """World grid vertex (gx, gy) of each point of an object's mesh."""
+    h = obj.structure.shape[0]
+    out = {}
+    for c in mesh.cells:
+        gx, gy = obj.pos[0] + c.x, obj.pos[1] + (h - 1 - c.y)
+        for p, v in ((c.tl, (gx, gy + 1)), (c.tr, (gx + 1, gy + 1)), (c.bl, (gx, gy)),
+                     (c.br, (gx + 1, gy))):
+            out.setdefault(p, v)
+    return out
+
+
+def terrain_grid(objs, meshes, owners=None):
+    """Static grid of the pinned terrain surface cells, or (None, reason). The cells of an
+    object with free points take part only where all four corners are pinned; `owners[k]` is
+    then the lattice object (>= 1) that holds the rest of object k (0: none), kept in the cell
+    and vertex codes for the same-object weight.
 
     Cells are addressed by the world grid coordinates (gx, gy) of their bottom-left corner,
     shifted by (ox, oy) so that every index used at run time is inside the tables:
@@ -350,22 +536,26 @@ def terrain_grid(objs, meshes):
       cell (Gh, Gw) int: bit 0 a surface cell, bits 1-4 its sides top right bottom left are
       surface edges;
       vert (Gh + 1, Gw + 1) int: bits 0-3 the surface cells TL, TR, BL, BR of the vertex,
-      bits 4-7 the vertex's point is the a end of its side edge in direction d.
+      bits 4-7 the vertex's point is the a end of its side edge in direction d;
+      bits 5- of cell and 8- of vert: the owner (see `owners`).
     """
-    cells, pts = [], {}
-    for o, m in zip(objs, meshes):
-        if not m.fixed.all():
-            return _fail(f"object {o.name!r} has free points")
+    owners = owners or [0] * len(objs)
+    cells, pts, who = [], {}, {}
+    for o, m, own in zip(objs, meshes, owners):
         h = o.structure.shape[0]
         surf = set(m.surface)
-        for ci, c in enumerate(m.cells):
+        for ci in pinned_cells(m):
+            c = m.cells[ci]
             gx, gy = o.pos[0] + c.x, o.pos[1] + (h - 1 - c.y)
             for p, (vx, vy) in ((c.tl, (gx, gy + 1)), (c.tr, (gx + 1, gy + 1)),
                                 (c.bl, (gx, gy)), (c.br, (gx + 1, gy))):
                 pts.setdefault((vx, vy), set()).add(tuple(m.points[p]))
+                who.setdefault((vx, vy), set()).add((o.name, own))
             if ci in surf:
                 sides = (c.et, c.er, c.eb, c.el)
-                cells.append((gx, gy, [bool(m.on_surface[e]) for e in sides], c, m))
+                cells.append((gx, gy, [bool(m.on_surface[e]) for e in sides], c, m, own))
+    if any(len(w) > 1 and any(own for _, own in w) for w in who.values()):
+        return _fail("a point of an object with free points meets another object's")
     if not cells:
         return _fail("no terrain")
     gxs = [v[0] for v in pts]
@@ -386,11 +576,13 @@ def terrain_grid(objs, meshes):
         ys[vy - oy] = py
     cell = np.zeros((Gh, Gw), np.int64)
     vert = np.zeros((Gh + 1, Gw + 1), np.int64)
-    for gx, gy, sides, c, m in cells:
+    for (vx, vy), w in who.items():
+        vert[vy - oy, vx - ox] |= max(own for _, own in w) << 8
+    for gx, gy, sides, c, m, own in cells:
         i, j = gy - oy, gx - ox
         if cell[i, j]:
             return _fail("two terrain surface cells at one grid cell")
-        cell[i, j] = 1 | sum(int(s) << (1 + k) for k, s in enumerate(sides))
+        cell[i, j] = 1 | sum(int(s) << (1 + k) for k, s in enumerate(sides)) | own << 5
         # the cell is TL, TR, BL, BR of its vertices BR, BL, TR, TL
         for a_, (vi, vj) in enumerate(((i, j + 1), (i, j), (i + 1, j + 1), (i + 1, j))):
             vert[vi, vj] |= 1 << a_

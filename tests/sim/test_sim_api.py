@@ -45,7 +45,8 @@ def test_on_lattice_and_compiler_options_follow_the_world():
         assert sim.compiler_options("fast", model) == sim.compiler_options("fast", world)
         kinds.add(on)
     assert kinds == {True, False}
-    assert sim.on_lattice("Walker-v0") and not sim.on_lattice("BridgeWalker-v0")
+    assert sim.on_lattice("Walker-v0") and sim.on_lattice("BridgeWalker-v0")
+    assert not sim.on_lattice("Traverser-v0")
     assert sim.on_lattice(sim.load_world("Walker-v0"))
 
 
@@ -70,12 +71,20 @@ def test_contact_tests_cover_every_slot_and_voxel_a_body_uses():
             slots, cells = every(lat.contact_slots, S), every(lat.contact_cells, HW)
             robot = every(lat.robot_cells, HW)
             assert np.all(np.diff(slots) > 0) and np.all(np.diff(cells) > 0)
-            assert set(np.flatnonzero(np.asarray(lat.slot_mask))) <= set(slots), world
+            # the pieces of an object with pinned and free points (BridgeWalker-v0's deck)
+            # have a test group of their own, apart from the robot's
+            p_slots, p_cells = (np.asarray(t or (), int) for t in (lat.piece_slots, lat.piece_cells))
+            assert not set(p_slots) & set(slots) and not set(p_cells) & set(cells), world
+            assert lat.not_corner_p.shape == ((len(p_slots), len(p_cells)) if len(p_slots) else (1, 1))
+            real = set(np.flatnonzero(np.asarray(lat.slot_mask)))
+            assert real <= set(slots) | set(p_slots), world
+            assert set(np.flatnonzero(np.asarray(lat.pinned))) <= set(p_slots), world
             surf = np.asarray(lat.surface).reshape(-1)
-            assert set(np.flatnonzero(surf)) <= set(cells), world
+            assert set(np.flatnonzero(surf)) <= set(cells) | set(p_cells), world
             assert set(np.flatnonzero(surf & (np.asarray(lat.cell_obj) == 0))) <= set(robot), world
             assert lat.not_corner.shape == (len(slots), len(cells))
-            statics.add((lat.contact_slots, lat.contact_cells, lat.robot_cells))
+            statics.add((lat.contact_slots, lat.contact_cells, lat.robot_cells, lat.piece_slots,
+                         lat.piece_cells, lat.window))
             if len(slots) < S and len(cells) < HW and len(robot) < HW:
                 strict.add(world)
         assert len(statics) == 1, world
