@@ -499,28 +499,30 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         def robot_group():
             return group_hits(), overlap_count()
 
-        def piece_group():
-            return group_hits(True)
+        def piece_group(F):     # its own record loop: its flags are many and seldom set
+            return self_contacts(F, [(group_hits(True), group_records(True))])
 
         if near is None:
             m0, self_count = robot_group()
-            mp = piece_group()
         else:
             n0 = _n(lat.contact_slots, S) * _n(lat.contact_cells, H * W)
             m0, self_count = lax.cond(near[2][0] | ~moved_little(lat.contact_slots), robot_group,
                                       lambda: (jnp.zeros((n0, B), bool), jnp.zeros((B,), jnp.int32)))
-            mp = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
-                          lambda: jnp.zeros((len(lat.piece_slots) * len(lat.piece_cells), B), bool))
         hit_a, hit_q, ws, wc, wide = _window(lat, X, Y, VX, VY, box, surf, has_main)
         overflow |= wide
         if "self" in stages:
             nwc, nca = hit_a.shape[1], hit_q.shape[1]
-            parts = [(m0, group_records()), (mp, group_records(True)),
+            parts = [(m0, group_records()),
                      (hit_a.reshape(-1, B),
                       lambda idx: (_lookup(lat.contact_slots, idx // nwc), _take(wc, idx % nwc))),
                      (hit_q.reshape(-1, B),
                       lambda idx: (_take(ws, idx // nca), _lookup(lat.contact_cells, idx % nca)))]
             FX, FY = self_contacts((FX, FY), parts)
+            if near is None:
+                FX, FY = piece_group((FX, FY))
+            else:
+                FX, FY = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
+                                  lambda F: F, (FX, FY))
 
     FX, FY, wide = _terrain_contacts(lat, (FX, FY), X, Y, has_main, box, surf, H, W, stages,
                                      record_point, record_cell, scatter_cell)
@@ -817,11 +819,17 @@ def _project_rigid(lat, X4, Y4, H, W):
     It visits `lat.gs_cells` only (objects share no point, so their order does not matter),
     a wave of voxels that share no vertex at a time (`_gs_waves`): the same operations on the
     same values as the voxel-by-voxel loop, in far fewer (vectorised) steps."""
-    cx, cy = _corners(X4, lat.sel, H, W), _corners(Y4, lat.sel, H, W)
+    # the check, over the columns the pass visits only (the robot's, a RIGID package's)
+    cols = sorted({v % W for v in lat.gs_cells})
+    c0, c1 = cols[0], cols[-1] + 1
+    Wg = c1 - c0
+    sel_g = lat.sel[:, :, c0:c1]
+    cx, cy = (_corners(A[:, :, c0:c1 + 1], sel_g, H, Wg) for A in (X4, Y4))
     bad = False
     for s, (a, b) in enumerate(SIDES):
         qx, qy = cx[a] - cx[b], cy[a] - cy[b]
-        bad = bad | (lat.rigid & _rigid_violated(jnp.sqrt(qx * qx + qy * qy), lat.gs_rest[s]))
+        bad = bad | (lat.rigid[:, c0:c1] & _rigid_violated(jnp.sqrt(qx * qx + qy * qy),
+                                                           lat.gs_rest[s][:, c0:c1]))
     B = X4.shape[-1]
     S = 2 * (H + 1) * (W + 1)
 
