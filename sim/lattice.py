@@ -277,7 +277,7 @@ def _merged(a, b):
     return a if b is None else tuple(sorted(set(a) | set(b)))
 
 
-def _window(lat, X, Y, VX, VY, box, surf, has_main):
+def _window(lat, X, Y, box, surf, has_main):
     """Robot-piece (A) candidates in a window of the pieces' rest columns around the robot:
     robot point a in window cell c ((Sa, Wc, B)), window point q in robot cell r ((Wq, Ca,
     B)), the window's slots (Wq, B) and voxels (Wc, B) (-1 none), and the envs whose robot or
@@ -508,7 +508,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             n0 = _n(lat.contact_slots, S) * _n(lat.contact_cells, H * W)
             m0, self_count = lax.cond(near[2][0] | ~moved_little(lat.contact_slots), robot_group,
                                       lambda: (jnp.zeros((n0, B), bool), jnp.zeros((B,), jnp.int32)))
-        hit_a, hit_q, ws, wc, wide = _window(lat, X, Y, VX, VY, box, surf, has_main)
+        hit_a, hit_q, ws, wc, wide = _window(lat, X, Y, box, surf, has_main)
         overflow |= wide
         if "self" in stages:
             nwc, nca = hit_a.shape[1], hit_q.shape[1]

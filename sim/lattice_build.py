@@ -336,11 +336,14 @@ def body_lattice(robot_mesh, free, robot_size, rp_cap, parts=(), vertex=None, te
 
 
 def _piece_tables(whole, own, n_pts0, n_cells0, block_point, b0, vertex, terrain, W, HW):
-    """The pieces' window tables (a `Static`: per rest vertex column the slots of its piece
-    points, per rest cell column the lattice voxels of its piece cells, -1 where none; the
-    first column `gx0`; per flat terrain vertex the slot of the pinned piece point there, -1
-    where none: evogym's contact forces on it act within RK4's stages) and, per lattice voxel corner, the flat terrain vertex of a pinned
-    piece corner (-1 elsewhere: kind (C) skips a terrain vertex that is the cell's own point)."""
+    """The pieces' tables, as (`Static`, corner_gv):
+      col_slots (columns, rows): per rest vertex column the slots of its piece points (-1 none);
+      col_cells (columns - 1, rows): per rest cell column the lattice voxels of its piece cells;
+      gx0: the first column's world grid x;
+      vert_slot (terrain vertices,): the slot of the pinned piece point at a terrain vertex (-1
+      none): evogym's contact forces on it act within RK4's stages;
+      corner_gv (4, H*W): per lattice voxel corner, the flat terrain vertex of a pinned piece
+      corner (-1 elsewhere): kind (C) skips a terrain vertex that is the cell's own point."""
     ox, oy = terrain.origin
     Vw = terrain.vert.shape[1]
     pts = range(n_pts0, len(whole.points))
@@ -356,9 +359,10 @@ def _piece_tables(whole, own, n_pts0, n_cells0, block_point, b0, vertex, terrain
     col_cells = np.full((max(ncol - 1, 1), len(cell_rows)), -1, np.int64)
     corner_gv = np.full((4, HW), -1, np.int64)
     vert_slot = np.full(terrain.vert.size, -1, np.int64)
-    for s_, (vx, vy) in gv.items():
-        if whole.fixed[np.flatnonzero(own == s_)[0]]:
-            vert_slot[(vy - oy) * Vw + (vx - ox)] = s_
+    for k in pts:
+        if whole.fixed[k]:
+            vx, vy = gv[int(own[k])]
+            vert_slot[(vy - oy) * Vw + (vx - ox)] = int(own[k])
     for c in whole.cells[n_cells0:]:
         vx, vy = gv[int(own[c.bl])]
         col_cells[vx - gx0, cell_rows.index(vy)] = c.y * W + c.x
