@@ -298,11 +298,7 @@ def _window(lat, X, Y, box, surf, has_main):
     right = jnp.minimum(jnp.floor(xmax + WINDOW_SLACK).astype(jnp.int32) - gx0, ncc - 1)
     over = (w0 + Kc <= right) | jnp.isnan(xmin) | jnp.isnan(xmax)
     # every piece point within WINDOW_SLACK of its rest column
-    ps = np.asarray(lat.piece_slots)
-    col_of = np.zeros(lat.slot_mask.shape[0], np.float64)
-    for v, row in enumerate(np.asarray(T.col_slots)):
-        col_of[row[row >= 0]] = v + gx0
-    dx = jnp.abs(X[ps] / C.CELL - jnp.asarray(col_of[ps])[:, None])
+    dx = jnp.abs(_rows(X, lat.piece_slots) / C.CELL - jnp.asarray(T.piece_col)[:, None])
     over |= ~jnp.all(dx <= WINDOW_SLACK, axis=0)
     B = X.shape[-1]
     flat = lambda t: jnp.transpose(t, (0, 2, 1)).reshape(-1, B)        # (K, B, R) -> (K R, B)
@@ -334,12 +330,6 @@ def _n(table, n):
     return n if table is None else len(table)
 
 
-def _hit_index(lat, idx, H, W):
-    """Flat (A) candidate indices of `_self_hits` -> (slot, cell) on the lattice."""
-    nc = _n(lat.contact_cells, H * W)
-    return _lookup(lat.contact_slots, idx // nc), _lookup(lat.contact_cells, idx % nc)
-
-
 def _cell_corners(lat, A, H, W):
     """Slot values A (S, B) -> the four corners of every robot cell, (4 TL TR BL BR, HW, B)."""
     B = A.shape[-1]
@@ -363,7 +353,7 @@ def _self_near(lat, X, Y, H, W):
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
     hit = jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
     ov = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
-    if lat.piece_slots is None:
+    if lat.window is None:
         return hit | jnp.any(ov)
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
     return jnp.stack([hit | jnp.any(ov),
@@ -480,7 +470,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         d = jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0))
         return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
 
-    if lat.piece_slots is None:
+    if lat.window is None:
         def dense(F):
             F = self_contacts(F, [(group_hits(), group_records())]) if "self" in stages else F
             return F + (overlap_count(),)
@@ -595,7 +585,7 @@ def _terrain_point_candidates(lat, X, Y, has_main):
     side codes."""
     slots = _bc_slots(lat)
     X, Y, has_main, real = (_rows(a, slots) for a in (X, Y, has_main, lat.slot_mask))
-    if lat.piece_slots is not None:
+    if lat.window is not None:
         real = real & ~_rows(lat.pinned, slots)      # nothing on a pinned point or the terrain
     T = lat.terrain
     ox, oy = T.origin
@@ -633,7 +623,7 @@ def _same_object(lat, owner, obj):
     """Weight of a terrain contact: 2 where the terrain cell or vertex belongs to the object
     of the lattice point or cell (an object with pinned and free points: evogym resolves a
     same-object pair in both orders), 1 elsewhere."""
-    if lat.piece_slots is None:
+    if lat.window is None:
         return 1.0
     return jnp.where((owner != 0) & (owner == obj), 2.0, 1.0)
 
@@ -675,6 +665,10 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
     uy0 = jnp.clip(jnp.ceil(miny / C.CELL - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
     span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
     wide = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
+    # a pinned corner of a piece cell is that terrain vertex's point: evogym skips a cell's
+    # own points
+    own = (None if lat.window is None
+           else _rows(lat.corner_gv.reshape(4, H * W, -1).swapaxes(0, 1), cells))   # (Cc, 4, B)
     vmask, vfeat = [], []
     for di in (0, 1):
         for dj in (0, 1):
@@ -682,10 +676,7 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
             v = vert_tab[gy * Vw + gx]
             px, py = xs[gx], ys[gy]
             inb = (px >= minx) & (px <= maxx) & (py >= miny) & (py <= maxy)
-            if lat.piece_slots is not None:
-                # a pinned corner of a piece cell is that terrain vertex's point: evogym skips
-                # a cell's own points
-                own = _rows(lat.corner_gv.reshape(4, H * W, -1).swapaxes(0, 1), cells)
+            if own is not None:
                 inb = inb & ~jnp.any(own == (gy * Vw + gx)[:, None], axis=1)
             vmask.append(inb & surf & ((v & 15) != 0))
             vfeat.append(jnp.stack([gx, gy, v]))
@@ -776,7 +767,7 @@ def _project_edges(lat, X4, Y4, H, W):
                           lat.sel, H, W)
         cy = _to_vertices(_family_to_corners(jnp.where(use, qy * k * C.EDGE_GAIN, 0.0)),
                           lat.sel, H, W)
-        if lat.piece_slots is not None:          # evogym moves no pinned point here
+        if lat.window is not None:               # evogym moves no pinned point here
             keep = lat.pinned.reshape(cx.shape)
             cx, cy = jnp.where(keep, 0.0, cx), jnp.where(keep, 0.0, cy)
         return XY[0] + cx, XY[1] + cy
@@ -888,7 +879,7 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
     z = jnp.zeros_like(X4)
     out = lax.fori_loop(0, 4, stage, (z,) * 8)
     m = lat.slot_mask.reshape(X4.shape)
-    if lat.piece_slots is not None:              # pinned points never move
+    if lat.window is not None:                   # pinned points never move
         m = m & ~lat.pinned.reshape(X4.shape)
     upd = lambda a, acc: jnp.where(m, a + acc / 6.0, a)
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])

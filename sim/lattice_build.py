@@ -107,7 +107,7 @@ class Lattice:
     contact_cells: tuple | None = struct.field(pytree_node=False)
     robot_cells: tuple | None = struct.field(pytree_node=False)
     # the pieces of objects with pinned and free points (`pieces`): their slots and voxels
-    # (None: no piece) and window tables (`_piece_tables`)
+    # (None: no piece) and window tables (`_piece_tables`; None exactly when there is no piece)
     piece_slots: tuple | None = struct.field(pytree_node=False, default=None)
     piece_cells: tuple | None = struct.field(pytree_node=False, default=None)
     window: Static | None = struct.field(pytree_node=False, default=None)
@@ -339,7 +339,8 @@ def _piece_tables(whole, own, n_pts0, n_cells0, block_point, b0, vertex, terrain
     """The pieces' tables, as (`Static`, corner_gv):
       col_slots (columns, rows): per rest vertex column the slots of its piece points (-1 none);
       col_cells (columns - 1, rows): per rest cell column the lattice voxels of its piece cells;
-      gx0: the first column's world grid x;
+      gx0: the first column's world grid x; piece_col: each piece slot's rest column (world
+      grid x, in `piece_slots` order);
       vert_slot (terrain vertices,): the slot of the pinned piece point at a terrain vertex (-1
       none): evogym's contact forces on it act within RK4's stages;
       corner_gv (4, H*W): per lattice voxel corner, the flat terrain vertex of a pinned piece
@@ -370,8 +371,9 @@ def _piece_tables(whole, own, n_pts0, n_cells0, block_point, b0, vertex, terrain
             if whole.fixed[p]:
                 qx, qy = gv[int(own[p])]
                 corner_gv[k, c.y * W + c.x] = (qy - oy) * Vw + (qx - ox)
+    piece_col = [gv[s_][0] for s_ in sorted(gv)]          # in `piece_slots` order
     return Static(col_slots=col_slots, col_cells=col_cells, gx0=np.array([gx0]),
-                  vert_slot=vert_slot), corner_gv
+                  vert_slot=vert_slot, piece_col=np.asarray(piece_col, np.float64)), corner_gv
 
 
 def whole(lat: Lattice) -> Lattice:

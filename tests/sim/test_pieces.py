@@ -76,8 +76,9 @@ def test_bridge_lattice_pins_the_deck_points_on_the_pillars():
     # terrain cells owned by the deck's lattice object (same-object weight 2)
     moving = set(np.flatnonzero(pad.point_mask & ~pad.fixed)) - set(range(m.robot_point_capacity))
     assert moving <= set(model_of_slot[ps].tolist())
-    owners = np.asarray(lat.terrain.cell) >> 5
-    assert set(owners[np.asarray(lat.terrain.cell) & 1 == 1].tolist()) == {1}
+    cell = np.asarray(lat.terrain.cell)
+    owners = cell[(cell & 1) == 1] >> 5
+    assert len(owners) > 0 and set(owners.tolist()) == {1}
     assert set(np.asarray(lat.slot_obj)[ps].tolist()) == {1}
 
 
