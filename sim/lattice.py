@@ -804,12 +804,24 @@ def _gs_waves(cells, H, W):
     return tuple(out)
 
 
-def _project_rigid(lat, X4, Y4, H, W):
+def _rigid_tables(lat, H, W):
+    """Per wave of the RIGID pass (`_gs_waves`): its voxels' corner slot choice (4, n, B),
+    RIGID flag (n, B) and side rest lengths (4, n, B). They hold for the whole env step, so
+    `_run` gathers them once, outside the substep loop."""
+    return tuple((lat.sel[:, r, c], lat.rigid[r, c], lat.gs_rest[:, r, c])
+                 for r, c, _, _ in _gs_waves(lat.gs_cells, H, W))
+
+
+def _project_rigid(lat, X4, Y4, H, W, tables=None):
     """evogym's Gauss-Seidel pass over RIGID voxels in scan order (top, right, bottom, left),
     run only when some RIGID side of the batch is outside +-3 % (otherwise it changes nothing).
     It visits `lat.gs_cells` only (objects share no point, so their order does not matter),
     a wave of voxels that share no vertex at a time (`_gs_waves`): the same operations on the
-    same values as the voxel-by-voxel loop, in far fewer (vectorised) steps."""
+    same values as the voxel-by-voxel loop, in far fewer (vectorised) steps. Written so that
+    XLA's CPU backend makes few kernels of it (about 160 for a 5 x 5 capacity, 549 before):
+    x and y in one array, each side's three quotients in one division, each side's update one
+    single-output operation, and the wave tables (`tables`, from `_rigid_tables`) gathered
+    once per env step."""
     # the check, over the columns the pass visits only (the robot's, a RIGID package's)
     cols = sorted({v % W for v in lat.gs_cells})
     c0, c1 = cols[0], cols[-1] + 1
@@ -825,32 +837,33 @@ def _project_rigid(lat, X4, Y4, H, W):
     S = 2 * (H + 1) * (W + 1)
 
     def run(XY):
-        X, Y = (A.reshape(S, B) for A in XY)
-        for r, c, s0, s1 in _gs_waves(lat.gs_cells, H, W):
+        # x and y as one (2, S, B) array: one gather and one scatter per wave
+        P = jnp.stack([A.reshape(S, B) for A in XY])
+        waves = _gs_waves(lat.gs_cells, H, W)
+        end = np.arange(4)[:, None, None, None]                          # corner of pts
+        for (r, c, s0, s1), (sel, rig, L) in zip(waves, tables or _rigid_tables(lat, H, W)):
             n = len(r)
-            sel = lat.sel[:, r, c]                                        # (4, n, B)
-            rig = lat.rigid[r, c]                                         # (n, B)
-            L = lat.gs_rest[:, r, c]                                      # (4, n, B)
             rows = np.concatenate([s0.reshape(-1), s1.reshape(-1)])       # (8 n,)
-            old = [A[rows].reshape(2, 4, n, B) for A in (X, Y)]
-            # the corners as (x, y) pairs, (2, n, B) each: fewer, larger operations
-            pts = [jnp.where(sel[k], jnp.stack([old[0][1, k], old[1][1, k]]),
-                             jnp.stack([old[0][0, k], old[1][0, k]])) for k in range(4)]
+            old = P[:, rows].reshape(2, 2, 4, n, B)                       # (xy, slot, corner, ..)
+            # the corners (4, xy, n, B) as one array; each side's update writes all of it
+            # (where its ends are), so every step is one single-output operation
+            pts = jnp.where(sel[:, None], jnp.moveaxis(old[:, 1], 1, 0),
+                            jnp.moveaxis(old[:, 0], 1, 0))
             for s, (a, b) in enumerate(SIDES):
                 q = pts[a] - pts[b]
                 d = jnp.sqrt(q[0] * q[0] + q[1] * q[1])
-                rr = d / L[s]
-                over = (d - L[s] * C.RIGID_HI) / (d * 2)
-                under = (d - L[s] * C.RIGID_LO) / (d * 2)
+                # the three quotients as one operation (XLA keeps each divide with a
+                # broadcasting consumer in a kernel of its own)
+                rr, over, under = (jnp.stack([d, d - L[s] * C.RIGID_HI, d - L[s] * C.RIGID_LO])
+                                   / jnp.stack([L[s], d * 2, d * 2]))
                 use_o, use_u = ~(rr < C.RIGID_HI) & rig, ~(rr > C.RIGID_LO) & rig
                 k = (jnp.where(use_o, q * over, 0.0) + jnp.where(use_u, q * under, 0.0)) * C.RIGID_GAIN
-                pts[a], pts[b] = pts[a] - k, pts[b] + k
-            p = jnp.stack(pts, axis=1)                                    # (2 xy, 4, n, B)
-            new = [jnp.concatenate([jnp.where(sel, o[0], p[i]).reshape(4 * n, B),
-                                    jnp.where(sel, p[i], o[1]).reshape(4 * n, B)])
-                   for i, o in enumerate(old)]
-            X, Y = X.at[rows].set(new[0]), Y.at[rows].set(new[1])
-        return X.reshape(X4.shape), Y.reshape(Y4.shape)
+                pts = jnp.where(end == a, pts - k[None], jnp.where(end == b, pts + k[None], pts))
+            p = jnp.moveaxis(pts, 0, 1)                                   # (xy, 4, n, B)
+            new = jnp.concatenate([jnp.where(sel[None], old[:, 0], p),
+                                   jnp.where(sel[None], p, old[:, 1])], axis=1)  # (xy, 8, n, B)
+            P = P.at[:, rows].set(new.reshape(2, 8 * n, B))
+        return P[0].reshape(X4.shape), P[1].reshape(Y4.shape)
 
     return lax.cond(jnp.any(bad), run, lambda XY: XY, (X4, Y4))
 
@@ -885,7 +898,7 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
 
 
-def _substep(lat, carry, goals, H, W, stages=STAGES, near=None):
+def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=None):
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     S, B = X.shape
     shape4 = (2, H + 1, W + 1, B)
@@ -901,7 +914,7 @@ def _substep(lat, carry, goals, H, W, stages=STAGES, near=None):
     if "edges" in stages:
         PX, PY = _project_edges(lat, PX, PY, H, W)
     if "rigid" in stages:
-        PX, PY = _project_rigid(lat, PX, PY, H, W)
+        PX, PY = _project_rigid(lat, PX, PY, H, W, rigid_tables)
     PX, PY = jnp.where(m, PX, NX), jnp.where(m, PY, NY)
     flat = lambda a: a.reshape(S, B)
     PX, PY, NVX, NVY = flat(PX), flat(PY), flat(NVX), flat(NVY)
@@ -923,7 +936,8 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     VTX, VTY = to_lat(VT[:, 0]), to_lat(VT[:, 1])
     carry = (X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
     near = (X, Y, _self_near(lat, X, Y, H, W))
-    body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near), None)
+    tables = _rigid_tables(lat, H, W)
+    body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables), None)
     carry, _ = lax.scan(body, carry, None, length=n_sub)
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     back = lambda A, old: jnp.where(lat.block_mask, _take(A, lat.slot_of_point), old)
