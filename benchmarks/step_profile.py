@@ -11,7 +11,7 @@ Worlds on the earlier fast path (Traverser-v0, Catcher-v0, ...) are profiled as 
 For a batch of different bodies (jaxvox's sampler, seeded) in a warmed-up state, times the
 vmapped, jitted 30-substep scan of `sim` fast mode on one device as it is, and with the
 contacts, the RIGID Gauss-Seidel pass, the edge-length (Jacobi) pass, or all three replaced by
-nothing. Differences to the full step estimate each stage's share (stages interact a little:
+nothing; the variants are timed in turn, round after round, and each row is a median. Differences to the full step estimate each stage's share (stages interact a little:
 e.g. without contacts fewer RIGID edges are violated). Also counts, per body, the RIGID edges
 violated at the warmed-up state (the Gauss-Seidel loop runs once per violated edge of the
 worst body in the batch). Writes benchmarks/results/step_profile-<task>-<stamp>.json.
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="Walker-v0", choices=sorted(ROBOT_POS))
     p.add_argument("--batch-sizes", default="16,64,256")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=7, help="rounds over the variants")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--note", default="")
     a = p.parse_args(argv)
@@ -138,18 +138,22 @@ def main(argv=None) -> int:
         act = jax.vmap(lambda m, s: D._rigid_terms(m, D._local(m, s.pos[m.mov_idx]),
                                                   jnp.arange(m.gs_edge.shape[0]))[0])(batch, st)
         row = {"violated_rigid_edges_per_body": np.asarray(act.sum(-1)).tolist()}
-        compile_s = {}
+        compiled = {}
         for name, f in steps.items():
             t = time.perf_counter()
-            f = f.lower(batch, st, goals).compile()
-            compile_s[name] = time.perf_counter() - t
-            jax.block_until_ready(f(batch, st, goals))
-            t = time.perf_counter()
-            for _ in range(a.repeats):
+            compiled[name] = f.lower(batch, st, goals).compile()
+            jax.block_until_ready(compiled[name](batch, st, goals))
+            row[name] = {"compile_s": time.perf_counter() - t}
+        # the variants in turn, round after round (this machine's speed drifts): medians
+        times = {name: [] for name in compiled}
+        for _ in range(a.repeats):
+            for name, f in compiled.items():
+                t = time.perf_counter()
                 jax.block_until_ready(f(batch, st, goals))
-            dt = (time.perf_counter() - t) / a.repeats
-            row[name] = {"ms_per_env_step": dt * 1e3, "env_steps_per_s": B / dt,
-                         "compile_s": compile_s[name]}
+                times[name].append(time.perf_counter() - t)
+        for name in compiled:
+            dt = float(np.median(times[name]))
+            row[name].update(ms_per_env_step=dt * 1e3, env_steps_per_s=B / dt)
             print(f"{a.task} B={B:<5} {name:17s} {dt * 1e3:9.1f} ms per batched env step  "
                   f"{B / dt:9.1f} env steps/s", flush=True)
         full = row["full"]["ms_per_env_step"]

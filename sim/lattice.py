@@ -748,7 +748,11 @@ def _slope(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
         ft = jnp.tanh((VX4 * Ng) * C.MU_D)
         return fx + (-10 * C.MU_D) * (Ng * jnp.where(below, ft, 0.0)), fy + Ng
 
-    return lax.cond(jnp.any(Y4 < 0), ground, lambda a, b: (a, b), fx, fy)
+    # over real points only: the padding slots fall under gravity inside RK4's stages (their
+    # update is dropped), which made the test pass in every substep; on a real point above
+    # the ground the branch adds exactly zero, so skipping it changes no bit
+    real = lat.slot_mask.reshape(Y4.shape)
+    return lax.cond(jnp.any((Y4 < 0) & real), ground, lambda a, b: (a, b), fx, fy)
 
 
 def _project_edges(lat, X4, Y4, H, W):
