@@ -26,6 +26,9 @@ from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 WINDOW_COLS, WINDOW_SLACK = lattice_build.WINDOW_COLS, lattice_build.WINDOW_SLACK
 SELF_MARGIN = 0.3 * C.CELL     # (A) candidates are looked for once per env step within this
 #                                margin (a point moves about 0.006 m in an env step when walking)
+NEAR_PAIRS = 24     # (A) pairs of the robot's group kept per env from the env step's start
+#                     (Walker-v0, 64 sampled bodies, 30 random steps: pairs within SELF_MARGIN
+#                     0-19 per env, mean 1.4, 99th percentile 10; more in an env: dense test)
 K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
 #                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
 #                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each;
@@ -346,18 +349,31 @@ def _self_near(lat, X, Y, H, W):
     """At the start of an env step: could any env of the batch have an (A) candidate or an
     overlapping pair of the instability test within SELF_MARGIN? If not, and no point moves
     more than half the margin, no substep of the step can have one (a box grows by at most the
-    half margin, the point moves at most as much)."""
+    half margin, the point moves at most as much). Also the robot group's pairs within the margin (`_near_list`), for the substeps to test
+    only those, and whether any pair of the instability test is within it."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
-    hit = jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN))
-    ov = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
+    flags = _self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN).reshape(-1, B)
+    hit = jnp.any(flags)
+    ov = jnp.any(_overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN))
+    listed = _near_list(flags) + (ov,)
     if lat.window is None:
-        return hit | jnp.any(ov)
+        return hit | ov, listed
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
-    return jnp.stack([hit | jnp.any(ov),
-                      jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN, True))])
+    return jnp.stack([hit | ov,
+                      jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN, True))]), listed
+
+
+def _near_list(flags):
+    """Candidate flags (n, B) -> the flat indices of the first NEAR_PAIRS set rows of each
+    column, ascending ((K, B), the last row where none), which of them exist, and whether
+    every column's set rows fit."""
+    packed = _set_bits(flags)
+    k = jnp.arange(NEAR_PAIRS, dtype=jnp.int32)[:, None]
+    idx, ok = _kth(packed, k, flags.shape[0])
+    return idx, ok, jnp.all(packed[3] <= NEAR_PAIRS)
 
 
 def _robot(lat, box):
@@ -382,7 +398,8 @@ def _overlaps(box, pair, pad=0.0):
 
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
-    `near`: (X, Y at the env step's start, `_self_near` then), to skip the dense (A) test."""
+    `near`: (X, Y at the env step's start, then `_self_near`'s gate and pair list), to skip
+    or shorten the dense (A) test."""
     S, B = X.shape
     Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
     minx, maxx, miny, maxy = _boxes(Cx, Cy)                                          # (HW, B)
@@ -475,14 +492,32 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             F = self_contacts(F, [(group_hits(), group_records())]) if "self" in stages else F
             return F + (overlap_count(),)
 
+        def listed(F):
+            # the pairs within the margin at the env step's start (`_near_list`), ascending:
+            # the dense test's flags are false elsewhere, so the records come in its order
+            idx, ok, _, ov_any = near[3]
+            slots, cells, _ = _group(lat)
+            nc = _n(cells, H * W)
+            j, i = _lookup(slots, idx // nc), _lookup(cells, idx % nc)            # (K, B)
+            x, y = _take(X, j), _take(Y, j)
+            flags = (ok & (x >= _take(minx, i)) & (x <= _take(maxx, i))
+                     & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
+            if "self" in stages:
+                F = self_contacts(F, [(flags, lambda r: (_take(j, r), _take(i, r)))])
+            none = lambda: jnp.zeros((B,), jnp.int32)
+            return F + (lax.cond(ov_any, overlap_count, none),)
+
         if near is None:
             FX, FY, self_count = dense((FX, FY))
         else:
-            # the dense tests run only if some env had a candidate within the margin at the
-            # start of the env step, or a point of the batch has since moved more than half of
-            # it (or is NaN: NaN boxes overlap every box)
+            # the dense tests run only if a point of the batch has moved more than half the
+            # margin since the env step's start (or is NaN: NaN boxes overlap every box), or
+            # if an env's pairs within the margin outnumber NEAR_PAIRS; if no env had a pair
+            # within it, nothing runs; otherwise the listed pairs are tested
             skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
-            FX, FY, self_count = lax.cond(near[2] | ~moved_little(None), dense, skip, (FX, FY))
+            branch = jnp.where(~moved_little(None) | (near[2] & ~near[3][2]), 2,
+                               jnp.where(near[2], 1, 0))
+            FX, FY, self_count = lax.switch(branch, [skip, listed, dense], (FX, FY))
     else:
         # the robot's group and the pieces' are gated apart; robot-piece pairs come from the
         # pieces' window around the robot (`_window`)
@@ -939,7 +974,7 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(V[:, 0]), to_lat(V[:, 1])
     VTX, VTY = to_lat(VT[:, 0]), to_lat(VT[:, 1])
     carry = (X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
-    near = (X, Y, _self_near(lat, X, Y, H, W))
+    near = (X, Y) + _self_near(lat, X, Y, H, W)
     tables = _rigid_tables(lat, H, W)
     body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables), None)
     carry, _ = lax.scan(body, carry, None, length=n_sub)
