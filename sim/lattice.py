@@ -29,6 +29,8 @@ SELF_MARGIN = 0.3 * C.CELL     # (A) candidates are looked for once per env step
 NEAR_PAIRS = 24     # (A) pairs of the robot's group kept per env from the env step's start
 #                     (Walker-v0, 64 sampled bodies, 30 random steps: pairs within SELF_MARGIN
 #                     0-19 per env, mean 1.4, 99th percentile 10; more in an env: dense test)
+NEAR_BOXES = 16     # box pairs of the instability test kept per env the same way (Walker-v0, as
+#                     above: 0-10 pairs within SELF_MARGIN per env, mean 0.37, 99th pct. 6)
 K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
 #                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
 #                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each;
@@ -357,8 +359,9 @@ def _self_near(lat, X, Y, H, W):
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
     flags = _self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN).reshape(-1, B)
     hit = jnp.any(flags)
-    ov = jnp.any(_overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN))
-    listed = _near_list(flags) + (ov,)
+    ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
+    ov = jnp.any(ovf)
+    listed = _near_list(flags) + _near_list(ovf.reshape(-1, B), NEAR_BOXES)
     if lat.window is None:
         return hit | ov, listed
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
@@ -366,14 +369,14 @@ def _self_near(lat, X, Y, H, W):
                       jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN, True))]), listed
 
 
-def _near_list(flags):
-    """Candidate flags (n, B) -> the flat indices of the first NEAR_PAIRS set rows of each
-    column, ascending ((K, B), the last row where none), which of them exist, and whether
-    every column's set rows fit."""
+def _near_list(flags, K=NEAR_PAIRS):
+    """Candidate flags (n, B) -> the flat indices of the first K set rows of each column,
+    ascending ((K, B), the last row where none), which of them exist, and whether every
+    column's set rows fit."""
     packed = _set_bits(flags)
-    k = jnp.arange(NEAR_PAIRS, dtype=jnp.int32)[:, None]
+    k = jnp.arange(K, dtype=jnp.int32)[:, None]
     idx, ok = _kth(packed, k, flags.shape[0])
-    return idx, ok, jnp.all(packed[3] <= NEAR_PAIRS)
+    return idx, ok, jnp.all(packed[3] <= K)
 
 
 def _robot(lat, box):
@@ -495,7 +498,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         def listed(F):
             # the pairs within the margin at the env step's start (`_near_list`), ascending:
             # the dense test's flags are false elsewhere, so the records come in its order
-            idx, ok, _, ov_any = near[3]
+            idx, ok, _, ov_idx, ov_ok, ov_fits = near[3]
             slots, cells, _ = _group(lat)
             nc = _n(cells, H * W)
             j, i = _lookup(slots, idx // nc), _lookup(cells, idx % nc)            # (K, B)
@@ -504,8 +507,17 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
                      & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
             if "self" in stages:
                 F = self_contacts(F, [(flags, lambda r: (_take(j, r), _take(i, r)))])
-            none = lambda: jnp.zeros((B,), jnp.int32)
-            return F + (lax.cond(ov_any, overlap_count, none),)
+            def listed_count():
+                # the listed box pairs (flat over the robot capacity's voxels): only they can
+                # overlap in this step; no NaN here (a NaN point runs the dense tests)
+                Cr = _n(lat.robot_cells, H * W)
+                a, b = ov_idx // Cr, ov_idx % Cr
+                bx0, bx1, by0, by1 = _robot(lat, (minx, maxx, miny, maxy))
+                ov = (ov_ok & (_take(bx0, a) <= _take(bx1, b)) & (_take(bx1, a) >= _take(bx0, b))
+                      & (_take(by0, a) <= _take(by1, b)) & (_take(by1, a) >= _take(by0, b)))
+                return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
+
+            return F + (lax.cond(ov_fits, listed_count, overlap_count),)
 
         if near is None:
             FX, FY, self_count = dense((FX, FY))
