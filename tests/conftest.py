@@ -48,7 +48,8 @@ def evogym():
 
 
 # --------------------------------------------------------------------------- worker crashes
-# Three times (two full local runs, and CI at stop 23) an xdist worker died of a segmentation
+# Four times (three full local runs, the last on 2026-12-17 in test_fast_mode_matches_evogym
+# [Carrier-v0], and CI at stop 23) an xdist worker died of a segmentation
 # fault inside XLA's native code while JAX compiled a program and serialized it for the
 # persistent cache (`compilation_cache.put_executable_and_time`), in a different test each
 # time; each of those tests passes when run again. The cause is not found yet. xdist reports
