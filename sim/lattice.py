@@ -351,8 +351,9 @@ def _self_near(lat, X, Y, H, W):
     """At the start of an env step: could any env of the batch have an (A) candidate or an
     overlapping pair of the instability test within SELF_MARGIN? If not, and no point moves
     more than half the margin, no substep of the step can have one (a box grows by at most the
-    half margin, the point moves at most as much). Also the robot group's pairs within the margin (`_near_list`), for the substeps to test
-    only those, and whether any pair of the instability test is within it."""
+    half margin, the point moves at most as much). Without pieces, also the lists of the robot
+    group's pairs and of the instability test's box pairs within the margin (`_near_list`),
+    for the substeps to test only those."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
@@ -361,12 +362,11 @@ def _self_near(lat, X, Y, H, W):
     hit = jnp.any(flags)
     ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
     ov = jnp.any(ovf)
-    listed = _near_list(flags) + _near_list(ovf.reshape(-1, B), NEAR_BOXES)
     if lat.window is None:
-        return hit | ov, listed
+        return hit | ov, _near_list(flags) + _near_list(ovf.reshape(-1, B), NEAR_BOXES)
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
-    return jnp.stack([hit | ov,
-                      jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN, True))]), listed
+    return jnp.stack([hit | ov, jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN,
+                                                   True))]), None
 
 
 def _near_list(flags, K=NEAR_PAIRS):
@@ -507,6 +507,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
                      & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
             if "self" in stages:
                 F = self_contacts(F, [(flags, lambda r: (_take(j, r), _take(i, r)))])
+
             def listed_count():
                 # the listed box pairs (flat over the robot capacity's voxels): only they can
                 # overlap in this step; no NaN here (a NaN point runs the dense tests)
