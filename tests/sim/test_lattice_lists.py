@@ -1,0 +1,63 @@
+"""Fast mode's pair lists (sim/lattice.py, docs/engine.md): the (A) pairs and the instability
+test's box pairs within the margin at an env step's start stand in for the dense tests in its
+substeps. Within the step they must give the dense tests' forces and count, to the bit."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import sim
+from jaxvox.codesign.structure import sample_body
+from jaxvox.envs.tasks import TASKS
+from sim import lattice as L
+
+TASK, N_BODIES, N_STEPS = "Walker-v0", 8, 36
+
+
+def _listed_and_dense(model, state):
+    """From one env's state: (A) forces and the instability count through the lists (built at
+    this very state, so every point is within the margin's half) and through the dense tests,
+    and how many pairs were listed."""
+    lat = jax.tree.map(lambda a: a[..., None], model.lattice)
+    H, W = lat.sel.shape[1:3]
+    idx = model.lattice.block_point
+
+    def to_lat(A):
+        return jnp.where(lat.slot_mask, jnp.take_along_axis(A[idx][:, None], lat.point_of_slot, 0),
+                         0.0)
+
+    X, Y = to_lat(state.pos[:, 0]), to_lat(state.pos[:, 1])
+    VX, VY = to_lat(state.vel_true[:, 0]), to_lat(state.vel_true[:, 1])
+    near = (X, Y) + L._self_near(lat, X, Y, H, W)
+    listed = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near)
+    dense = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, None)
+    n_listed = jnp.sum(near[3][1]) + jnp.sum(near[3][4])
+    return listed[:3], dense[:3], n_listed
+
+
+def test_pair_lists_equal_the_dense_tests():
+    """Sampled bodies under extreme actions (0.6 / 1.6 at random), so that boxes come close and
+    the instability count is nonzero in some states; every third step's state is compared."""
+    rng = np.random.default_rng(11)
+    models = [sim.build(TASK, sample_body(rng), TASKS[TASK].robot_pos) for _ in range(N_BODIES)]
+    assert models[0].lattice is not None and models[0].lattice.window is None
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
+    state = jax.vmap(sim.init)(batch)
+    step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", TASK))
+    check = jax.jit(jax.vmap(_listed_and_dense), compiler_options=sim.EXACT_COMPILER_OPTIONS)
+    acts = jnp.where(jax.random.bernoulli(jax.random.key(4), 0.5,
+                                          (N_STEPS, N_BODIES, batch.action_capacity)), 0.6, 1.6)
+    counted = listed = 0
+    for t in range(N_STEPS):
+        state, _ = step(batch, state, acts[t])
+        if t % 3:
+            continue
+        (fx, fy, count), (dfx, dfy, dcount), n = check(batch, state)
+        np.testing.assert_array_equal(np.asarray(count), np.asarray(dcount), err_msg=f"step {t}")
+        np.testing.assert_array_equal(np.asarray(fx), np.asarray(dfx), err_msg=f"step {t}")
+        np.testing.assert_array_equal(np.asarray(fy), np.asarray(dfy), err_msg=f"step {t}")
+        counted += int(np.sum(np.asarray(dcount) > 0))
+        listed += int(np.sum(np.asarray(n) > 0))
+    # the comparison is not empty: pairs were listed and some counts were nonzero
+    assert listed > 0 and counted > 0, (listed, counted)
