@@ -351,9 +351,9 @@ def _self_near(lat, X, Y, H, W):
     """At the start of an env step: could any env of the batch have an (A) candidate or an
     overlapping pair of the instability test within SELF_MARGIN? If not, and no point moves
     more than half the margin, no substep of the step can have one (a box grows by at most the
-    half margin, the point moves at most as much). Without pieces, also the lists of the robot
-    group's pairs and of the instability test's box pairs within the margin (`_near_list`),
-    for the substeps to test only those."""
+    half margin, the point moves at most as much). Also the lists of the robot group's pairs
+    and of the instability test's box pairs within the margin (`_near_list`), for the
+    substeps to test only those."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
@@ -362,11 +362,12 @@ def _self_near(lat, X, Y, H, W):
     hit = jnp.any(flags)
     ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
     ov = jnp.any(ovf)
+    lists = _near_list(flags) + _near_list(ovf.reshape(-1, B), NEAR_BOXES)
     if lat.window is None:
-        return hit | ov, _near_list(flags) + _near_list(ovf.reshape(-1, B), NEAR_BOXES)
+        return hit | ov, lists
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
     return jnp.stack([hit | ov, jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN,
-                                                   True))]), None
+                                                   True))]), lists
 
 
 def _near_list(flags, K=NEAR_PAIRS):
@@ -490,35 +491,39 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         d = jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0))
         return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
 
+    def listed_part():
+        """(A) flags (K, B) of the listed pairs (`_near_list`) and their records. The pairs
+        are ascending and the dense test's flags are false elsewhere within the env step, so
+        the records come in the dense test's order."""
+        idx, ok = near[3][0], near[3][1]
+        slots, cells, _ = _group(lat)
+        nc = _n(cells, H * W)
+        j, i = _lookup(slots, idx // nc), _lookup(cells, idx % nc)                # (K, B)
+        x, y = _take(X, j), _take(Y, j)
+        flags = (ok & (x >= _take(minx, i)) & (x <= _take(maxx, i))
+                 & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
+        return flags, lambda r: (_take(j, r), _take(i, r))
+
+    def listed_count():
+        """The instability count over the listed box pairs (flat over the robot capacity's
+        voxels): only they can overlap within the env step. No NaN here (a NaN point runs
+        the dense tests)."""
+        ov_idx, ov_ok = near[3][3], near[3][4]
+        Cr = _n(lat.robot_cells, H * W)
+        a, b = ov_idx // Cr, ov_idx % Cr
+        bx0, bx1, by0, by1 = _robot(lat, (minx, maxx, miny, maxy))
+        ov = (ov_ok & (_take(bx0, a) <= _take(bx1, b)) & (_take(bx1, a) >= _take(bx0, b))
+              & (_take(by0, a) <= _take(by1, b)) & (_take(by1, a) >= _take(by0, b)))
+        return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
+
     if lat.window is None:
         def dense(F):
             F = self_contacts(F, [(group_hits(), group_records())]) if "self" in stages else F
             return F + (overlap_count(),)
 
         def listed(F):
-            # the pairs within the margin at the env step's start (`_near_list`), ascending:
-            # the dense test's flags are false elsewhere, so the records come in its order
-            idx, ok, _, ov_idx, ov_ok, ov_fits = near[3]
-            slots, cells, _ = _group(lat)
-            nc = _n(cells, H * W)
-            j, i = _lookup(slots, idx // nc), _lookup(cells, idx % nc)            # (K, B)
-            x, y = _take(X, j), _take(Y, j)
-            flags = (ok & (x >= _take(minx, i)) & (x <= _take(maxx, i))
-                     & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
-            if "self" in stages:
-                F = self_contacts(F, [(flags, lambda r: (_take(j, r), _take(i, r)))])
-
-            def listed_count():
-                # the listed box pairs (flat over the robot capacity's voxels): only they can
-                # overlap in this step; no NaN here (a NaN point runs the dense tests)
-                Cr = _n(lat.robot_cells, H * W)
-                a, b = ov_idx // Cr, ov_idx % Cr
-                bx0, bx1, by0, by1 = _robot(lat, (minx, maxx, miny, maxy))
-                ov = (ov_ok & (_take(bx0, a) <= _take(bx1, b)) & (_take(bx1, a) >= _take(bx0, b))
-                      & (_take(by0, a) <= _take(by1, b)) & (_take(by1, a) >= _take(by0, b)))
-                return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
-
-            return F + (lax.cond(ov_fits, listed_count, overlap_count),)
+            F = self_contacts(F, [listed_part()]) if "self" in stages else F
+            return F + (lax.cond(near[3][5], listed_count, overlap_count),)
 
         if near is None:
             FX, FY, self_count = dense((FX, FY))
@@ -533,29 +538,44 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             FX, FY, self_count = lax.switch(branch, [skip, listed, dense], (FX, FY))
     else:
         # the robot's group and the pieces' are gated apart; robot-piece pairs come from the
-        # pieces' window around the robot (`_window`)
+        # pieces' window around the robot (`_window`), after the robot group's records
         def robot_group():
             return group_hits(), overlap_count()
 
         def piece_group(F):     # its own record loop: its flags are many and seldom set
             return self_contacts(F, [(group_hits(True), group_records(True))])
 
-        if near is None:
-            m0, self_count = robot_group()
-        else:
-            n0 = _n(lat.contact_slots, S) * _n(lat.contact_cells, H * W)
-            m0, self_count = lax.cond(near[2][0] | ~moved_little(lat.contact_slots), robot_group,
-                                      lambda: (jnp.zeros((n0, B), bool), jnp.zeros((B,), jnp.int32)))
         hit_a, hit_q, ws, wc, wide = _window(lat, X, Y, box, surf, has_main)
         overflow |= wide
+        nwc, nca = hit_a.shape[1], hit_q.shape[1]
+        wparts = [(hit_a.reshape(-1, B),
+                   lambda idx: (_lookup(lat.contact_slots, idx // nwc), _take(wc, idx % nwc))),
+                  (hit_q.reshape(-1, B),
+                   lambda idx: (_take(ws, idx // nca), _lookup(lat.contact_cells, idx % nca)))]
+
+        def with_robot(F, m0, count):
+            F = self_contacts(F, [(m0, group_records())] + wparts) if "self" in stages else F
+            return F + (count,)
+
+        if near is None:
+            FX, FY, self_count = with_robot((FX, FY), *robot_group())
+        else:
+            n0 = _n(lat.contact_slots, S) * _n(lat.contact_cells, H * W)
+            moved = moved_little(lat.contact_slots)
+
+            def dense(F):
+                m0, count = lax.cond(near[2][0] | ~moved, robot_group,
+                                     lambda: (jnp.zeros((n0, B), bool), jnp.zeros((B,), jnp.int32)))
+                return with_robot(F, m0, count)
+
+            def listed(F):      # the robot group's listed pairs, then the window's
+                part = listed_part()
+                F = self_contacts(F, [part] + wparts) if "self" in stages else F
+                return F + (listed_count(),)
+
+            FX, FY, self_count = lax.cond(moved & near[3][2] & near[3][5], listed, dense,
+                                          (FX, FY))
         if "self" in stages:
-            nwc, nca = hit_a.shape[1], hit_q.shape[1]
-            parts = [(m0, group_records()),
-                     (hit_a.reshape(-1, B),
-                      lambda idx: (_lookup(lat.contact_slots, idx // nwc), _take(wc, idx % nwc))),
-                     (hit_q.reshape(-1, B),
-                      lambda idx: (_take(ws, idx // nca), _lookup(lat.contact_cells, idx % nca)))]
-            FX, FY = self_contacts((FX, FY), parts)
             if near is None:
                 FX, FY = piece_group((FX, FY))
             else:

@@ -6,13 +6,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import sim
 from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import lattice as L
 
-TASK, N_BODIES, N_STEPS = "Walker-v0", 8, 36
+N_BODIES, N_STEPS = 8, 36
 
 
 def _listed_and_dense(model, state):
@@ -36,12 +37,16 @@ def _listed_and_dense(model, state):
     return listed[:3], dense[:3], n_listed
 
 
-def test_pair_lists_equal_the_dense_tests():
+@pytest.mark.parametrize("task", ["Walker-v0", "BridgeWalker-v0"])
+def test_pair_lists_equal_the_dense_tests(task):
     """Sampled bodies under extreme actions (0.6 / 1.6 at random), so that boxes come close and
-    the instability count is nonzero in some states; every third step's state is compared."""
+    the instability count is nonzero in some states; every third step's state is compared. On
+    BridgeWalker-v0 the robot group's listed records come before the deck window's."""
+    TASK = task
     rng = np.random.default_rng(11)
     models = [sim.build(TASK, sample_body(rng), TASKS[TASK].robot_pos) for _ in range(N_BODIES)]
-    assert models[0].lattice is not None and models[0].lattice.window is None
+    assert models[0].lattice is not None
+    assert (models[0].lattice.window is not None) == (task == "BridgeWalker-v0")
     batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
     state = jax.vmap(sim.init)(batch)
     step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", TASK))
