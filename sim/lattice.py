@@ -400,29 +400,67 @@ def _overlaps(box, pair, pad=0.0):
             & (miny[:, None] - pad <= maxy[None]) & (maxy[:, None] + pad >= miny[None]) & pair)
 
 
+def _overlap_count(lat, box, surf, H, W):
+    """Robot self-overlap count (evogym's instability test) from the cell boxes (HW, B) each:
+    non-neighbour surface cell pairs, dense over the robot capacity's (Cr, Cr) pairs with a
+    static mask (cheaper than gathering them)."""
+    pair = _pair_mask(lat, surf, H, W)
+    box = _robot(lat, box)
+    ov = _overlaps(box, pair)
+    nan = functools.reduce(jnp.logical_or, [jnp.isnan(b) for b in box])              # (Cr, B)
+    nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)  # NaN: overlap all
+    return 2 * (jnp.sum(ov, axis=(0, 1)) + nan_ov).astype(jnp.int32)
+
+
+def _moved_little(lat, near, X, Y, slots):
+    """No real point of the slots `slots` (a static table; None: all) has moved more than
+    half the self-contact margin since the env step's start (false where NaN)."""
+    d = jnp.maximum(jnp.abs(X - near[0]), jnp.abs(Y - near[1]))
+    return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
+
+
+def _listed_part(lat, lists, X, Y, box, H, W):
+    """(A) flags (K, B) of the listed pairs (`_near_list`) and their records. The pairs are
+    ascending and the dense test's flags are false elsewhere within the env step, so the
+    records come in the dense test's order."""
+    idx, ok = lists[0], lists[1]
+    minx, maxx, miny, maxy = box
+    slots, cells, _ = _group(lat)
+    nc = _n(cells, H * W)
+    j, i = _lookup(slots, idx // nc), _lookup(cells, idx % nc)                    # (K, B)
+    x, y = _take(X, j), _take(Y, j)
+    flags = (ok & (x >= _take(minx, i)) & (x <= _take(maxx, i))
+             & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
+    return flags, lambda r: (_take(j, r), _take(i, r))
+
+
+def _listed_count(lat, lists, box, H, W):
+    """The instability count over the listed box pairs (flat over the robot capacity's
+    voxels): only they can overlap within the env step. No NaN here (a NaN point runs the
+    dense tests)."""
+    ov_idx, ov_ok = lists[3], lists[4]
+    Cr = _n(lat.robot_cells, H * W)
+    a, b = ov_idx // Cr, ov_idx % Cr
+    bx0, bx1, by0, by1 = _robot(lat, box)
+    ov = (ov_ok & (_take(bx0, a) <= _take(bx1, b)) & (_take(bx1, a) >= _take(bx0, b))
+          & (_take(by0, a) <= _take(by1, b)) & (_take(by1, a) >= _take(by0, b)))
+    return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
+
+
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
     `near`: (X, Y at the env step's start, then `_self_near`'s gate and pair list), to skip
     or shorten the dense (A) test."""
     S, B = X.shape
     Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
-    minx, maxx, miny, maxy = _boxes(Cx, Cy)                                          # (HW, B)
+    box = minx, maxx, miny, maxy = _boxes(Cx, Cy)                                    # (HW, B)
     surf = lat.surface.reshape(H * W, B)
     code = lat.point_code
     has_main = (code >> 8) != 0                                                       # (S, B)
     FX, FY = jnp.zeros_like(X), jnp.zeros_like(Y)
     overflow = jnp.zeros((B,), bool)
 
-    def overlap_count():
-        """Robot self-overlap count (evogym's instability test): non-neighbour surface cell
-        pairs, dense over the robot capacity's (Cr, Cr) pairs with a static mask (cheaper than
-        gathering them)."""
-        pair = _pair_mask(lat, surf, H, W)
-        box = _robot(lat, (minx, maxx, miny, maxy))
-        ov = _overlaps(box, pair)
-        nan = functools.reduce(jnp.logical_or, [jnp.isnan(b) for b in box])          # (Cr, B)
-        nan_ov = stability.nan_pairs(nan[:, None], nan[None], pair).sum(axis=0)  # NaN: overlap all
-        return 2 * (jnp.sum(ov, axis=(0, 1)) + nan_ov).astype(jnp.int32)
+    overlap_count = lambda: _overlap_count(lat, box, surf, H, W)
 
     def record_point(j):
         """Gathered data of robot point slots j (K, B): position, vel_true, far ends, code."""
@@ -476,45 +514,18 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
         return lax.fori_loop(0, _passes(packed[3]), self_pass, F)
 
-    box = (minx, maxx, miny, maxy)
-
     def group_hits(pieces=False):
         return _self_hits(lat, X, Y, box, surf, has_main, pieces=pieces).reshape(-1, B)
 
     def group_records(pieces=False):
         slots, cells, _ = _group(lat, pieces)
-        nc = _n(cells, H * W)
-        return lambda idx: (_lookup(slots, idx // nc), _lookup(cells, idx % nc))
+        return lambda idx: (_lookup(slots, idx // _n(cells, H * W)),
+                            _lookup(cells, idx % _n(cells, H * W)))
 
-    def moved_little(slots):
-        X0, Y0 = near[0], near[1]
-        d = jnp.maximum(jnp.abs(X - X0), jnp.abs(Y - Y0))
-        return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
+    moved_little = lambda slots: _moved_little(lat, near, X, Y, slots)
 
-    def listed_part():
-        """(A) flags (K, B) of the listed pairs (`_near_list`) and their records. The pairs
-        are ascending and the dense test's flags are false elsewhere within the env step, so
-        the records come in the dense test's order."""
-        idx, ok = near[3][0], near[3][1]
-        slots, cells, _ = _group(lat)
-        nc = _n(cells, H * W)
-        j, i = _lookup(slots, idx // nc), _lookup(cells, idx % nc)                # (K, B)
-        x, y = _take(X, j), _take(Y, j)
-        flags = (ok & (x >= _take(minx, i)) & (x <= _take(maxx, i))
-                 & (y >= _take(miny, i)) & (y <= _take(maxy, i)))
-        return flags, lambda r: (_take(j, r), _take(i, r))
-
-    def listed_count():
-        """The instability count over the listed box pairs (flat over the robot capacity's
-        voxels): only they can overlap within the env step. No NaN here (a NaN point runs
-        the dense tests)."""
-        ov_idx, ov_ok = near[3][3], near[3][4]
-        Cr = _n(lat.robot_cells, H * W)
-        a, b = ov_idx // Cr, ov_idx % Cr
-        bx0, bx1, by0, by1 = _robot(lat, (minx, maxx, miny, maxy))
-        ov = (ov_ok & (_take(bx0, a) <= _take(bx1, b)) & (_take(bx1, a) >= _take(bx0, b))
-              & (_take(by0, a) <= _take(by1, b)) & (_take(by1, a) >= _take(by0, b)))
-        return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
+    listed_part = lambda: _listed_part(lat, near[3], X, Y, box, H, W)
+    listed_count = lambda: _listed_count(lat, near[3], box, H, W)
 
     if lat.window is None:
         def dense(F):
