@@ -11,8 +11,9 @@ Worlds on the earlier fast path (Traverser-v0, Catcher-v0, ...) are profiled as 
 For a batch of different bodies (jaxvox's sampler, seeded) in a warmed-up state, times the
 vmapped, jitted 30-substep scan of `sim` fast mode on one device as it is, and with the
 contacts, the RIGID Gauss-Seidel pass, the edge-length (Jacobi) pass, or all three replaced by
-nothing; the variants are timed in turn, round after round, and each row is a median. Differences to the full step estimate each stage's share (stages interact a little:
-e.g. without contacts fewer RIGID edges are violated). Also counts, per body, the RIGID edges
+nothing; the variants are timed in turn, round after round, and each row is a median.
+Differences to the full step estimate each stage's share (stages interact a little: e.g.
+without contacts fewer RIGID edges are violated). Also counts, per body, the RIGID edges
 violated at the warmed-up state (the Gauss-Seidel loop runs once per violated edge of the
 worst body in the batch). Writes benchmarks/results/step_profile-<task>-<stamp>.json.
 """

@@ -12,6 +12,7 @@ only the summation order and tanh differ from exact mode.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -362,7 +363,7 @@ def _self_near(lat, X, Y, H, W):
     hit = jnp.any(flags)
     ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
     ov = jnp.any(ovf)
-    lists = _near_list(flags) + _near_list(ovf.reshape(-1, B), NEAR_BOXES)
+    lists = (_near_list(flags), _near_list(ovf.reshape(-1, B), NEAR_BOXES))
     if lat.window is None:
         return hit | ov, lists
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
@@ -370,14 +371,18 @@ def _self_near(lat, X, Y, H, W):
                                                    True))]), lists
 
 
+class NearList(NamedTuple):
+    idx: jax.Array      # (K, B) flat indices of the first K set rows of each column, ascending
+    #                     (the last row where none)
+    ok: jax.Array       # (K, B) the entry exists
+    fits: jax.Array     # () every column's set rows fit in K
+
+
 def _near_list(flags, K=NEAR_PAIRS):
-    """Candidate flags (n, B) -> the flat indices of the first K set rows of each column,
-    ascending ((K, B), the last row where none), which of them exist, and whether every
-    column's set rows fit."""
+    """Candidate flags (n, B) -> their `NearList` of K entries per column."""
     packed = _set_bits(flags)
-    k = jnp.arange(K, dtype=jnp.int32)[:, None]
-    idx, ok = _kth(packed, k, flags.shape[0])
-    return idx, ok, jnp.all(packed[3] <= K)
+    idx, ok = _kth(packed, jnp.arange(K, dtype=jnp.int32)[:, None], flags.shape[0])
+    return NearList(idx, ok, jnp.all(packed[3] <= K))
 
 
 def _robot(lat, box):
@@ -419,11 +424,11 @@ def _moved_little(lat, near, X, Y, slots):
     return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
 
 
-def _listed_part(lat, lists, X, Y, box, H, W):
+def _listed_part(lat, pairs, X, Y, box, H, W):
     """(A) flags (K, B) of the listed pairs (`_near_list`) and their records. The pairs are
     ascending and the dense test's flags are false elsewhere within the env step, so the
     records come in the dense test's order."""
-    idx, ok = lists[0], lists[1]
+    idx, ok = pairs.idx, pairs.ok
     minx, maxx, miny, maxy = box
     slots, cells, _ = _group(lat)
     nc = _n(cells, H * W)
@@ -434,11 +439,11 @@ def _listed_part(lat, lists, X, Y, box, H, W):
     return flags, lambda r: (_take(j, r), _take(i, r))
 
 
-def _listed_count(lat, lists, box, H, W):
+def _listed_count(lat, boxes, box, H, W):
     """The instability count over the listed box pairs (flat over the robot capacity's
     voxels): only they can overlap within the env step. No NaN here (a NaN point runs the
     dense tests)."""
-    ov_idx, ov_ok = lists[3], lists[4]
+    ov_idx, ov_ok = boxes.idx, boxes.ok
     Cr = _n(lat.robot_cells, H * W)
     a, b = ov_idx // Cr, ov_idx % Cr
     bx0, bx1, by0, by1 = _robot(lat, box)
@@ -523,9 +528,9 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
                             _lookup(cells, idx % _n(cells, H * W)))
 
     moved_little = lambda slots: _moved_little(lat, near, X, Y, slots)
-
-    listed_part = lambda: _listed_part(lat, near[3], X, Y, box, H, W)
-    listed_count = lambda: _listed_count(lat, near[3], box, H, W)
+    pairs, boxes = (None, None) if near is None else near[3]          # `NearList`s
+    listed_part = lambda: _listed_part(lat, pairs, X, Y, box, H, W)
+    listed_count = lambda: _listed_count(lat, boxes, box, H, W)
 
     if lat.window is None:
         def dense(F):
@@ -534,7 +539,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
         def listed(F):
             F = self_contacts(F, [listed_part()]) if "self" in stages else F
-            return F + (lax.cond(near[3][5], listed_count, overlap_count),)
+            return F + (lax.cond(boxes.fits, listed_count, overlap_count),)
 
         if near is None:
             FX, FY, self_count = dense((FX, FY))
@@ -544,7 +549,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             # if an env's pairs within the margin outnumber NEAR_PAIRS; if no env had a pair
             # within it, nothing runs; otherwise the listed pairs are tested
             skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
-            branch = jnp.where(~moved_little(None) | (near[2] & ~near[3][2]), 2,
+            branch = jnp.where(~moved_little(None) | (near[2] & ~pairs.fits), 2,
                                jnp.where(near[2], 1, 0))
             FX, FY, self_count = lax.switch(branch, [skip, listed, dense], (FX, FY))
     else:
@@ -584,7 +589,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
                 F = self_contacts(F, [part] + wparts) if "self" in stages else F
                 return F + (listed_count(),)
 
-            FX, FY, self_count = lax.cond(moved & near[3][2] & near[3][5], listed, dense,
+            FX, FY, self_count = lax.cond(moved & pairs.fits & boxes.fits, listed, dense,
                                           (FX, FY))
         if "self" in stages:
             if near is None:

@@ -33,7 +33,8 @@ def _listed_and_dense(model, state):
     near = (X, Y) + L._self_near(lat, X, Y, H, W)
     listed = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near)
     dense = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, None)
-    n_listed = jnp.sum(near[3][1]) + jnp.sum(near[3][4])
+    pairs, boxes = near[3]
+    n_listed = jnp.sum(pairs.ok) + jnp.sum(boxes.ok)
     return listed[:3], dense[:3], n_listed
 
 
