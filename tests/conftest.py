@@ -1,5 +1,6 @@
 """Shared pytest fixtures, and one XLA compilation cache for the whole run."""
 import os
+import re
 import subprocess
 import sys
 import types
@@ -48,8 +49,8 @@ def evogym():
 
 
 # --------------------------------------------------------------------------- worker crashes
-# Four times (three full local runs, the last on 2026-12-17 in test_fast_mode_matches_evogym
-# [Carrier-v0], and CI at stop 23) an xdist worker died of a segmentation
+# Five times (three full local runs, the last on 2026-12-17 in test_fast_mode_matches_evogym
+# [Carrier-v0], and CI at stops 23 and 25) an xdist worker died of a segmentation
 # fault inside XLA's native code while JAX compiled a program and serialized it for the
 # persistent cache (`compilation_cache.put_executable_and_time`), in a different test each
 # time; each of those tests passes when run again. The cause is not found yet. xdist reports
@@ -70,12 +71,19 @@ def pytest_runtest_logreport(report):
         _RUN["failed"].add(report.nodeid)
 
 
+def _plain(nodeid):
+    # under `--dist loadgroup` xdist names a grouped test "path::name@group"; the rerun, without
+    # xdist, knows it as "path::name" (CI at stop 25 failed on exactly that: "not found")
+    return re.sub(r"@[^@\[\]:/]+$", "", nodeid)
+
+
 def pytest_sessionfinish(session, exitstatus):
-    crashed = sorted(set(_RUN["crashed"]))
-    if not crashed or exitstatus != pytest.ExitCode.TESTS_FAILED or _RUN["failed"] != set(crashed):
+    crashed = sorted({_plain(nodeid) for nodeid in _RUN["crashed"]})
+    failed = {_plain(nodeid) for nodeid in _RUN["failed"]}
+    if not crashed or exitstatus != pytest.ExitCode.TESTS_FAILED or failed != set(crashed):
         return
     cmd = [sys.executable, "-m", "pytest", "-p", "no:xdist", "-o", "addopts=", "-q", *crashed]
-    proc = subprocess.run(cmd, cwd=_ROOT, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=session.config.rootpath, capture_output=True, text=True)
     _RUN["rerun"] = (crashed, proc.returncode, proc.stdout[-3000:] + proc.stderr[-2000:])
     if proc.returncode == 0:
         session.exitstatus = pytest.ExitCode.OK
