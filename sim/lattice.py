@@ -32,6 +32,11 @@ NEAR_PAIRS = 24     # (A) pairs of the robot's group kept per env from the env s
 #                     0-19 per env, mean 1.4, 99th percentile 10; more in an env: dense test)
 NEAR_BOXES = 16     # box pairs of the instability test kept per env the same way (Walker-v0, as
 #                     above: 0-10 pairs within SELF_MARGIN per env, mean 0.37, 99th pct. 6)
+NEAR_POINTS = 16    # (B) slots kept per env the same way: points within SELF_MARGIN of a pinned
+#                     terrain cell at the env step's start (64 sampled bodies x 60 random steps:
+#                     at most 6 per env on Walker-v0, 8 on BridgeWalker-v0, 9 on Carrier-v0)
+NEAR_CELLS = 16     # (C) voxels kept per env the same way: boxes within SELF_MARGIN of a surface
+#                     vertex of the terrain
 K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
 #                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
 #                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each;
@@ -352,9 +357,9 @@ def _self_near(lat, X, Y, H, W):
     """At the start of an env step: could any env of the batch have an (A) candidate or an
     overlapping pair of the instability test within SELF_MARGIN? If not, and no point moves
     more than half the margin, no substep of the step can have one (a box grows by at most the
-    half margin, the point moves at most as much). Also the lists of the robot group's pairs
-    and of the instability test's box pairs within the margin (`_near_list`), for the
-    substeps to test only those."""
+    half margin, the point moves at most as much). Also the lists (`NearLists`) of the robot
+    group's pairs, the instability test's box pairs, the (B) test's slots and the (C) test's
+    voxels within the margin, for the substeps to test only those."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
@@ -363,7 +368,11 @@ def _self_near(lat, X, Y, H, W):
     hit = jnp.any(flags)
     ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
     ov = jnp.any(ovf)
-    lists = (_near_list(flags), _near_list(ovf.reshape(-1, B), NEAR_BOXES))
+    near_b = _terrain_point_candidates(lat, X, Y, has_main, SELF_MARGIN)[0]
+    near_b = functools.reduce(jnp.logical_or, jnp.split(near_b, 4))          # (Sa, B)
+    lists = NearLists(_near_list(flags), _near_list(ovf.reshape(-1, B), NEAR_BOXES),
+                      _near_list(near_b, NEAR_POINTS),
+                      _near_list(_terrain_vertex_near(lat, box, surf, H, W), NEAR_CELLS))
     if lat.window is None:
         return hit | ov, lists
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
@@ -376,6 +385,13 @@ class NearList(NamedTuple):
     #                     (the last row where none)
     ok: jax.Array       # (K, B) the entry exists
     fits: jax.Array     # () every column's set rows fit in K
+
+
+class NearLists(NamedTuple):
+    pairs: NearList     # (A) pairs of the robot's group (`_self_hits` flat order)
+    boxes: NearList     # box pairs of the instability test (over the robot capacity's voxels)
+    points: NearList    # (B) slots (positions in `_bc_slots`)
+    cells: NearList     # (C) voxels (positions in `_bc_cells`)
 
 
 def _near_list(flags, K=NEAR_PAIRS):
@@ -454,17 +470,15 @@ def _listed_count(lat, boxes, box, H, W):
 
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
-    `near`: (X, Y at the env step's start, then `_self_near`'s gate and pair list), to skip
-    or shorten the dense (A) test."""
+    `near`: (X, Y at the env step's start, then `_self_near`'s gate and `NearLists`), to skip
+    or shorten the dense tests."""
     S, B = X.shape
     Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
     box = minx, maxx, miny, maxy = _boxes(Cx, Cy)                                    # (HW, B)
     surf = lat.surface.reshape(H * W, B)
     code = lat.point_code
     has_main = (code >> 8) != 0                                                       # (S, B)
-    FX, FY = jnp.zeros_like(X), jnp.zeros_like(Y)
-    overflow = jnp.zeros((B,), bool)
-
+    FX, FY, overflow = jnp.zeros_like(X), jnp.zeros_like(Y), jnp.zeros((B,), bool)
     overlap_count = lambda: _overlap_count(lat, box, surf, H, W)
 
     def record_point(j):
@@ -528,7 +542,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
                             _lookup(cells, idx % _n(cells, H * W)))
 
     moved_little = lambda slots: _moved_little(lat, near, X, Y, slots)
-    pairs, boxes = (None, None) if near is None else near[3]          # `NearList`s
+    pairs, boxes = (None, None) if near is None else near[3][:2]     # `NearLists`
     listed_part = lambda: _listed_part(lat, pairs, X, Y, box, H, W)
     listed_count = lambda: _listed_count(lat, boxes, box, H, W)
 
@@ -598,26 +612,42 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
                 FX, FY = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
                                   lambda F: F, (FX, FY))
 
-    FX, FY, wide = _terrain_contacts(lat, (FX, FY), X, Y, has_main, box, surf, H, W, stages,
-                                     record_point, record_cell, scatter_cell)
+    gate = None if near is None else (near[3], moved_little(_bc_slots(lat)))
+    FX, FY, wide = _terrain_gated(lat, (FX, FY), gate, X, Y, has_main, box, surf, H, W, stages,
+                                  record_point, record_cell, scatter_cell)
     overflow |= wide
     return FX, FY, self_count, overflow
 
 
+def _terrain_gated(lat, F, near, *args):
+    """`_terrain_contacts` over the (B) slots and (C) voxels listed at the env step's start
+    (`near`: its `NearLists` and whether no point has moved half the margin since) while
+    every env's fit in their lists, over all of them otherwise (or without `near`)."""
+    run = lambda listed: lambda F: _terrain_contacts(lat, F, *args, listed)
+    if near is None:
+        return run(None)(F)
+    lists, moved = near
+    use = lists.points.fits & lists.cells.fits & moved
+    return lax.cond(use, run((lists.points, lists.cells)), run(None), F)
+
+
 def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_point, record_cell,
-                      scatter_cell):
+                      scatter_cell, listed=None):
     """(B) and (C): one narrow phase over both kinds' records, (B)'s first -> forces F (x, y)
-    plus theirs, and the envs with a cell box too wide for (C) (overflow)."""
+    plus theirs, and the envs with a cell box too wide for (C) (overflow). `listed`: the
+    `NearList`s of the only slots that can be inside a terrain cell and of the only voxels that
+    can hold a terrain vertex, or None (all)."""
+    lp, lv = (None, None) if listed is None else listed
     S, B = X.shape
     FX, FY = F
     wide = jnp.zeros((B,), bool)
     on_p, on_v = "terrain_points" in stages, "terrain_vertices" in stages
     if on_p or on_v:
         if on_p:
-            mask_p, feat_p = _terrain_point_candidates(lat, X, Y, has_main)
+            mask_p, feat_p = _terrain_point_candidates(lat, X, Y, has_main, listed=lp)
             packed_p = _set_bits(mask_p)
         if on_v:
-            mask_v, feat_v, wide = _terrain_vertex_candidates(lat, *box, surf, H, W)
+            mask_v, feat_v, wide = _terrain_vertex_candidates(lat, *box, surf, H, W, lv)
             packed_v = _set_bits(mask_v)
         n_pass = _passes(*([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else []))
 
@@ -626,10 +656,10 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
             recs = []
             if on_p:
                 idx, ok = _kth(packed_p, _chunk(n), mask_p.shape[0])
-                recs.append(_terrain_point_records(lat, idx, ok, feat_p, S, record_point))
+                recs.append(_terrain_point_records(lat, idx, ok, feat_p, S, record_point, lp))
             if on_v:
                 idx, ok = _kth(packed_v, _chunk(n), mask_v.shape[0])
-                recs.append(_terrain_vertex_records(lat, idx, ok, feat_v, H, W, record_cell))
+                recs.append(_terrain_vertex_records(lat, idx, ok, feat_v, H, W, record_cell, lv))
             cat = lambda *a: jnp.concatenate(a, axis=-2)
             fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
             args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
@@ -663,14 +693,22 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
     return FX, FY, wide
 
 
-def _terrain_point_candidates(lat, X, Y, has_main):
-    """(B) a point of a contact slot inside a pinned terrain cell: candidate flags (4 Sa, B)
-    over the 2 x 2 cells around each point's nearest grid vertex, and their cells' bounds and
-    side codes."""
+def _terrain_point_candidates(lat, X, Y, has_main, pad=0.0, listed=None):
+    """(B) a point of a contact slot inside a pinned terrain cell (grown by `pad`): candidate
+    flags (4 n, B) over the 2 x 2 cells around each point's nearest grid vertex, and their
+    cells' bounds and side codes. The n slots: the (B) test's (`_bc_slots`), or the ones of
+    `listed` (a `NearList` over them) in its order. For pad < CELL / 2 the 2 x 2 cells are all
+    the cells within pad of the point."""
     slots = _bc_slots(lat)
-    X, Y, has_main, real = (_rows(a, slots) for a in (X, Y, has_main, lat.slot_mask))
+    real = lat.slot_mask
     if lat.window is not None:
-        real = real & ~_rows(lat.pinned, slots)      # nothing on a pinned point or the terrain
+        real = real & ~lat.pinned                    # nothing on a pinned point or the terrain
+    if listed is None:
+        X, Y, has_main, real = (_rows(a, slots) for a in (X, Y, has_main, real))
+    else:
+        j = _lookup(slots, listed.idx)
+        X, Y, has_main, real = _take(X, j), _take(Y, j), _take(has_main, j), _take(real, j)
+        real = real & listed.ok
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -684,7 +722,11 @@ def _terrain_point_candidates(lat, X, Y, has_main):
     for dj, di in ((-1, -1), (0, -1), (-1, 0), (0, 0)):
         cc = cell_tab[(vy + di) * Gw + vx + dj]
         x0, x1, y0, y1 = gxs[1 + dj], gxs[2 + dj], gys[1 + di], gys[2 + di]
-        inb = ((cc & 1) == 1) & (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
+        if pad:
+            inb = (X >= x0 - pad) & (X <= x1 + pad) & (Y >= y0 - pad) & (Y <= y1 + pad)
+        else:
+            inb = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
+        inb = inb & ((cc & 1) == 1)
         cands.append(inb & has_main & real)
         f = [x0, x1, y0, y1, (cc >> 1).astype(x0.dtype)]
         if lat.window is not None:                # the cell's BL grid vertex (flat)
@@ -712,11 +754,13 @@ def _same_object(lat, owner, obj):
     return jnp.where((owner != 0) & (owner == obj), 2.0, 1.0)
 
 
-def _terrain_point_records(lat, idx, ok, feats, S, record_point):
+def _terrain_point_records(lat, idx, ok, feats, S, record_point, listed=None):
     """`_resolve`'s arguments for candidates idx (K, B) of (B) (the terrain's forces are
-    dropped), with the point slots `j` and validity."""
+    dropped), with the point slots `j` and validity. `listed`: as for the candidates."""
     slots = _bc_slots(lat)
-    j = _lookup(slots, idx % _n(slots, S))
+    n = feats.shape[1] // 4
+    pos = idx % n if listed is None else _take(listed.idx, idx % n)
+    j = _lookup(slots, pos)
     x0, x1, y0, y1, sides, *bl = _take_rows(feats, idx)
     p, vp, q, pc = record_point(j)
     R = (jnp.stack([x0, x1, x0, x1]), jnp.stack([y1, y1, y0, y0]))
@@ -733,12 +777,64 @@ def _terrain_point_records(lat, idx, ok, feats, S, record_point):
                 weight=jnp.where(ok, w, 0.0), j=j, ok=ok, cslots=cslots)
 
 
-def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
+def _own_corners(lat, cells, H, W):
+    """Per corner TL TR BL BR, the flat terrain grid vertex of the (C) test's voxels' pinned
+    corners ((Cc, B) each, -1: not pinned), or None on a world without pieces."""
+    if lat.window is None:
+        return None
+    return [_rows(g, cells) for g in lat.corner_gv.reshape(4, H * W, -1)]
+
+
+def _not_own(flags, own, v):
+    """flags where grid vertex v is none of the voxel's own pinned corners (evogym skips a
+    cell's own points)."""
+    if own is None:
+        return flags
+    return functools.reduce(jnp.logical_and, [o != v for o in own], flags)
+
+
+def _terrain_vertex_near(lat, box, surf, H, W):
+    """(Cc, B): voxels of the (C) test whose box grown by SELF_MARGIN holds a surface vertex of
+    the terrain that is not one of the voxel's own pinned corners (3 x 3 grid vertices from the
+    grown box's low corner: a box at most 2 cells wide, grown, spans at most 3 grid lines;
+    wider ones are flagged as overflow anyway)."""
+    cells = _bc_cells(lat)
+    minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (*box, surf))
+    own = _own_corners(lat, cells, H, W)
+    pad = SELF_MARGIN
+    T = lat.terrain
+    ox, oy = T.origin
+    Gh, Gw = T.cell.shape
+    xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
+    vert_tab = jnp.asarray(T.vert.reshape(-1))
+    gx0 = jnp.ceil((minx - pad) / C.CELL - 1e-6).astype(jnp.int32) - ox
+    gy0 = jnp.ceil((miny - pad) / C.CELL - 1e-6).astype(jnp.int32) - oy
+    hit = jnp.zeros_like(surf)
+    for di in range(3):
+        for dj in range(3):
+            gx, gy = jnp.clip(gx0 + dj, 1, Gw - 1), jnp.clip(gy0 + di, 1, Gh - 1)
+            px, py = xs[gx], ys[gy]
+            v = gy * (Gw + 1) + gx
+            h = ((px >= minx - pad) & (px <= maxx + pad) & (py >= miny - pad)
+                 & (py <= maxy + pad) & ((vert_tab[v] & 15) != 0))
+            hit |= _not_own(h, own, v)
+    return hit & surf
+
+
+def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W, listed=None):
     """(C) a terrain vertex inside a contact cell: candidate flags (4 Ca, B) over the 2 x 2
     grid vertices at the low corner of each surface cell's box, their grid indices and codes,
     and the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
     cells = _bc_cells(lat)
     minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (minx, maxx, miny, maxy, surf))
+    span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
+    wide = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
+    own = _own_corners(lat, cells, H, W)
+    if listed is not None:        # the listed voxels only, in the list's (ascending) order
+        minx, maxx, miny, maxy = (_take(a, listed.idx) for a in (minx, maxx, miny, maxy))
+        surf = _take(surf, listed.idx) & listed.ok
+        if own is not None:
+            own = [_take(o, listed.idx) for o in own]
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
@@ -747,12 +843,8 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
     Vw = Gw + 1
     ux0 = jnp.clip(jnp.ceil(minx / C.CELL - 1e-6).astype(jnp.int32) - ox, 1, Gw - 2)
     uy0 = jnp.clip(jnp.ceil(miny / C.CELL - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
-    span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
-    wide = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
-    # a pinned corner of a piece cell is that terrain vertex's point: evogym skips a cell's
-    # own points
-    own = (None if lat.window is None
-           else _rows(lat.corner_gv.reshape(4, H * W, -1).swapaxes(0, 1), cells))   # (Cc, 4, B)
+    # a pinned corner of a piece cell (`own`) is that terrain vertex's point: evogym skips a
+    # cell's own points
     vmask, vfeat = [], []
     for di in (0, 1):
         for dj in (0, 1):
@@ -760,20 +852,20 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W):
             v = vert_tab[gy * Vw + gx]
             px, py = xs[gx], ys[gy]
             inb = (px >= minx) & (px <= maxx) & (py >= miny) & (py <= maxy)
-            if own is not None:
-                inb = inb & ~jnp.any(own == (gy * Vw + gx)[:, None], axis=1)
+            inb = _not_own(inb, own, gy * Vw + gx)
             vmask.append(inb & surf & ((v & 15) != 0))
             vfeat.append(jnp.stack([gx, gy, v]))
     return jnp.concatenate(vmask), jnp.concatenate(vfeat, axis=1), wide
 
 
-def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell):
+def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell, listed=None):
     """`_resolve`'s arguments for candidates idx (K, B) of (C) (forces on the robot cell's
-    sides), with the cells `i` and validity."""
+    sides), with the cells `i` and validity. `listed`: as for the candidates."""
     T = lat.terrain
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     cells = _bc_cells(lat)
-    i = _lookup(cells, idx % _n(cells, H * W))
+    n = feats.shape[1] // 4
+    i = _lookup(cells, idx % n if listed is None else _take(listed.idx, idx % n))
     gx, gy, vcode = _take_rows(feats, idx)
     R, RV = record_cell(i)
     p = (xs[gx], ys[gy])

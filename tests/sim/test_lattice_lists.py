@@ -1,6 +1,7 @@
-"""Fast mode's pair lists (sim/lattice.py, docs/engine.md): the (A) pairs and the instability
-test's box pairs within the margin at an env step's start stand in for the dense tests in its
-substeps. Within the step they must give the dense tests' forces and count, to the bit."""
+"""Fast mode's lists (sim/lattice.py, docs/engine.md): the (A) pairs, the instability test's
+box pairs, the (B) slots and the (C) voxels within the margin at an env step's start stand in
+for the dense tests in its substeps. Within the step they must give the dense tests' forces and
+count, to the bit."""
 from __future__ import annotations
 
 import jax
@@ -17,9 +18,10 @@ N_BODIES, N_STEPS = 8, 36
 
 
 def _listed_and_dense(model, state):
-    """From one env's state: (A) forces and the instability count through the lists (built at
-    this very state, so every point is within the margin's half) and through the dense tests,
-    and how many pairs were listed."""
+    """From one env's state: contact forces and the instability count through the lists (built
+    at this very state, so every point is within the margin's half) and through the dense
+    tests, how many (A) and box pairs and how many (B) slots and (C) voxels were listed, and
+    whether the terrain lists held every candidate."""
     lat = jax.tree.map(lambda a: a[..., None], model.lattice)
     H, W = lat.sel.shape[1:3]
     idx = model.lattice.block_point
@@ -33,13 +35,14 @@ def _listed_and_dense(model, state):
     near = (X, Y) + L._self_near(lat, X, Y, H, W)
     listed = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near)
     dense = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, None)
-    pairs, boxes = near[3]
-    n_listed = jnp.sum(pairs.ok) + jnp.sum(boxes.ok)
-    return listed[:3], dense[:3], n_listed
+    pairs, boxes, points, cells = near[3]
+    n_listed = jnp.stack([jnp.sum(pairs.ok) + jnp.sum(boxes.ok), jnp.sum(points.ok),
+                          jnp.sum(cells.ok)])
+    return listed[:3], dense[:3], n_listed, points.fits & cells.fits
 
 
 @pytest.mark.parametrize("task", ["Walker-v0", "BridgeWalker-v0"])
-def test_pair_lists_equal_the_dense_tests(task):
+def test_lists_equal_the_dense_tests(task):
     """Sampled bodies under extreme actions (0.6 / 1.6 at random), so that boxes come close and
     the instability count is nonzero in some states; every third step's state is compared. On
     BridgeWalker-v0 the robot group's listed records come before the deck window's."""
@@ -54,16 +57,19 @@ def test_pair_lists_equal_the_dense_tests(task):
     check = jax.jit(jax.vmap(_listed_and_dense), compiler_options=sim.EXACT_COMPILER_OPTIONS)
     acts = jnp.where(jax.random.bernoulli(jax.random.key(4), 0.5,
                                           (N_STEPS, N_BODIES, batch.action_capacity)), 0.6, 1.6)
-    counted = listed = 0
+    counted, listed, fits = 0, np.zeros(3, int), []
     for t in range(N_STEPS):
         state, _ = step(batch, state, acts[t])
         if t % 3:
             continue
-        (fx, fy, count), (dfx, dfy, dcount), n = check(batch, state)
+        (fx, fy, count), (dfx, dfy, dcount), n, fit = check(batch, state)
         np.testing.assert_array_equal(np.asarray(count), np.asarray(dcount), err_msg=f"step {t}")
         np.testing.assert_array_equal(np.asarray(fx), np.asarray(dfx), err_msg=f"step {t}")
         np.testing.assert_array_equal(np.asarray(fy), np.asarray(dfy), err_msg=f"step {t}")
         counted += int(np.sum(np.asarray(dcount) > 0))
-        listed += int(np.sum(np.asarray(n) > 0))
-    # the comparison is not empty: pairs were listed and some counts were nonzero
-    assert listed > 0 and counted > 0, (listed, counted)
+        listed += np.sum(np.asarray(n) > 0, axis=0)
+        fits.append(np.asarray(fit))
+    # the comparison is not empty: pairs, slots and voxels were listed, some counts were
+    # nonzero, and the terrain lists were the ones used (they held every candidate)
+    assert np.all(listed > 0) and counted > 0, (listed, counted)
+    assert np.mean(fits) > 0.9, np.mean(fits)
