@@ -37,6 +37,9 @@ NEAR_POINTS = 16    # (B) slots kept per env the same way: points within SELF_MA
 #                     at most 6 per env on Walker-v0, 8 on BridgeWalker-v0, 9 on Carrier-v0)
 NEAR_CELLS = 16     # (C) voxels kept per env the same way: boxes within SELF_MARGIN of a surface
 #                     vertex of the terrain
+NEAR_EVERY = 10     # substeps between two margin tests (`_self_near`), 3 per env step: within a
+#                     whole env step some point of a batch of 20 BridgeWalker-v0 envs moved more
+#                     than half the margin in 56 of 60 random-action steps, so the dense tests ran
 K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
 #                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
 #                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each;
@@ -1115,10 +1118,20 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(V[:, 0]), to_lat(V[:, 1])
     VTX, VTY = to_lat(VT[:, 0]), to_lat(VT[:, 1])
     carry = (X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
-    near = (X, Y) + _self_near(lat, X, Y, H, W)
     tables = _rigid_tables(lat, H, W)
-    body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables), None)
-    carry, _ = lax.scan(body, carry, None, length=n_sub)
+
+    def block(carry, n):
+        """n substeps with the margin tests and lists (`_self_near`) made at their start."""
+        near = (carry[0], carry[1]) + _self_near(lat, carry[0], carry[1], H, W)
+        body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables), None)
+        return lax.scan(body, carry, None, length=n)[0]
+
+    blocks, rest = divmod(n_sub, NEAR_EVERY)
+    if blocks:
+        carry = lax.scan(lambda c, _: (block(c, NEAR_EVERY), None), carry, None,
+                         length=blocks)[0]
+    if rest:
+        carry = block(carry, rest)
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     back = lambda A, old: jnp.where(lat.block_mask, _take(A, lat.slot_of_point), old)
     newP = jnp.stack([back(X, P[:, 0]), back(Y, P[:, 1])], axis=1)
