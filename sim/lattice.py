@@ -25,15 +25,15 @@ from . import lattice_build, stability
 from .lattice_build import AROUND_DIRS, CORNERS, FAMILIES, SIDES, Lattice
 
 WINDOW_COLS, WINDOW_SLACK = lattice_build.WINDOW_COLS, lattice_build.WINDOW_SLACK
-SELF_MARGIN = 0.3 * C.CELL     # (A) candidates are looked for once per env step within this
+SELF_MARGIN = 0.3 * C.CELL     # candidates are looked for once per NEAR_EVERY substeps within this
 #                                margin (a point moves about 0.006 m in an env step when walking)
-NEAR_PAIRS = 24     # (A) pairs of the robot's group kept per env from the env step's start
+NEAR_PAIRS = 24     # (A) pairs of the robot's group kept per env from a block's start
 #                     (Walker-v0, 64 sampled bodies, 30 random steps: pairs within SELF_MARGIN
 #                     0-19 per env, mean 1.4, 99th percentile 10; more in an env: dense test)
 NEAR_BOXES = 16     # box pairs of the instability test kept per env the same way (Walker-v0, as
 #                     above: 0-10 pairs within SELF_MARGIN per env, mean 0.37, 99th pct. 6)
 NEAR_POINTS = 16    # (B) slots kept per env the same way: points within SELF_MARGIN of a pinned
-#                     terrain cell at the env step's start (64 sampled bodies x 60 random steps:
+#                     terrain cell at a block's start (64 sampled bodies x 60 random steps:
 #                     at most 6 per env on Walker-v0, 8 on BridgeWalker-v0, 9 on Carrier-v0)
 NEAR_CELLS = 16     # (C) voxels kept per env the same way: boxes within SELF_MARGIN of a surface
 #                     vertex of the terrain
@@ -357,12 +357,12 @@ def _boxes(Cx, Cy):
 
 
 def _self_near(lat, X, Y, H, W):
-    """At the start of an env step: could any env of the batch have an (A) candidate or an
-    overlapping pair of the instability test within SELF_MARGIN? If not, and no point moves
-    more than half the margin, no substep of the step can have one (a box grows by at most the
-    half margin, the point moves at most as much). Also the lists (`NearLists`) of the robot
-    group's pairs, the instability test's box pairs, the (B) test's slots and the (C) test's
-    voxels within the margin, for the substeps to test only those."""
+    """At the start of a block of substeps (`NEAR_EVERY`): could any env of the batch have an
+    (A) candidate or an overlapping pair of the instability test within SELF_MARGIN? If not,
+    and no point moves more than half the margin, no substep of the block can have one (a box
+    grows by at most the half margin, the point moves at most as much). Also the lists
+    (`NearLists`) of the robot group's pairs, the instability test's box pairs, the (B) test's
+    slots and the (C) test's voxels within the margin, for the substeps to test only those."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
@@ -438,14 +438,14 @@ def _overlap_count(lat, box, surf, H, W):
 
 def _moved_little(lat, near, X, Y, slots):
     """No real point of the slots `slots` (a static table; None: all) has moved more than
-    half the self-contact margin since the env step's start (false where NaN)."""
+    half the self-contact margin since the block's start (false where NaN)."""
     d = jnp.maximum(jnp.abs(X - near[0]), jnp.abs(Y - near[1]))
     return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
 
 
 def _listed_part(lat, pairs, X, Y, box, H, W):
     """(A) flags (K, B) of the listed pairs (`_near_list`) and their records. The pairs are
-    ascending and the dense test's flags are false elsewhere within the env step, so the
+    ascending and the dense test's flags are false elsewhere within the block, so the
     records come in the dense test's order."""
     idx, ok = pairs.idx, pairs.ok
     minx, maxx, miny, maxy = box
@@ -460,7 +460,7 @@ def _listed_part(lat, pairs, X, Y, box, H, W):
 
 def _listed_count(lat, boxes, box, H, W):
     """The instability count over the listed box pairs (flat over the robot capacity's
-    voxels): only they can overlap within the env step. No NaN here (a NaN point runs the
+    voxels): only they can overlap within the block. No NaN here (a NaN point runs the
     dense tests)."""
     ov_idx, ov_ok = boxes.idx, boxes.ok
     Cr = _n(lat.robot_cells, H * W)
@@ -473,7 +473,7 @@ def _listed_count(lat, boxes, box, H, W):
 
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
-    `near`: (X, Y at the env step's start, then `_self_near`'s gate and `NearLists`), to skip
+    `near`: (X, Y at the block's start, then `_self_near`'s gate and `NearLists`), to skip
     or shorten the dense tests."""
     S, B = X.shape
     Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
@@ -562,7 +562,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             FX, FY, self_count = dense((FX, FY))
         else:
             # the dense tests run only if a point of the batch has moved more than half the
-            # margin since the env step's start (or is NaN: NaN boxes overlap every box), or
+            # margin since the block's start (or is NaN: NaN boxes overlap every box), or
             # if an env's pairs within the margin outnumber NEAR_PAIRS; if no env had a pair
             # within it, nothing runs; otherwise the listed pairs are tested
             skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
@@ -623,7 +623,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
 
 def _terrain_gated(lat, F, near, *args):
-    """`_terrain_contacts` over the (B) slots and (C) voxels listed at the env step's start
+    """`_terrain_contacts` over the (B) slots and (C) voxels listed at the block's start
     (`near`: its `NearLists` and whether no point has moved half the margin since) while
     every env's fit in their lists, over all of them otherwise (or without `near`)."""
     run = lambda listed: lambda F: _terrain_contacts(lat, F, *args, listed)
