@@ -104,36 +104,15 @@ def main(argv=None) -> int:
     n_dev = a.devices if a.devices > 0 else len(os.sched_getaffinity(0))
     jax.config.update("jax_num_cpu_devices", n_dev)
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-    import numpy as np
-
-    import sim
+    from lattice_ab import warm_batch
     from sim import constants as C
-    from sim import dynamics as D
     from sim import lattice as L
     from sim import shard
-    from jaxvox.codesign.structure import sample_body
-    from jaxvox.envs.tasks import TASKS
 
-    if a.task not in TASKS:
-        raise SystemExit(f"unknown task {a.task!r}")
     if a.batch % n_dev:
         raise SystemExit(f"batch {a.batch} is not a multiple of {n_dev} devices")
-    rng = np.random.default_rng(0)
-    models = [sim.build(a.task, sample_body(rng), TASKS[a.task].robot_pos) for _ in range(32)]
-    if models[0].lattice is None:
-        raise SystemExit(f"{a.task} is not on the lattice engine")
     B = a.batch
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % 32] for i in range(B)])
-    opts = sim.compiler_options("fast", a.task)
-    st = jax.vmap(sim.init)(batch)
-    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
-    key = jax.random.key(0)
-    for _ in range(10):
-        key, k = jax.random.split(key)
-        act = jax.random.uniform(k, (B, batch.action_capacity), minval=0.6, maxval=1.6)
-        st, _ = step(batch, st, act)
-    goals = jax.vmap(D.actuator_goals)(batch, jnp.full((B, batch.action_capacity), 1.3))
+    batch, st, goals, opts = warm_batch(a.task, B)
     mesh = shard.batch_mesh(jax.devices()[:n_dev])
     f = shard.sharded(lambda m, s, g: L.advance(m, s, g, C.SUBSTEPS)[0], mesh,
                       compiler_options=opts)

@@ -36,6 +36,38 @@ def load_ref(commit: str):
     return mod
 
 
+def warm_batch(task: str, B: int):
+    """A batch of B envs of sampled bodies (32 distinct at most, repeated) walked 10
+    random-action env steps into a contact state: (batch, state, goals of actions 1.3, the
+    fast program's compiler options). Call after jax's configuration (x64, devices)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sim
+    from sim import dynamics as D
+    from jaxvox.codesign.structure import sample_body
+    from jaxvox.envs.tasks import TASKS
+
+    if task not in TASKS:
+        raise SystemExit(f"unknown task {task!r}")
+    rng = np.random.default_rng(0)
+    models = [sim.build(task, sample_body(rng), TASKS[task].robot_pos) for _ in range(min(B, 32))]
+    if models[0].lattice is None:
+        raise SystemExit(f"{task} is not on the lattice engine")
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
+    st = jax.vmap(sim.init)(batch)
+    opts = sim.compiler_options("fast", task)
+    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
+    key = jax.random.key(0)
+    for _ in range(10):
+        key, k = jax.random.split(key)
+        act = jax.random.uniform(k, (B, batch.action_capacity), minval=0.6, maxval=1.6)
+        st, _ = step(batch, st, act)
+    goals = jax.vmap(D.actuator_goals)(batch, jnp.full((B, batch.action_capacity), 1.3))
+    return batch, st, goals, opts
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ref", required=True, help="git commit of the engine to compare with")
@@ -46,35 +78,14 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
     import jax
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import numpy as np
 
-    import sim
     from sim import constants as C
-    from sim import dynamics as D
     from sim import lattice as new
-    from jaxvox.codesign.structure import sample_body
-    from jaxvox.envs.tasks import TASKS
 
     old = load_ref(a.ref)
-    rng = np.random.default_rng(0)
     B = a.batch
-    if a.task not in TASKS:
-        raise SystemExit(f"unknown task {a.task!r}")
-    pos = TASKS[a.task].robot_pos
-    models = [sim.build(a.task, sample_body(rng), pos) for _ in range(min(B, 32))]
-    if models[0].lattice is None:
-        raise SystemExit(f"{a.task} is not on the lattice engine")
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
-    st = jax.vmap(sim.init)(batch)
-    opts = sim.compiler_options("fast", a.task)
-    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
-    key = jax.random.key(0)
-    for _ in range(10):
-        key, k = jax.random.split(key)
-        act = jax.random.uniform(k, (B, batch.action_capacity), minval=0.6, maxval=1.6)
-        st, _ = step(batch, st, act)
-    goals = jax.vmap(D.actuator_goals)(batch, jnp.full((B, batch.action_capacity), 1.3))
+    batch, st, goals, opts = warm_batch(a.task, B)
     progs = {}
     for name, L in ((f"ref {a.ref}", old), ("this checkout", new)):
         f = jax.jit(jax.vmap(lambda m, s, g, L=L: L.advance(m, s, g, C.SUBSTEPS)[0]),

@@ -659,10 +659,10 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
             recs = []
             if on_p:
                 idx, ok = _kth(packed_p, _chunk(n), mask_p.shape[0])
-                recs.append(_terrain_point_records(lat, idx, ok, feat_p, S, record_point, lp))
+                recs.append(_terrain_point_records(lat, idx, ok, feat_p, record_point, lp))
             if on_v:
                 idx, ok = _kth(packed_v, _chunk(n), mask_v.shape[0])
-                recs.append(_terrain_vertex_records(lat, idx, ok, feat_v, H, W, record_cell, lv))
+                recs.append(_terrain_vertex_records(lat, idx, ok, feat_v, record_cell, lv))
             cat = lambda *a: jnp.concatenate(a, axis=-2)
             fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
             args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
@@ -757,7 +757,7 @@ def _same_object(lat, owner, obj):
     return jnp.where((owner != 0) & (owner == obj), 2.0, 1.0)
 
 
-def _terrain_point_records(lat, idx, ok, feats, S, record_point, listed=None):
+def _terrain_point_records(lat, idx, ok, feats, record_point, listed=None):
     """`_resolve`'s arguments for candidates idx (K, B) of (B) (the terrain's forces are
     dropped), with the point slots `j` and validity. `listed`: as for the candidates."""
     slots = _bc_slots(lat)
@@ -861,7 +861,7 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W, listed=N
     return jnp.concatenate(vmask), jnp.concatenate(vfeat, axis=1), wide
 
 
-def _terrain_vertex_records(lat, idx, ok, feats, H, W, record_cell, listed=None):
+def _terrain_vertex_records(lat, idx, ok, feats, record_cell, listed=None):
     """`_resolve`'s arguments for candidates idx (K, B) of (C) (forces on the robot cell's
     sides), with the cells `i` and validity. `listed`: as for the candidates."""
     T = lat.terrain

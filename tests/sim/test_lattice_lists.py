@@ -1,7 +1,7 @@
 """Fast mode's lists (sim/lattice.py, docs/engine.md): the (A) pairs, the instability test's
-box pairs, the (B) slots and the (C) voxels within the margin at an env step's start stand in
-for the dense tests in its substeps. Within the step they must give the dense tests' forces and
-count, to the bit."""
+box pairs, the (B) slots and the (C) voxels within the margin at the start of a block of
+substeps (`NEAR_EVERY`) stand in for the dense tests there. Within the block they must give
+the dense tests' forces and count, to the bit."""
 from __future__ import annotations
 
 import jax
