@@ -113,12 +113,12 @@ PROTOCOLS = {
         population=3, budgets=(), budget=5, ppo_updates=3, eval_interval=2, seeds=(0,),
         tasks=("Walker-v0",), ppo_envs=2, ppo_steps=16, episode_steps=20, for_results=False),
     "cpu10h": Protocol(
-        "cpu10h", "a grid meant to fit ~10 h of the 2-core CPU once the engine trains at "
-        "<= 0.34 s per robot-update (105,000 robot-updates; the engine of 2026-12-15 took "
-        "0.62 s on Walker-v0, i.e. ~18 h): population 10, 30 robots per run, 500 PPO "
+        "cpu10h", "the largest BridgeWalker-v0 grid that fits ~10 h of the 2-core CPU at the "
+        "rates measured on 2026-12-17 (0.86 s per robot-update with 10 bodies, 1.10 s with 6): "
+        "population 10, 16 robots per run (one generation of 6 children per arm), 500 PPO "
         "updates of 4 envs x 128 steps, the task's episodes, evaluation every 25 updates, "
-        "seeds 0-2, BridgeWalker-v0",
-        population=10, budgets=(), budget=30, ppo_updates=500, eval_interval=25,
+        "seeds 0-2; 42,000 robot-updates",
+        population=10, budgets=(), budget=16, ppo_updates=500, eval_interval=25,
         seeds=(0, 1, 2), tasks=("BridgeWalker-v0",)),
     "paper": Protocol(
         "paper", "the paper's (section 4.2): population 25, its budget per task "

@@ -118,7 +118,7 @@ def test_protocols_are_the_papers_and_stated():
     assert p.robot_updates("BridgeWalker-v0", 3) == 700_000
     assert p.robot_updates("BridgeWalker-v0", 3, share_gen0=False) == 750_000
     help_ = ex.parser().format_help()
-    for text in ("cpu10h: ", "population 10, 30 robots per run, 500 PPO", "paper: ",
+    for text in ("cpu10h: ", "population 10, 16 robots per run", "paper: ",
                  "Carrier-v1 330", "tiny: "):
         assert text in help_, text
 
@@ -231,9 +231,9 @@ def test_refuses_what_it_cannot_continue(tmp_path, monkeypatch, capsys):
     assert "experiment.json" in capsys.readouterr().err
     assert ex.main(["--protocol", "cpu10h", "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "9 runs" in out and "105,000 robot-updates" in out
+    assert "9 runs" in out and "42,000 robot-updates" in out
     assert "--task BridgeWalker-v0 --method lamarck --crossover-rate 0.5 --population 10 " \
-           "--budget 30 --ppo-updates 500" in out
+           "--budget 16 --ppo-updates 500" in out
 
 
 @pytest.mark.skipif(os.environ.get("JAXVOX_SLOW_TESTS") != "1",
