@@ -8,8 +8,16 @@
 The arms are the paper's three (Harada & Iba, GECCO '24): `lamarck-cx` (inheritance, crossover
 rate 0.5), `lamarck` (inheritance, mutation only) and `baseline` (evogym's GA x PPO, fresh
 controllers). Every (task, seed, arm) is an ordinary run folder of `python -m jaxvox.evolve`,
-made from evolve's own command line (the manifest keeps each run's evolve arguments, so any
-run can be continued or redone by hand) and run one after another in this process.
+made from evolve's own settings (the manifest keeps each run's evolve arguments, so any run
+can be continued or redone by hand).
+
+By default the arms of a (task, seed) run side by side: generation g of every arm is trained
+in one batch (`jaxvox.codesign.trainer.train_together`), then saved in each arm's folder as
+evolve saves it. Small generations train faster together (BridgeWalker-v0 on the 2-core CPU:
+4 bodies 454.7 env steps/s, 12 bodies 636.8, benchmarks/README.md). A robot gets the bits a
+batch of that size trained for its run alone gives it (tests/codesign/test_trainer.py), which
+can differ in the last bits from evolve's own batch. `--one-by-one` runs each run alone
+through evolve's command line instead.
 
 Generation 0 does not depend on the arm (the same seed samples the same bodies and trains them
 with the same keys), so, as in the paper's protocol, the arms of one (task, seed)
@@ -37,9 +45,11 @@ from pathlib import Path
 
 import sim
 from jaxvox import analysis, evolve
+from jaxvox.codesign import loop
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign.config import PAPER_BUDGETS, ConfigError, EvolveConfig
 from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.codesign.trainer import Trainer, train_together
 from jaxvox.envs.tasks import TASK_NAMES
 
 MANIFEST = "experiment.json"
@@ -269,13 +279,13 @@ def _commit() -> str | None:
         return None
 
 
-def new_manifest(p: Protocol, arms, share_gen0: bool, argv) -> dict:
+def new_manifest(p: Protocol, arms, share_gen0: bool, argv, lockstep: bool = False) -> dict:
     runs = [{"key": s.key, "task": s.task, "arm": s.arm, "seed": s.seed, "folder": s.folder,
              "evolve_args": list(s.evolve_args), "robot_updates": 0, "status": "pending",
              "gen0_from": None, "sessions": []} for s in grid(p, arms)]
     return {"kind": "jaxvox.experiment", "format": FORMAT, "protocol": p.to_json(),
             "arms": {a: {"method": ARMS[a][0], "crossover_rate": ARMS[a][1]} for a in arms},
-            "share_gen0": share_gen0, "created": _now(), "jaxvox_commit": _commit(),
+            "share_gen0": share_gen0, "lockstep": lockstep, "created": _now(), "jaxvox_commit": _commit(),
             "command": ["python", "-m", "jaxvox.experiment", *argv], "runs": runs}
 
 
@@ -336,17 +346,18 @@ class _Tee:
             st.flush()
 
 
-def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,
-                   progress: bool = True, analyse: bool = True) -> int:
-    """Run every unfinished run of manifest `m` in folder `exp`; 0 when all are done."""
-    exp = Path(exp)
-    _close_killed_sessions(m, exp)
-    rf.write_json(exp / MANIFEST, m)
-    specs = specs_of(m)
-    cfgs = [config_of(s) for s in specs]
-    common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
-    if not progress:
-        common.append("--no-progress")
+def _pace(rate, exp: Path, later) -> str:
+    """This session's seconds per robot-update (`rate`: (robot-updates, seconds) pairs) and
+    what the runs `later` ((spec, cfg) pairs) still need at that pace."""
+    left = sum(max(c.budget - trained(exp / s.folder), 0) * c.ppo_updates for s, c in later)
+    done, secs = map(sum, zip(*rate))
+    per = secs / max(done, 1)
+    return (f"{per:.3f} s per robot-update in this session, at which the at most {left} "
+            f"robot-updates left take {left * per / 3600:.1f} h")
+
+
+def _one_by_one(exp: Path, m: dict, specs, cfgs, devices: int, common) -> int:
+    """Each run in turn, through `jaxvox.evolve`'s own command line."""
     by_key = {r["key"]: r for r in m["runs"]}
     rate = []                    # (robot-updates trained, seconds) of this session's runs
     for k, (spec, cfg) in enumerate(zip(specs, cfgs)):
@@ -388,13 +399,154 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
                   f"(continue with python -m jaxvox.experiment --resume {exp})")
             return rc
         rate.append(((trained(out) - before) * cfg.ppo_updates, sess["wall_s"]))
-        left = sum(max(c.budget - trained(exp / s.folder), 0) * c.ppo_updates
-                   for s, c in zip(specs[k + 1:], cfgs[k + 1:]))
-        ru, secs = map(sum, zip(*rate))
-        per = secs / max(ru, 1)
         print(f"[{k + 1}/{len(specs)}] {spec.key}: done in {sess['wall_s']:.0f} s; "
-              f"{per:.3f} s per robot-update in this session, at which the at most {left} "
-              f"robot-updates left take {left * per / 3600:.1f} h")
+              + _pace(rate, exp, list(zip(specs[k + 1:], cfgs[k + 1:]))))
+    return 0
+
+
+def _lockstep(exp: Path, m: dict, specs, cfgs, devices: int, checkpoint_minutes: float,
+              progress: bool) -> int:
+    """The runs of each (task, seed) side by side: generation g of every arm is trained in
+    one batch (`trainer.train_together`), then each arm's generation is saved in its own run
+    folder, as `jaxvox.evolve` saves it."""
+    by_key = {r["key"]: r for r in m["runs"]}
+    groups: dict = {}
+    for spec, cfg in zip(specs, cfgs):
+        groups.setdefault((spec.task, spec.seed), []).append((spec, cfg))
+    rate = []
+    for n, group in enumerate(groups.values()):
+        t0 = time.time()
+        ru = _lockstep_group(exp, m, group, by_key, devices, checkpoint_minutes, progress)
+        if ru:
+            rate.append((ru, time.time() - t0))
+            later = [sc for g in list(groups.values())[n + 1:] for sc in g]
+            print(f"{group[0][0].task} seed {group[0][0].seed}: " + _pace(rate, exp, later))
+    return 0
+
+
+def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
+                    checkpoint_minutes: float, progress: bool) -> int:
+    """Run one (task, seed)'s arms side by side; the robot-updates trained."""
+    name = f"{group[0][0].task} seed {group[0][0].seed}"
+    outs = [exp / spec.folder for spec, _ in group]
+    recs = [by_key[spec.key] for spec, _ in group]
+    sts = [state(o, c) for o, (_, c) in zip(outs, group)]
+    for rec, (_, cfg) in zip(recs, group):
+        rec["robot_updates"] = cfg.budget * cfg.ppo_updates
+    if all(st == "done" and (o / "best.gif").exists() for st, o in zip(sts, outs)):
+        for rec, (spec, _) in zip(recs, group):
+            rec["status"] = "done"
+            print(f"{spec.key}: finished, skipped")
+        return 0
+    loop.enable_compilation_cache()
+    donor_spec, donor_cfg = group[0]
+    # arms that take generation 0 from the first arm once it has one
+    waiting = [k for k, (st, (_, c)) in enumerate(zip(sts, group))
+               if k and st == "new" and m["share_gen0"] and gen0_matches(donor_cfg, c)]
+    runs: dict = {}
+    for k, (spec, cfg) in enumerate(group):
+        rec = recs[k]
+        rec["status"] = "running"
+        rec["sessions"].append({"start": _now(), "t0": time.time(), "end": None,
+                                "devices": devices, "lockstep": [s.key for s, _ in group]})
+    rf.write_json(exp / MANIFEST, m)
+
+    # the trainers before anything runs on JAX (they set the CPU's device count)
+    holder: list = []
+    on_update = (lambda j: holder[0].on_update(j)) if progress else None  # noqa: E731
+    first = Trainer(donor_cfg, on_update=on_update, devices=devices,
+                    checkpoint_s=60.0 * checkpoint_minutes)
+    trainers = {k: first if k == 0 else Trainer(c, on_update=on_update, devices=devices,
+                                                checkpoint_s=60.0 * checkpoint_minutes,
+                                                pieces=first.pieces)
+                for k, (_, c) in enumerate(group)}
+    if first.n_devices > 1:
+        print(f"training each generation split over {first.n_devices} devices")
+    total = sum(c.budget * c.ppo_updates for _, c in group)
+    bar = loop.Progress(donor_cfg, first.pcfg.batch_size, progress, total=total)
+    holder.append(bar)
+    before: dict = {}
+
+    def opened(k, run):
+        runs[k], before[k] = run, run.n_trained
+        bar.bar.update(run.n_trained * run.cfg.ppo_updates)
+
+    def open_waiting():
+        for k in list(waiting):
+            spec, cfg = group[k]
+            seed_gen0(outs[0], outs[k], cfg)
+            recs[k]["gen0_from"] = donor_spec.key
+            print(f"{spec.key}: generation 0 copied from {donor_spec.key}")
+            opened(k, loop.Run(cfg, outs[k], resume=True))
+            waiting.remove(k)
+
+    for k, (spec, cfg) in enumerate(group):
+        if k not in waiting:
+            print(f"{spec.key}: {'starting' if sts[k] == 'new' else 'resuming'} {outs[k]}")
+            opened(k, loop.Run(cfg, outs[k], resume=sts[k] != "new"))
+    if (outs[0] / "gen_00" / rf.GENERATION).exists():
+        open_waiting()
+    tag = f"lockstep-{group[0][0].task}-s{group[0][0].seed}"
+    try:
+        while True:
+            active = [k for k in sorted(runs) if not runs[k].done]
+            if not active:
+                break
+            g = min(runs[k].gen for k in active)
+            ks = [k for k in active if runs[k].gen == g]
+            props = {k: runs[k].propose() for k in ks}
+            bar.start_batch(sum(len(props[k].to_train) for k in ks), g,
+                            sum(r.n_trained for r in runs.values()),
+                            sum(c.budget for _, c in group),
+                            max((r.best for r in runs.values() if r.best is not None),
+                                default=None))
+            jobs = [(props[k].to_train, props[k].parents_pop, props[k].rng, g) for k in ks]
+            if len(ks) == 1:                   # alone (generation 0): as jaxvox.evolve trains it
+                curves = [trainers[ks[0]].run(*jobs[0], outs[ks[0]] / rf.TRAINING)]
+            else:
+                # one checkpoint file per round (generation and arms): a kill between the
+                # arms' saves leaves a round of the other arms, which starts its own file
+                ckpt = exp / f"{tag}-g{g:02d}-{'-'.join(str(k) for k in ks)}.npz"
+                curves = train_together([trainers[k] for k in ks], jobs, ckpt)
+            for k, c in zip(ks, curves):
+                runs[k].commit(props[k], c, evolve.write_summary)
+            for f in exp.glob(f"{tag}-g{g:02d}-*.npz"):
+                f.unlink()
+            if g == 0 and waiting:
+                open_waiting()
+    finally:
+        bar.close()
+        for k, rec in enumerate(recs):
+            sess = rec["sessions"][-1]
+            sess.update(end=_now(), wall_s=time.time() - sess["t0"])
+            done = k in runs and runs[k].done
+            rec["status"] = "done" if done else "stopped"
+        rf.write_json(exp / MANIFEST, m)
+    for k, r in sorted(runs.items()):
+        if not (outs[k] / "best.gif").exists():
+            evolve.write_best_gif(outs[k], print)
+        r.summary()
+    print(f"{name}: {len(runs)} arms finished side by side")
+    return sum((r.n_trained - before[k]) * r.cfg.ppo_updates for k, r in runs.items())
+
+
+def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,
+                   progress: bool = True, analyse: bool = True) -> int:
+    """Run every unfinished run of manifest `m` in folder `exp`; 0 when all are done."""
+    exp = Path(exp)
+    _close_killed_sessions(m, exp)
+    rf.write_json(exp / MANIFEST, m)
+    specs = specs_of(m)
+    cfgs = [config_of(s) for s in specs]
+    common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
+    if not progress:
+        common.append("--no-progress")
+    if m.get("lockstep"):
+        rc = _lockstep(exp, m, specs, cfgs, devices, checkpoint_minutes, progress)
+    else:
+        rc = _one_by_one(exp, m, specs, cfgs, devices, common)
+    if rc:
+        return rc
     print(f"all {len(specs)} runs finished")
     if analyse:
         try:
@@ -432,7 +584,8 @@ def parser() -> argparse.ArgumentParser:
         prog="python -m jaxvox.experiment",
         description="Run the co-design experiment: arms (lamarck-cx: inheritance + crossover "
                     "0.5; lamarck: inheritance; baseline: evogym's GA x PPO) x seeds x tasks, "
-                    "each a resumable python -m jaxvox.evolve run folder, one after another; "
+                    "each a resumable python -m jaxvox.evolve run folder, the arms of a task "
+                    "and seed side by side (or --one-by-one); "
                     "then the analysis (python -m jaxvox.analysis).",
         epilog=f"protocols:\n{prot}\n\nPPO updates of 4 envs x 128 steps (512 env steps) "
                f"unless stated. A robot-update is one PPO update of one robot.",
@@ -448,6 +601,12 @@ def parser() -> argparse.ArgumentParser:
     a("--eval-interval", type=int, default=None, help="change the evaluation interval")
     a("--no-share-gen0", action="store_true",
       help="every run trains its own generation 0 (default: the arms share it)")
+    a("--one-by-one", dest="lockstep", action="store_false", default=None,
+      help="run each run alone, through jaxvox.evolve's command line (default: the arms of a "
+           "task and seed side by side, each generation of all arms trained in one batch)")
+    a("--lockstep", dest="lockstep", action="store_true",
+      help="the arms side by side (the default for a new experiment; with --resume, switch "
+           "an experiment begun --one-by-one to it)")
     a("--out", default=None, help="experiment folder (default runs/exp-PROTOCOL)")
     a("--resume", metavar="EXP", default=None,
       help="continue the experiment in EXP (its experiment.json decides the grid)")
@@ -478,7 +637,8 @@ def main(argv=None) -> int:
                 print(f"error: unknown task(s) {', '.join(bad)}", file=sys.stderr)
                 return 2
             exp = Path(ns.out or f"runs/exp-{p.name}")
-            m = new_manifest(p, arms, not ns.no_share_gen0, argv)
+            m = new_manifest(p, arms, not ns.no_share_gen0, argv,
+                             lockstep=ns.lockstep is not False)
             for s in specs_of(m):
                 config_of(s)                     # evolve refuses bad settings here
             if (exp / MANIFEST).exists():
@@ -489,7 +649,11 @@ def main(argv=None) -> int:
                           f"{exp} or choose another --out", file=sys.stderr)
                     return 2
                 m = old
+        if ns.resume is not None and ns.lockstep is not None:
+            m["lockstep"] = ns.lockstep
         print(describe(p, arms, m["share_gen0"]))
+        print("runs: " + ("the arms of a task and seed side by side (one batch per generation)"
+                          if m.get("lockstep") else "one after another"))
         if ns.dry_run:
             for s in specs_of(m):
                 print(f"  {s.folder}: python -m jaxvox.evolve {' '.join(s.evolve_args)}")

@@ -99,8 +99,8 @@ def make_run(path, best, *, task="Carrier-v0", method="baseline", crossover_rate
 def _fresh_controller(cfg, body, g, slot) -> bytes:
     import jax
 
-    from jaxvox.codesign.trainer import controller_templates
-    params, stats = controller_templates(cfg, body)
+    from jaxvox.codesign.trainer import fresh_controller
+    params, stats = fresh_controller(cfg, body)
     return rf.controller_bytes(jax.device_get(params), jax.device_get(stats))
 
 

@@ -127,7 +127,8 @@ def test_grid_kill_resume_skip(tmp_path, monkeypatch, capsys):
     exp = tmp_path / "exp"
     fake = FakeEvolve(kill=("Walker-v0-lamarck-s0", 1))
     monkeypatch.setattr(evolve, "main", fake)
-    args = ["--protocol", "tiny", "--seeds", "0", "1", "--out", str(exp), "--no-progress"]
+    args = ["--protocol", "tiny", "--seeds", "0", "1", "--out", str(exp), "--no-progress",
+            "--one-by-one"]
     with pytest.raises(Killed):
         ex.main(args)
     # run 1 died in its generation 1: generation 0 copied from run 0, nothing else finished
@@ -194,7 +195,7 @@ def test_grid_kill_resume_skip(tmp_path, monkeypatch, capsys):
 def test_unshared_gen0_gives_the_same_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(evolve, "main", FakeEvolve())
     shared, own = tmp_path / "shared", tmp_path / "own"
-    base = ["--protocol", "tiny", "--no-progress", "--no-analysis"]
+    base = ["--protocol", "tiny", "--no-progress", "--no-analysis", "--one-by-one"]
     assert ex.main(base + ["--out", str(shared)]) == 0
     assert ex.main(base + ["--out", str(own), "--no-share-gen0"]) == 0
     m = json.loads((own / ex.MANIFEST).read_text())
@@ -207,7 +208,7 @@ def test_refuses_what_it_cannot_continue(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(evolve, "main", FakeEvolve())
     exp = tmp_path / "exp"
     assert ex.main(["--protocol", "tiny", "--out", str(exp), "--arms", "baseline",
-                    "--no-analysis"]) == 0
+                    "--no-analysis", "--one-by-one"]) == 0
     capsys.readouterr()
     assert ex.main(["--protocol", "tiny", "--out", str(exp), "--no-analysis"]) == 2
     assert "holds another experiment" in capsys.readouterr().err
@@ -250,7 +251,7 @@ def test_tiny_protocol_for_real(tmp_path):
     env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"),
                JAXVOX_KILL_AT="experiment-run-1")
     cmd = [sys.executable, "-m", "jaxvox.experiment", "--protocol", "tiny", "--arms",
-           "lamarck", "baseline", "--out", str(exp), "--no-progress"]
+           "lamarck", "baseline", "--out", str(exp), "--no-progress", "--one-by-one"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
     assert p.returncode == -9, p.stdout + p.stderr
     assert "generation 0 copied from Walker-v0/lamarck/s0" in p.stdout
@@ -280,3 +281,93 @@ def test_tiny_protocol_for_real(tmp_path):
     html = (exp / "report.html").read_text()
     assert html.count('id="fig6-Walker-v0"') == 1 and 'id="claims"' in html
     assert html.count("data:image/gif") == 2         # each run's best.gif
+
+
+def _fake_training(robots, cfg, parents_pop, gen):
+    """Stands in for PPO: a fitness from the run's seed, the generation and the body, the
+    controller a fresh network (so runs resume from their saved controllers)."""
+    import jax
+
+    from jaxvox.codesign.trainer import controller_templates
+    curves = []
+    for r in robots:
+        r.inherited = cfg.method == "lamarck" and parents_pop is not None
+        code = int(S.body_hash(r.body)) % 997
+        r.fitness = 0.1 * cfg.seed + 0.001 * code + gen * (1.0 + r.inherited)
+        r.best_update = 1
+        r.params, r.obs_stats = jax.tree.map(lambda t: np.zeros(t.shape, t.dtype),
+                                             controller_templates(cfg, r.body))
+        curves.append(curve_rows(r.fitness, r.inherited))
+    return curves
+
+
+def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
+    """The arms side by side (default) against one after another, the training replaced by
+    the same stand-in: every run folder the same, byte for byte, also when the side-by-side
+    experiment is killed between two arms' saves of one generation and resumed."""
+    from jaxvox.codesign import trainer as tr
+    calls = []
+
+    def together(trainers, jobs, ckpt=None, log=print):
+        assert len({t.pieces for t in trainers}) == 1       # one batch, one program
+        calls.append([(t.cfg.method, t.cfg.crossover_rate, gen, len(robots))
+                      for t, (robots, _, _, gen) in zip(trainers, jobs)])
+        return [_fake_training(robots, t.cfg, parents, gen)
+                for t, (robots, parents, _, gen) in zip(trainers, jobs)]
+
+    def alone(self, robots, parents, rng, gen, ckpt=None, log=print):
+        calls.append([(self.cfg.method, self.cfg.crossover_rate, gen, len(robots))])
+        return _fake_training(robots, self.cfg, parents, gen)
+
+    monkeypatch.setattr(tr.Trainer, "run", alone)
+    monkeypatch.setattr(ex, "train_together", together)
+    monkeypatch.setattr(evolve, "write_best_gif", lambda out, log: (out / "best.gif")
+                        .write_bytes(b"GIF89a fake"))
+    base = ["--protocol", "tiny", "--no-progress", "--no-analysis", "--devices", "1"]
+    one, side = tmp_path / "one", tmp_path / "side"
+    assert ex.main(base + ["--out", str(one), "--one-by-one"]) == 0
+    assert len(calls) == 7 and all(len(c) == 1 for c in calls)    # 3 + 2 + 2 generations
+    calls.clear()
+
+    real_fault, hits = rf.fault, []
+
+    def fault(point):
+        hits.append(point)
+        if point == "finished-1" and hits.count(point) == 1:
+            raise Killed                       # after the first arm saved generation 1
+        real_fault(point)
+
+    monkeypatch.setattr(rf, "fault", fault)
+    with pytest.raises(Killed):
+        ex.main(base + ["--out", str(side)])
+    lam_cx, lam, bl = ("lamarck", 0.5), ("lamarck", 0.0), ("baseline", 0.0)
+    # generation 0 once, alone (the other arms copy it), then generation 1 of the three arms
+    # together
+    assert calls == [[(*lam_cx, 0, 3)], [(*lam_cx, 1, 1), (*lam, 1, 1), (*bl, 1, 1)]]
+    m = json.loads((side / ex.MANIFEST).read_text())
+    assert m["lockstep"] and [r["gen0_from"] for r in m["runs"]] == \
+        [None, "Walker-v0/lamarck-cx/s0", "Walker-v0/lamarck-cx/s0"]
+    assert [ex.trained(side / r["folder"]) for r in m["runs"]] == [4, 3, 3]
+    calls.clear()
+    capsys.readouterr()
+    assert ex.main(["--resume", str(side), "--no-progress", "--no-analysis",
+                    "--devices", "1"]) == 0
+    assert "arms finished side by side" in capsys.readouterr().out
+    # the two arms left in generation 1, then the last generation of all three
+    assert calls == [[(*lam, 1, 1), (*bl, 1, 1)],
+                     [(*lam_cx, 2, 1), (*lam, 2, 1), (*bl, 2, 1)]]
+    m = json.loads((side / ex.MANIFEST).read_text())
+    assert all(r["status"] == "done" for r in m["runs"])
+    assert m["runs"][0]["sessions"][-1]["lockstep"] == [r["key"] for r in m["runs"]]
+    assert not list(side.glob("lockstep-*.npz"))
+    for r in m["runs"]:
+        a, b = folder_files(one / r["folder"]), folder_files(side / r["folder"])
+        assert len(a) > 20 and a == b, r["folder"]
+        assert (side / r["folder"] / "best.gif").exists()
+    # inherited in the lamarck arms' children only
+    kids = [json.loads(f.read_text()) for f in (side / "Walker-v0-baseline-s0").glob(
+        "gen_01/id_*/info.json")]
+    assert kids and not any(k["inherited"] for k in kids)
+    kids = [json.loads(f.read_text()) for f in (side / "Walker-v0-lamarck-s0").glob(
+        "gen_01/id_*/info.json")]
+    assert kids and all(k["inherited"] for k in kids)

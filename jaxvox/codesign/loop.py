@@ -4,6 +4,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -29,8 +30,10 @@ class Progress:
     steps/s (training steps of the real robots, timed between updates: compilation and
     evaluation-free gaps before a batch's first update are not counted)."""
 
-    def __init__(self, cfg: EvolveConfig, steps_per_update: int, enabled: bool = True):
-        self.bar = tqdm(total=cfg.budget * cfg.ppo_updates, unit="robot-upd", disable=not enabled,
+    def __init__(self, cfg: EvolveConfig, steps_per_update: int, enabled: bool = True,
+                 total: int | None = None):
+        total = cfg.budget * cfg.ppo_updates if total is None else total
+        self.bar = tqdm(total=total, unit="robot-upd", disable=not enabled,
                         dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
         self.spu = steps_per_update
         self.batch = 0
@@ -138,6 +141,78 @@ def open_folder(cfg: EvolveConfig, out: Path, resume: bool) -> None:
         rf.write_json(cfg_path, cfg.to_json())
 
 
+@dataclasses.dataclass
+class Proposal:
+    """The next generation of a run, before training: `to_train` (the born robots the budget
+    still allows) are trained with `rng` and `parents_pop` (the previous generation)."""
+    gen: int
+    rng: np.random.Generator
+    born: list
+    new_pop: list
+    survivors: list
+    parents_pop: list | None
+    to_train: list
+
+
+class Run:
+    """A co-design run in its folder, generation by generation: `propose()` the next
+    generation, train its robots (alone, `Trainer.run`, or beside other runs' robots,
+    `trainer.train_together`), `commit()` it. Opening checks the folder (`open_folder`)
+    and loads its finished generations."""
+
+    def __init__(self, cfg: EvolveConfig, out: Path, resume: bool = False,
+                 log: Callable[[str], None] = print):
+        cfg.validate()
+        self.cfg, self.out, self.log = cfg, Path(out), log
+        open_folder(cfg, self.out, resume)
+        _, self.records, self.seen, self.pop = _load_state(self.out, cfg)
+        self.n_trained = self.records[-1]["n_trained"] if self.records else 0
+        self.best = max((f for rec in self.records for f in rec["fitness"] if f is not None),
+                        default=None)
+        self.gen = len(self.records)
+        if self.records:
+            log(f"resuming {self.out}: {len(self.records)} generation(s) done, "
+                f"{self.n_trained}/{cfg.budget} robots trained")
+
+    @property
+    def done(self) -> bool:
+        return self.n_trained >= self.cfg.budget
+
+    def propose(self) -> Proposal | None:
+        """The next generation (None once the budget is trained)."""
+        if self.done:
+            return None
+        cfg, gen = self.cfg, self.gen
+        rng = np.random.default_rng([cfg.seed, gen])
+        born, new_pop, survivors = next_generation(rng, cfg, gen, self.pop, self.seen,
+                                                   self.n_trained)
+        return Proposal(gen, rng, born, new_pop, survivors, self.pop if gen else None,
+                        born[:cfg.budget - self.n_trained])
+
+    def commit(self, p: Proposal, curves: list, after_generation: Callable | None = None):
+        """Save generation `p` once its robots are trained (`curves`: their learning curves)."""
+        out = self.out
+        self.n_trained += len(p.to_train)
+        for r in p.to_train:
+            if r.fitness is not None and math.isfinite(r.fitness):
+                self.best = r.fitness if self.best is None else max(self.best, r.fitness)
+        rec = _save_generation(out, p.gen, p.new_pop, p.survivors, self.n_trained, p.born,
+                               {r.id: c for r, c in zip(p.to_train, curves)})
+        self.records.append(rec)
+        rf.write_fitness_csv(out, self.records)
+        (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
+        if after_generation is not None:
+            after_generation(out, self.log)
+        rf.fault(f"finished-{p.gen}")
+        self.pop = p.new_pop
+        self.gen += 1
+
+    def summary(self) -> None:
+        self.log(f"done: {self.n_trained} robots trained in {self.gen} generations; best "
+                 f"fitness {'-' if self.best is None else f'{self.best:.4f}'}")
+        self.log(f"results in {self.out}/ (fitness.csv, summary.png, best.gif, gen_*/id_*/)")
+
+
 def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
         log: Callable[[str], None] = print, devices: int | None = None,
         checkpoint_s: float = 600.0, after_generation: Callable | None = None,
@@ -155,62 +230,37 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
 
     `after_generation(out, log)` runs once a generation is saved, `at_end(out, log)` once the
     budget is trained (`jaxvox.evolve` draws summary.png and best.gif there)."""
-    cfg.validate()
     enable_compilation_cache()
     out = Path(out)
-    open_folder(cfg, out, resume)
-
     bar: Progress | None = None
     on_update = None
     if progress:
         holder: list[Progress] = []
         on_update = lambda j: holder[0].on_update(j) if holder else None  # noqa: E731
+    cfg.validate()
+    open_folder(cfg, out, resume)           # a bad folder is refused before any compiling
+    # the trainer before anything runs on JAX (it sets the CPU's device count)
     trainer = Trainer(cfg, on_update=on_update, devices=devices, checkpoint_s=checkpoint_s)
     if trainer.n_devices > 1:
         log(f"training each generation split over {trainer.n_devices} devices")
-    gens, records, seen, pop = _load_state(out, cfg)
+    r = Run(cfg, out, resume=True, log=log)
     if progress:
         bar = Progress(cfg, trainer.pcfg.batch_size)
         holder.append(bar)
-    n_trained = records[-1]["n_trained"] if records else 0
-    if bar is not None:
-        bar.bar.update(n_trained * cfg.ppo_updates)
-    best = max((f for rec in records for f in rec["fitness"] if f is not None), default=None)
-    gen = len(records)
-    if records:
-        log(f"resuming {out}: {len(records)} generation(s) done, {n_trained}/{cfg.budget} "
-            f"robots trained")
+        bar.bar.update(r.n_trained * cfg.ppo_updates)
     try:
-        while n_trained < cfg.budget:
-            rng = np.random.default_rng([cfg.seed, gen])
-            born, new_pop, survivors = next_generation(rng, cfg, gen, pop, seen, n_trained)
-            parents_pop = pop if gen else None
-            to_train = born[:cfg.budget - n_trained]
+        while (p := r.propose()) is not None:
             if bar is not None:
-                bar.start_batch(len(to_train), gen, n_trained, cfg.budget, best)
-            curves = trainer.run(to_train, parents_pop, rng, gen, out / rf.TRAINING, log)
-            n_trained += len(to_train)
-            for r in to_train:
-                if r.fitness is not None and math.isfinite(r.fitness):
-                    best = r.fitness if best is None else max(best, r.fitness)
-            rec = _save_generation(out, gen, new_pop, survivors, n_trained, born,
-                                   {r.id: c for r, c in zip(to_train, curves)})
-            records.append(rec)
-            rf.write_fitness_csv(out, records)
-            (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
-            if after_generation is not None:
-                after_generation(out, log)
-            rf.fault(f"finished-{gen}")
-            pop = new_pop
-            gen += 1
+                bar.start_batch(len(p.to_train), p.gen, r.n_trained, cfg.budget, r.best)
+            curves = trainer.run(p.to_train, p.parents_pop, p.rng, p.gen, out / rf.TRAINING,
+                                 log)
+            r.commit(p, curves, after_generation)
             if bar is not None:
-                bar.start_batch(0, gen, n_trained, cfg.budget, best)
+                bar.start_batch(0, r.gen, r.n_trained, cfg.budget, r.best)
     finally:
         if bar is not None:
             bar.close()
     if at_end is not None:
         at_end(out, log)
-    log(f"done: {n_trained} robots trained in {gen} generations; best fitness "
-        f"{'-' if best is None else f'{best:.4f}'}")
-    log(f"results in {out}/ (fitness.csv, summary.png, best.gif, gen_*/id_*/)")
+    r.summary()
     return out

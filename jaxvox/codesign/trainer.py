@@ -8,6 +8,7 @@ run folder's `training.npz` between updates and resumed from it.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -38,11 +39,17 @@ def bucket(n: int, population: int) -> int:
     return next(s for s in sizes if s >= n)
 
 
-def controller_templates(cfg: EvolveConfig, body):
-    """Fresh (params, obs_stats) of `body`: the structure a controller file restores into."""
+def fresh_controller(cfg: EvolveConfig, body):
+    """Fresh (params, obs_stats) of `body` (the network PPO would start it with, key 0)."""
     layout = pol.body_layout(make(cfg.task, cfg.mode), body)
     params = pol.init_params(ppo.network(cfg.ppo_config()), jax.random.key(0), layout)
     return params, core.stats_init(int(layout.in_mask.shape[0]))
+
+
+def controller_templates(cfg: EvolveConfig, body):
+    """The structure a controller file of `body` restores into: `fresh_controller`'s shapes
+    and dtypes only (computing the fresh network op by op took 5.5 s per body)."""
+    return jax.eval_shape(lambda: fresh_controller(cfg, body))
 
 
 def _fault_nan(bodies, robots):
@@ -59,12 +66,39 @@ def _fault_nan(bodies, robots):
     return bodies.replace(env=bodies.env.replace(model=m.replace(rest=rest)))
 
 
+@dataclasses.dataclass
+class Batch:
+    """Robots of one generation made ready to train: their per-body keys, bodies, inherited
+    (params, obs_stats) or None (fresh), and the bodies as a host array (the checkpoint's
+    tag); the batch's rows past `len(robots)` repeat its first robot (padding)."""
+    robots: list
+    gen: int
+    keys: jax.Array
+    bodies: ppo.Bodies
+    init: object
+    stats: object
+    grids: np.ndarray
+
+
+def _stack(xs):
+    return jax.tree.map(lambda *x: jnp.stack(x), *xs)
+
+
+def fresh_stats(bodies: ppo.Bodies):
+    """Fresh observation statistics of each of `bodies` (as PPO starts them when given none)."""
+    B, I = bodies.layout.in_mask.shape
+    return _stack([core.stats_init(int(I)) for _ in range(B)])
+
+
 class Trainer:
     """Trains batches of robots of one run, one PPO update per jitted call (`Pieces`: its
-    init / update / finish programs compile once per batch size)."""
+    init / update / finish programs compile once per batch size). Trainers of runs with the
+    same PPO settings can share one `Pieces` and train their generations together
+    (`train_together`)."""
 
     def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
-                 devices: int | None = None, checkpoint_s: float = 600.0):
+                 devices: int | None = None, checkpoint_s: float = 600.0,
+                 pieces: Pieces | None = None):
         self.cfg = cfg
         self.pcfg = cfg.ppo_config()
         self.on_update = on_update
@@ -72,10 +106,14 @@ class Trainer:
         self.net = ppo.network(self.pcfg)
         devs = sim.shard.host_devices(devices)
         self.n_devices = len(devs)
-        mesh = sim.shard.batch_mesh(devs) if len(devs) > 1 else None
-        # one update per jitted piece: progress from the host (no callbacks in the programs,
-        # so they can be cached on disk) and a checkpoint between any two updates
-        self.pieces = Pieces(self.pcfg, mesh)
+        if pieces is None:
+            mesh = sim.shard.batch_mesh(devs) if len(devs) > 1 else None
+            # one update per jitted piece: progress from the host (no callbacks in the
+            # programs, so they can be cached on disk) and a checkpoint between any two updates
+            pieces = Pieces(self.pcfg, mesh)
+        elif pieces.cfg != self.pcfg:
+            raise ValueError("a shared Pieces must have this run's PPO settings")
+        self.pieces = pieces
         self._apply = self._fresh = None
 
     def env_steps_per_robot(self) -> int:
@@ -88,8 +126,15 @@ class Trainer:
         learning curves. `parents_pop`: the previous generation (for inheritance). `ckpt`: the
         training checkpoint file, written every `checkpoint_s` seconds and resumed from when
         it holds this generation's training."""
+        batch = self.prepare(robots, parents_pop, rng, gen)
+        return self.fill(robots, self.train(batch, ckpt, log))
+
+    def prepare(self, robots: list[Robot], parents_pop: list[Robot] | None, rng, gen: int,
+                size: int | None = None) -> Batch:
+        """`robots` as a Batch of `size` rows (default: `bucket`), their controllers inherited
+        from `parents_pop` under --method lamarck (draws from `rng`)."""
         cfg, n = self.cfg, len(robots)
-        B = bucket(n, cfg.population)
+        B = bucket(n, cfg.population) if size is None else size
         pad = robots + [robots[0]] * (B - n)
         bodies = _fault_nan(ppo.make_bodies(self.pcfg, [r.body for r in pad]), pad)
         base = jax.random.fold_in(jax.random.key(cfg.seed), gen)
@@ -99,8 +144,15 @@ class Trainer:
             init, stats = self._inherit(pad, parents_pop, bodies, keys, rng)
             for r in robots:
                 r.inherited = True
-        keys, bodies, init, stats = self.pieces.pad((keys, bodies, init, stats))
-        tag = {"gen": np.asarray(gen), "bodies": np.stack([r.body for r in pad]),
+        return Batch(robots, gen, keys, bodies, init, stats, np.stack([r.body for r in pad]))
+
+    def train(self, batch: Batch, ckpt: Path | None = None,
+              log: Callable[[str], None] = print):
+        """The TrainResult (on the host) of `batch`'s robots, checkpointed to `ckpt`."""
+        n = len(batch.robots)
+        keys, bodies, init, stats = self.pieces.pad((batch.keys, batch.bodies, batch.init,
+                                                     batch.stats))
+        tag = {"gen": np.asarray(batch.gen), "bodies": batch.grids,
                "devices": np.asarray(self.n_devices)}
         t0 = time.perf_counter()
         ck, before = self._resume(ckpt, tag, keys, bodies, init, stats, log)
@@ -126,16 +178,22 @@ class Trainer:
                                          or ck.done == self.pcfg.num_updates):
                     save(ck)
                     saved = time.monotonic()
-                    rf.fault(f"update-{gen}-{ck.done}")
+                    rf.fault(f"update-{batch.gen}-{ck.done}")
         except KeyboardInterrupt:
             if ckpt is not None and ck.done:      # Ctrl-C: keep the updates done so far
                 save(ck)
             raise
         res = jax.device_get(self.pieces.result(ck, n))
-        log(f"generation {gen}: {n} robots x {self.pcfg.num_updates} PPO updates trained in "
-            f"{took():.0f} s" + (" (over several processes)" if before else ""))
+        log(f"generation {batch.gen}: {n} robots x {self.pcfg.num_updates} PPO updates "
+            f"trained in {took():.0f} s" + (" (over several processes)" if before else ""))
+        return res
+
+    def fill(self, robots: list[Robot], res, first: int = 0) -> list:
+        """Give `robots` (rows `first`, `first + 1`, ... of `res`) their fitness, best update
+        and controller; their learning curves."""
         curves = []
-        for i, r in enumerate(robots):
+        for k, r in enumerate(robots):
+            i = first + k
             f = float(res.fitness[i])
             r.fitness = f if math.isfinite(f) else -math.inf
             r.best_update = int(res.best_update[i])
@@ -192,18 +250,20 @@ class Trainer:
                                       rng, options=opts, hidden=self.pcfg.hidden)
         if self._apply is None:
             self._apply = jax.jit(inherit.apply)
-            self._fresh = jax.jit(jax.vmap(lambda k, lay: pol.init_params(
-                self.net, jax.random.split(k, 3)[0], lay)))       # the key train() would use
-        stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)
-        params = self._apply(tables, stack([p.params for p in parents_pop]),
-                             self._fresh(keys, bodies.layout))
+        params = self._apply(tables, _stack([p.params for p in parents_pop]),
+                             self.fresh_params(keys, bodies))
         stats = None
         if cfg.inherit_obs_stats:
-            I = int(bodies.layout.in_mask.shape[-1])
-            fresh = stack([core.stats_init(I) for _ in pad])
-            stats = inherit.apply_obs_stats(tables, stack([p.obs_stats for p in parents_pop]),
-                                            fresh)
+            stats = inherit.apply_obs_stats(tables, _stack([p.obs_stats for p in parents_pop]),
+                                            fresh_stats(bodies))
         return params, stats
+
+    def fresh_params(self, keys, bodies: ppo.Bodies):
+        """The networks PPO starts `bodies` with when given none (the same key, the same bits)."""
+        if self._fresh is None:
+            self._fresh = jax.jit(jax.vmap(lambda k, lay: pol.init_params(
+                self.net, jax.random.split(k, 3)[0], lay)))       # the key train() would use
+        return self._fresh(keys, bodies.layout)
 
     def _curve(self, res, i):
         p = self.pcfg
@@ -217,3 +277,41 @@ class Trainer:
                          repr(float(m.last_ep_ret[i, j])) if m.episodes[i, j] > 0 else "",
                          int(m.episodes[i, j])])
         return (["update", "env_steps", "eval_return", "train_return", "train_episodes"], rows)
+
+
+def train_together(trainers: list[Trainer], jobs: list[tuple], ckpt: Path | None = None,
+                   log: Callable[[str], None] = print) -> list[list]:
+    """Train one generation of several runs in one batch: `jobs[k]` = (robots, parents_pop,
+    rng, gen) of the run of `trainers[k]` (the trainers share one `Pieces`, so the runs have
+    the same PPO settings). Each run's robots are prepared as `Trainer.run` prepares them
+    (their keys and inheritance are the run's own); the joint batch is padded only to the
+    device count, so each new total compiles once (a generation trains far longer than that).
+    Returns each run's learning curves. A robot's bits can differ from a training of its run
+    alone: another batch size is another program."""
+    pieces = trainers[0].pieces
+    if any(t.pieces is not pieces for t in trainers):
+        raise ValueError("train_together needs trainers that share one Pieces")
+    parts = [t.prepare(*job, size=len(job[0])) for t, job in zip(trainers, jobs)]
+    gens = {p.gen for p in parts}
+    if len(gens) != 1:
+        raise ValueError(f"train_together trains one generation of every run, got {sorted(gens)}")
+
+    def join(get, fresh):
+        xs = [get(p) for p in parts]
+        if all(x is None for x in xs):
+            return None
+        xs = [fresh(t, p) if x is None else x for t, p, x in zip(trainers, parts, xs)]
+        return jax.tree.map(lambda *a: jnp.concatenate(a), *xs)
+
+    joint = Batch(
+        robots=[r for p in parts for r in p.robots], gen=parts[0].gen,
+        keys=join(lambda p: p.keys, None), bodies=join(lambda p: p.bodies, None),
+        init=join(lambda p: p.init, lambda t, p: t.fresh_params(p.keys, p.bodies)),
+        stats=join(lambda p: p.stats, lambda t, p: fresh_stats(p.bodies)),
+        grids=np.concatenate([p.grids for p in parts]))
+    res = trainers[0].train(joint, ckpt, log)
+    curves, first = [], 0
+    for t, p in zip(trainers, parts):
+        curves.append(t.fill(p.robots, res, first))
+        first += len(p.robots)
+    return curves
