@@ -16,7 +16,7 @@ import numpy as np
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
 from jaxvox.codesign.population import Robot
-from jaxvox.codesign.trainer import Trainer, fresh_controller, train_together
+from jaxvox.codesign.trainer import Trainer, controller_templates, train_together
 
 TINY = EvolveConfig(task="Walker-v0", population=3, budget=5, ppo_updates=2, ppo_envs=2,
                     ppo_steps=16, episode_steps=20, eval_interval=1, seed=3)
@@ -28,10 +28,11 @@ def _robots():
     parents = []
     for i in range(2):
         p = Robot(0, i, bodies[i], "sample", [], fitness=1.0 + i, best_update=1)
-        params, stats = fresh_controller(TINY, p.body)
+        params, stats = controller_templates(TINY, p.body)
         # a trained-looking parent: weights unlike any fresh network's
-        p.params = jax.tree.map(lambda x: np.asarray(x) * 1.5 + 0.01, params)
-        p.obs_stats = jax.tree.map(np.asarray, stats)
+        p.params = jax.tree.map(lambda t: rng.normal(0.0, 0.3, t.shape).astype(t.dtype), params)
+        p.obs_stats = jax.tree.map(lambda t: np.abs(rng.normal(1.0, 0.2, t.shape))
+                                   .astype(t.dtype), stats)
         parents.append(p)
     kids = [Robot(1, 0, bodies[2], "mutation", [[0, 0]]),
             Robot(1, 2, bodies[3], "mutation", [[0, 1]])]
