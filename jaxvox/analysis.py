@@ -34,12 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from jaxvox.codesign import runfolder as rf
+from jaxvox.codesign import structure as S
 from jaxvox.codesign.runfolder import RunFolderError
 
 #: the paper's claims (abstract, section 5); fewer robots to reach the baseline's best
 PAPER_REDUCTION = {"lamarck": 42.0, "lamarck-cx": 37.0}
 PAPER_FINAL_GAIN = 11.0
 MIN_UPDATES = 500              # fewer PPO updates per robot: controllers barely learn
+MIN_CHILD_GENERATIONS = 3      # fewer generations after generation 0: selection barely acts
 #: tasks the paper reports as solved by the baseline (only the robots-to-reach claim applies)
 SOLVED_BY_BASELINE = ("BridgeWalker-v0",)
 SETTING_FIELDS = ("task", "population", "budget", "ppo_updates", "ppo_envs", "ppo_steps",
@@ -245,11 +247,19 @@ def claims(res: dict) -> list[dict]:
         common.append("one seed per arm (no spread)")
     if any(not d["curve"]["complete"] for d in arms.values()):
         common.append("some runs are not finished")
+    # the GA's claims also need selection to act over several generations
+    ga = list(common)
+    kids = len(S.generation_schedule(s["budget"], s["population"], s["elite_rate_high"],
+                                     s["elite_rate_low"]).children)
+    if kids < MIN_CHILD_GENERATIONS:
+        ga.append(f"{kids} generation{'s' if kids != 1 else ''} of children after generation "
+                  f"0 ({s['budget']} robots per run, population {s['population']}): "
+                  f"selection acts too few times")
     out = []
     base = arms.get("baseline")
     for a in ("lamarck", "lamarck-cx"):
         d = arms.get(a)
-        why = list(common)
+        why = list(ga)
         measured = None
         if d is None or base is None:
             why.append(f"no {'baseline' if base is None else a} arm")
@@ -266,7 +276,7 @@ def claims(res: dict) -> list[dict]:
                     "testable": not why, "why_not": "; ".join(why)})
     for a in ("lamarck", "lamarck-cx"):
         d = arms.get(a)
-        why = list(common)
+        why = list(ga)
         measured = None
         if s["task"] in SOLVED_BY_BASELINE:
             why.append(f"the paper reports {s['task']} as solved by the baseline: only the "

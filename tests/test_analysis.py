@@ -108,6 +108,15 @@ def test_claims_the_protocol_cannot_test(tmp_path):
                    "generation 0 (shared by the arms) already reaches",
                    "solved by the baseline"):
         assert reason in why, (reason, why)
+    # one generation of children is too few for the GA's claims, not for the jump-start's
+    make_grid(tmp_path / "short", best={a: {sd: c[:2] for sd, c in seeds.items()}
+                                        for a, seeds in BEST.items()})
+    res_short = an.analyse([tmp_path / "short" / f"Carrier-v0-{a}-s{sd}" for a in BEST
+                            for sd in (0, 1)])
+    short = {c["claim"]: c for c in res_short["settings"][0][1]["claims"]}
+    for claim, c in short.items():
+        assert ("1 generation of children after generation 0" in c["why_not"]) == \
+            ("Figure 7" not in claim), (claim, c["why_not"])
     # robots to reach: every arm at generation 0 (4 robots), a 0% reduction
     reach = res["settings"][0][1]["arms"]["lamarck"]["reach"]
     assert (reach["n_arm"], reach["n_baseline"], reach["reduction_pct"]) == (4, 4, 0.0)
