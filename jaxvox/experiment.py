@@ -444,8 +444,7 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
     waiting = [k for k, (st, (_, c)) in enumerate(zip(sts, group))
                if k and st == "new" and m["share_gen0"] and gen0_matches(donor_cfg, c)]
     runs: dict = {}
-    for k, (spec, cfg) in enumerate(group):
-        rec = recs[k]
+    for rec in recs:
         rec["status"] = "running"
         rec["sessions"].append({"start": _now(), "t0": time.time(), "end": None,
                                 "devices": devices, "lockstep": [s.key for s, _ in group]})
