@@ -371,3 +371,42 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
     kids = [json.loads(f.read_text()) for f in (side / "Walker-v0-lamarck-s0").glob(
         "gen_01/id_*/info.json")]
     assert kids and all(k["inherited"] for k in kids)
+
+
+@pytest.mark.skipif(os.environ.get("JAXVOX_SLOW_TESTS") != "1",
+                    reason="trains for real (the tiny grid's PPO programs compile); set "
+                           "JAXVOX_SLOW_TESTS=1")
+@pytest.mark.xdist_group("experiment-real")
+def test_tiny_protocol_side_by_side_for_real(tmp_path):
+    """The arms side by side with the real trainer: killed (kill -9) right after the first arm
+    saved generation 1, resumed; the other two arms train generation 1 again together, then
+    all three the last generation."""
+    exp = tmp_path / "exp"
+    env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"),
+               JAXVOX_KILL_AT="finished-1")
+    cmd = [sys.executable, "-m", "jaxvox.experiment", "--protocol", "tiny", "--out", str(exp),
+           "--no-progress", "--no-analysis"]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
+    assert p.returncode == -9, p.stdout + p.stderr
+    assert "generation 1: 3 robots x 3 PPO updates trained in" in p.stdout
+    runs = [exp / f"Walker-v0-{a}-s0" for a in ex.ARMS]
+    assert [ex.trained(r) for r in runs] == [4, 3, 3]
+    env.pop("JAXVOX_KILL_AT")
+    p = subprocess.run([sys.executable, "-m", "jaxvox.experiment", "--resume", str(exp),
+                        "--no-progress", "--no-analysis"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=1500)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "generation 1: 2 robots x 3 PPO updates trained in" in p.stdout
+    assert "generation 2: 3 robots x 3 PPO updates trained in" in p.stdout
+    assert "3 arms finished side by side" in p.stdout
+    assert [ex.trained(r) for r in runs] == [5, 5, 5]
+    assert all((r / "best.gif").exists() for r in runs)
+    assert not list(exp.glob("lockstep-*.npz")) and not list(exp.glob("*/training.npz"))
+    g0 = [{k: v for k, v in folder_files(r).items() if k.startswith("gen_00")} for r in runs]
+    assert g0[0] and g0[0] == g0[1] == g0[2]
+    for r, inherited in zip(runs, (True, True, False)):
+        kids = [json.loads(f.read_text()) for f in r.glob("gen_0[12]/id_*/info.json")]
+        assert len(kids) == 2 and all(k["inherited"] == inherited and k["trained"]
+                                      and np.isfinite(k["fitness"]) for k in kids), kids
+    m = json.loads((exp / ex.MANIFEST).read_text())
+    assert m["lockstep"] and all(r["status"] == "done" for r in m["runs"])
