@@ -478,6 +478,7 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
             print(f"{spec.key}: generation 0 copied from {donor_spec.key}")
             opened(k, loop.Run(cfg, outs[k], resume=True))
             waiting.remove(k)
+        rf.write_json(exp / MANIFEST, m)       # gen0_from, before a kill could lose it
 
     for k, (spec, cfg) in enumerate(group):
         if k not in waiting:
