@@ -120,7 +120,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=40)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--drift", type=int, default=0, metavar="T",
-                   help="also roll T env steps and compare the trajectories")
+                   help="also roll T env steps of min(batch, 16) bodies and compare the "
+                        "trajectories")
     a = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     sys.path.insert(0, str(ROOT / "benchmarks"))

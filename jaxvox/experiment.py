@@ -285,7 +285,8 @@ def new_manifest(p: Protocol, arms, share_gen0: bool, argv, lockstep: bool = Fal
              "gen0_from": None, "sessions": []} for s in grid(p, arms)]
     return {"kind": "jaxvox.experiment", "format": FORMAT, "protocol": p.to_json(),
             "arms": {a: {"method": ARMS[a][0], "crossover_rate": ARMS[a][1]} for a in arms},
-            "share_gen0": share_gen0, "lockstep": lockstep, "created": _now(), "jaxvox_commit": _commit(),
+            "share_gen0": share_gen0, "lockstep": lockstep, "created": _now(),
+            "jaxvox_commit": _commit(),
             "command": ["python", "-m", "jaxvox.experiment", *argv], "runs": runs}
 
 

@@ -32,10 +32,10 @@ from jaxvox.rl import ppo_core as core
 from jaxvox.rl.pieces import Pieces
 
 
-def bucket(n: int, population: int) -> int:
-    """Padded batch size for `n` robots: the smallest quarter of the population >= n, so a run
-    compiles its PPO program for at most 4 batch sizes."""
-    sizes = sorted({max(1, math.ceil(population * k / 4)) for k in range(1, 5)})
+def bucket(n: int, population: int, parts: int = 4) -> int:
+    """Padded batch size for `n` robots: the smallest multiple of 1/`parts` of the population
+    >= n, so a run compiles its PPO program for at most `parts` batch sizes."""
+    sizes = sorted({max(1, math.ceil(population * k / parts)) for k in range(1, parts + 1)})
     return next(s for s in sizes if s >= n)
 
 
@@ -284,10 +284,11 @@ def train_together(trainers: list[Trainer], jobs: list[tuple], ckpt: Path | None
     """Train one generation of several runs in one batch: `jobs[k]` = (robots, parents_pop,
     rng, gen) of the run of `trainers[k]` (the trainers share one `Pieces`, so the runs have
     the same PPO settings). Each run's robots are prepared as `Trainer.run` prepares them
-    (their keys and inheritance are the run's own); the joint batch is padded only to the
-    device count, so each new total compiles once (a generation trains far longer than that).
-    Returns each run's learning curves. A robot's bits can differ from a training of its run
-    alone: another batch size is another program."""
+    (their keys and inheritance are the run's own); the joint batch is padded (with its first
+    robot) to a `bucket` of the summed populations in steps of a quarter of one population, so
+    a group of runs compiles for a bounded set of sizes. Returns each run's learning curves. A
+    robot's bits can differ from a training of its run alone: another batch size is another
+    program."""
     pieces = trainers[0].pieces
     if any(t.pieces is not pieces for t in trainers):
         raise ValueError("train_together needs trainers that share one Pieces")
@@ -295,20 +296,23 @@ def train_together(trainers: list[Trainer], jobs: list[tuple], ckpt: Path | None
     gens = {p.gen for p in parts}
     if len(gens) != 1:
         raise ValueError(f"train_together trains one generation of every run, got {sorted(gens)}")
+    n = sum(len(p.robots) for p in parts)
+    size = bucket(n, sum(t.cfg.population for t in trainers), 4 * len(trainers))
+    rows = np.concatenate([np.arange(n), np.zeros(size - n, np.int64)])   # pads: robot 0
 
     def join(get, fresh):
         xs = [get(p) for p in parts]
         if all(x is None for x in xs):
             return None
         xs = [fresh(t, p) if x is None else x for t, p, x in zip(trainers, parts, xs)]
-        return jax.tree.map(lambda *a: jnp.concatenate(a), *xs)
+        return jax.tree.map(lambda *a: jnp.concatenate(a)[rows], *xs)
 
     joint = Batch(
         robots=[r for p in parts for r in p.robots], gen=parts[0].gen,
         keys=join(lambda p: p.keys, None), bodies=join(lambda p: p.bodies, None),
         init=join(lambda p: p.init, lambda t, p: t.fresh_params(p.keys, p.bodies)),
         stats=join(lambda p: p.stats, lambda t, p: fresh_stats(p.bodies)),
-        grids=np.concatenate([p.grids for p in parts]))
+        grids=np.concatenate([p.grids for p in parts])[rows])
     res = trainers[0].train(joint, ckpt, log)
     curves, first = [], 0
     for t, p in zip(trainers, parts):

@@ -16,7 +16,7 @@ import numpy as np
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
 from jaxvox.codesign.population import Robot
-from jaxvox.codesign.trainer import Trainer, controller_templates, train_together
+from jaxvox.codesign.trainer import Trainer, bucket, controller_templates, train_together
 
 TINY = EvolveConfig(task="Walker-v0", population=3, budget=5, ppo_updates=2, ppo_envs=2,
                     ppo_steps=16, episode_steps=20, eval_interval=1, seed=3)
@@ -41,7 +41,11 @@ def _robots():
 
 
 def test_train_together_gives_each_run_its_own_bits():
-    lam, base = (dataclasses.replace(TINY, method=m) for m in ("lamarck", "baseline"))
+    # populations of 7: the joint batch of 3 robots is padded to 4 (a quarter of one
+    # population above 3)
+    lam, base = (dataclasses.replace(TINY, method=m, population=7)
+                 for m in ("lamarck", "baseline"))
+    assert bucket(3, 14, 8) == 4
     t_lam = Trainer(lam, devices=1)
     t_base = Trainer(base, devices=1, pieces=t_lam.pieces)
     parents, kids, fresh = _robots()
@@ -50,12 +54,12 @@ def test_train_together_gives_each_run_its_own_bits():
                                               (together[1], None, np.random.default_rng(6), 1)],
                             log=lambda s: None)
     assert [len(c) for c in curves] == [2, 1]
-    # alone, in batches of the joint one's size (3: one compiled program for all)
+    # alone, in batches of the joint one's size (4: one compiled program for all)
     alone_kids, alone_fresh = copy.deepcopy((kids, fresh))
-    res = t_lam.train(t_lam.prepare(alone_kids, parents, np.random.default_rng(5), 1, size=3),
+    res = t_lam.train(t_lam.prepare(alone_kids, parents, np.random.default_rng(5), 1, size=4),
                       log=lambda s: None)
     c_kids = t_lam.fill(alone_kids, res)
-    res = t_base.train(t_base.prepare(alone_fresh, None, np.random.default_rng(6), 1, size=3),
+    res = t_base.train(t_base.prepare(alone_fresh, None, np.random.default_rng(6), 1, size=4),
                        log=lambda s: None)
     c_fresh = t_base.fill(alone_fresh, res)
 
