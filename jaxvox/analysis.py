@@ -158,17 +158,19 @@ def jumpstart(runs: list[Run]) -> dict:
     """First evaluations and evaluation curves of an arm's children, by inherited/fresh."""
     out = {}
     for kind in ("inherited", "fresh"):
-        kids = [c for r in runs for c in r.children if bool(c["inherited"]) == (kind ==
-                                                                                  "inherited")]
+        kids = [(r.cfg["seed"], c) for r in runs for c in r.children
+                if bool(c["inherited"]) == (kind == "inherited")]
         if not kids:
             continue
-        first, first_upd, by_upd = [], [], {}
-        for c in kids:
+        first, first_upd, by_upd, whole, seeds = [], [], {}, [], []
+        for seed, c in kids:
             ev = read_curve(c["curve"])
             if not ev:
                 continue
             first_upd.append(ev[0][0])
             first.append(ev[0][1])
+            whole.append(float(np.mean([v for _, v in ev])))
+            seeds.append(seed)
             for u, v in ev:
                 by_upd.setdefault(u, []).append(v)
         if not first:
@@ -177,11 +179,50 @@ def jumpstart(runs: list[Run]) -> dict:
         out[kind] = {
             "children": len(kids), "first_eval": _stats(first),
             "first_eval_updates": sorted(set(first_upd)),
+            # per evaluated child: its seed, first evaluation, mean over all its evaluations
+            "values": {"seed": seeds, "first_eval": first, "curve_mean": whole},
             "curve": {"update": ups,
                       "mean": [float(np.mean(by_upd[u])) for u in ups],
                       "sd": [float(np.std(by_upd[u], ddof=1)) if len(by_upd[u]) > 1 else 0.0
                              for u in ups],
                       "n": [len(by_upd[u]) for u in ups]}}
+    return out
+
+
+def contrast(a, b, resamples: int = 10_000, seed: int = 0) -> dict:
+    """mean(a) - mean(b), with a 95% bootstrap interval (each group resampled on its own, with
+    replacement) and the one-sided permutation p-value of a difference at least as large when
+    the labels are exchanged. Children are treated as independent draws, which those of one
+    run are not quite (they share parents and a population). Fixed `seed`: the same numbers
+    each time."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    diff = float(a.mean() - b.mean())
+    rng = np.random.default_rng(seed)
+    boot = (a[rng.integers(0, len(a), (resamples, len(a)))].mean(1)
+            - b[rng.integers(0, len(b), (resamples, len(b)))].mean(1))
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    pooled = rng.permuted(np.tile(np.concatenate([a, b]), (resamples, 1)), axis=1)
+    perm = pooled[:, :len(a)].mean(1) - pooled[:, len(a):].mean(1)
+    p = (1 + int(np.sum(perm >= diff - 1e-12 * max(1.0, abs(diff))))) / (resamples + 1)
+    return {"n_a": int(len(a)), "n_b": int(len(b)), "diff": diff, "ci95": [float(lo), float(hi)],
+            "p_one_sided": float(p)}
+
+
+def jumpstart_contrast(inh: dict, fresh: dict) -> dict:
+    """Inherited children of an arm against the baseline's fresh ones: the first evaluation and
+    the mean evaluation return over training, pooled (`contrast`) and seed by seed."""
+    out = {}
+    for measure in ("first_eval", "curve_mean"):
+        a, b = inh["values"], fresh["values"]
+        c = contrast(a[measure], b[measure])
+        by_seed = {}
+        for sd in sorted(set(a["seed"]) & set(b["seed"])):
+            va = [v for s_, v in zip(a["seed"], a[measure]) if s_ == sd]
+            vb = [v for s_, v in zip(b["seed"], b[measure]) if s_ == sd]
+            by_seed[sd] = float(np.mean(va) - np.mean(vb))
+        c["by_seed"] = by_seed
+        c["seeds_ahead"] = sum(v > 0 for v in by_seed.values())
+        out[measure] = c
     return out
 
 
@@ -231,6 +272,11 @@ def analyse_setting(runs: list[Run]) -> dict:
                           "per_seed_not_reached": sum(v is None for v in reds)}
             d["final_gain_pct"] = 100.0 * (d["final"]["mean"] - base["final"]["mean"]) / abs(
                 base["final"]["mean"]) if base["final"]["mean"] != 0 else None
+        fresh = base["jumpstart"].get("fresh")
+        for a, d in res["arms"].items():
+            inh = d["jumpstart"].get("inherited")
+            if inh and fresh:
+                d["jumpstart_contrast"] = jumpstart_contrast(inh, fresh)
     res["claims"] = claims(res)
     return res
 
@@ -300,6 +346,12 @@ def claims(res: dict) -> list[dict]:
                            weights=[j["first_eval"]["n"] for j in inh])
         measured = (f"first evaluation {m_inh:.4g} (inherited) vs "
                     f"{fresh['first_eval']['mean']:.4g} (fresh)")
+        for a, d in arms.items():
+            c = d.get("jumpstart_contrast", {}).get("first_eval")
+            if c:
+                measured += (f"; {a} {c['diff']:+.4g}, 95% CI [{c['ci95'][0]:+.4g}, "
+                             f"{c['ci95'][1]:+.4g}], p = {c['p_one_sided']:.2g}, ahead in "
+                             f"{c['seeds_ahead']}/{len(c['by_seed'])} seeds")
         first = max(u for j in inh + [fresh] for u in j["first_eval_updates"])
         if first > 0.1 * s["ppo_updates"]:
             why.append(f"the first evaluation comes at update {first}, late in "
@@ -363,7 +415,8 @@ def write_table(out: Path, name: str, header, rows) -> list[Path]:
 
 def tables(results: list[tuple[str, dict]]) -> dict[str, tuple[list, list]]:
     t = {k: ([], []) for k in ("final_fitness", "robots_to_reach", "robots_to_reach_per_seed",
-                               "jumpstart_first_eval", "claims", "fitness_curves",
+                               "jumpstart_first_eval", "jumpstart_contrast", "claims",
+                               "fitness_curves",
                                "jumpstart_curves")}
 
     def put(name, header, row):
@@ -413,6 +466,12 @@ def tables(results: list[tuple[str, dict]]) -> dict[str, tuple[list, list]]:
                     put("jumpstart_curves", ["setting", "arm", "kind", "update", "children",
                                              "mean_eval_return", "sd"],
                         [name, a, kind, u, n, m, s])
+            for measure, c in d.get("jumpstart_contrast", {}).items():
+                put("jumpstart_contrast", ["setting", "arm", "measure", "inherited", "fresh",
+                                           "difference", "ci95_low", "ci95_high",
+                                           "p_one_sided", "seeds_ahead", "seeds"],
+                    [name, a, measure, c["n_a"], c["n_b"], c["diff"], c["ci95"][0],
+                     c["ci95"][1], c["p_one_sided"], c["seeds_ahead"], len(c["by_seed"])])
         for c in res["claims"]:
             put("claims", ["setting", "claim", "paper", "measured", "testable", "why_not"],
                 [name, c["claim"], c["paper"], c["measured"], "yes" if c["testable"] else "no",
@@ -542,6 +601,17 @@ def _jsonable(v):
     return v
 
 
+#: the tables a summary shows (name -> title), in this order
+HEADLINE_TABLES = {
+    "claims": "What this protocol can and cannot test",
+    "robots_to_reach": "Robots trained to reach the baseline's final best",
+    "final_fitness": "Final best fitness",
+    "jumpstart_first_eval": "Jump-start: first evaluation of children",
+    "jumpstart_contrast": "Jump-start: inherited minus fresh children (bootstrap 95% CI, "
+                          "one-sided permutation p)",
+}
+
+
 def summary_md(results, t, files, out: Path) -> str:
     parts = ["# Co-design analysis\n",
              "Generated by `python -m jaxvox.analysis` from the run folders alone.\n"]
@@ -554,10 +624,7 @@ def summary_md(results, t, files, out: Path) -> str:
         for f in files:
             if f.suffix == ".png" and f.stem.endswith(name.replace("/", "_")):
                 parts.append(f"![{f.stem}]({f.name})\n")
-    for name, title in (("claims", "What this protocol can and cannot test"),
-                        ("robots_to_reach", "Robots trained to reach the baseline's final best"),
-                        ("final_fitness", "Final best fitness"),
-                        ("jumpstart_first_eval", "Jump-start: first evaluation of children")):
+    for name, title in HEADLINE_TABLES.items():
         header, rows = t[name]
         if rows:
             parts.append(f"## {title}\n\n" + md_table(header, rows))
@@ -586,8 +653,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for name, (header, rows) in res["tables"].items():
-        if name in ("claims", "robots_to_reach", "final_fitness", "jumpstart_first_eval") \
-                and rows:
+        if name in HEADLINE_TABLES and rows:
             print(f"\n{name}:\n" + md_table(header, rows))
     print(f"wrote {len(res['files'])} files to {out}")
     return 0

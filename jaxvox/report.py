@@ -289,10 +289,7 @@ def experiment_sections(exp: Path, n_gifs: int, render: bool, log=print) -> str:
             if any(d["jumpstart"] for d in s["arms"].values()):
                 out.append(img(_png(an.jumpstart_figure(name, s)), "image/png",
                                f"{name} jump-start figure", id_=f"fig7-{name}"))
-        for key, title in (("claims", "What this protocol can and cannot test"),
-                           ("robots_to_reach", "Robots to reach the baseline's final best"),
-                           ("final_fitness", "Final best fitness"),
-                           ("jumpstart_first_eval", "Jump-start: first evaluation")):
+        for key, title in an.HEADLINE_TABLES.items():
             header, rows = res["tables"][key]
             if rows:
                 out.append(f"<h3>{esc(title)}</h3>" + html_table(header, rows, key))

@@ -74,6 +74,26 @@ def test_numbers_match_the_hand_computation(tmp_path):
         assert d["jumpstart"][kind]["curve"]["update"] == [0, 2, 4]
         assert d["jumpstart"][kind]["curve"]["mean"][2] == pytest.approx(np.mean(kids))
 
+    # inherited minus fresh: each child's first evaluation is its fitness - 0.5 or - 2.0, its
+    # curve (fitness - jump, fitness - 0.25, fitness) has the mean fitness - (jump + 0.25) / 3
+    kid_fit = {(arm, s_): [r["fitness"] for (g, _), r in robots[(arm, s_)].items() if g]
+               for arm in ("lamarck", "baseline") for s_ in (0, 1)}
+    lam_kids = kid_fit[("lamarck", 0)] + kid_fit[("lamarck", 1)]
+    base_kids = kid_fit[("baseline", 0)] + kid_fit[("baseline", 1)]
+    js = lam["jumpstart_contrast"]
+    gap = np.mean(lam_kids) - np.mean(base_kids)
+    assert js["first_eval"]["diff"] == pytest.approx(gap + JUMP_FRESH - JUMP_INHERITED)
+    assert js["curve_mean"]["diff"] == pytest.approx(gap + (JUMP_FRESH - JUMP_INHERITED) / 3)
+    for sd in (0, 1):
+        assert js["first_eval"]["by_seed"][sd] == pytest.approx(
+            np.mean(kid_fit[("lamarck", sd)]) - np.mean(kid_fit[("baseline", sd)])
+            + JUMP_FRESH - JUMP_INHERITED)
+    assert "jumpstart_contrast" not in base
+    # the file lists both measures of both lamarck arms
+    con = rows(out / "jumpstart_contrast.csv")
+    assert [(r["arm"], r["measure"]) for r in con] == [
+        (a, m) for a in ("lamarck-cx", "lamarck") for m in ("first_eval", "curve_mean")]
+
     # the files: tables as CSV and Markdown, figures as PNG, every claim testable here
     red = {r["arm"]: r for r in rows(out / "robots_to_reach.csv")}
     assert float(red["lamarck"]["reduction_pct"]) == pytest.approx(20.0)
@@ -89,6 +109,7 @@ def test_numbers_match_the_hand_computation(tmp_path):
     claims = rows(out / "claims.csv")
     assert len(claims) == 5 and all(c["testable"] == "yes" for c in claims), claims
     assert "20.0%" in claims[0]["measured"]
+    assert "lamarck +" in claims[4]["measured"] and "95% CI" in claims[4]["measured"]
     summary = (out / "README.md").read_text()
     assert "![fitness_Carrier-v0](fitness_Carrier-v0.png)" in summary
     assert json.loads((out / "analysis.json").read_text())[0][0] == "Carrier-v0"
@@ -140,3 +161,23 @@ def test_not_reached_and_cli(tmp_path, capsys):
     assert not list(out.glob("*.png"))
     assert an.main([str(tmp_path / "nope")]) == 2
     assert "neither a run folder" in capsys.readouterr().err
+
+
+def test_contrast_interval_and_permutation_p():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(1.0, 1.0, 18), rng.normal(0.0, 1.0, 18)
+    c = an.contrast(a, b)
+    assert c["diff"] == pytest.approx(a.mean() - b.mean())
+    assert c["ci95"][0] < c["diff"] < c["ci95"][1]
+    # the bootstrap interval's half-width is near 1.96 standard errors
+    se = np.sqrt(a.var(ddof=1) / 18 + b.var(ddof=1) / 18)
+    assert (c["ci95"][1] - c["ci95"][0]) / 2 == pytest.approx(1.96 * se, rel=0.15)
+    assert c == an.contrast(a, b)                         # the same numbers each time
+    # fully separated groups: no relabelling does as well, p is 1 / (resamples + 1)
+    far = an.contrast(b + 100.0, b, resamples=999)
+    assert far["p_one_sided"] == pytest.approx(1 / 1000)
+    # a group against itself: no difference, p near one half or above
+    same = an.contrast(a, a)
+    assert same["diff"] == 0.0 and same["p_one_sided"] > 0.4
+    # the wrong direction: p near 1
+    assert an.contrast(b, a)["p_one_sided"] > 0.95
