@@ -462,14 +462,18 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
                 for k, (_, c) in enumerate(group)}
     if first.n_devices > 1:
         print(f"training each generation split over {first.n_devices} devices")
-    total = sum(c.budget * c.ppo_updates for _, c in group)
+    # the bar counts robot-updates to train: a generation 0 copied from the first arm is none
+    shared = {k for k in range(len(group)) if k in waiting or recs[k].get("gen0_from")}
+    total = sum(c.budget * c.ppo_updates for _, c in group) - \
+        sum(group[k][1].population * group[k][1].ppo_updates for k in shared)
     bar = loop.Progress(donor_cfg, first.pcfg.batch_size, progress, total=total)
     holder.append(bar)
     before: dict = {}
 
     def opened(k, run):
         runs[k], before[k] = run, run.n_trained
-        bar.bar.update(run.n_trained * run.cfg.ppo_updates)
+        copied = run.cfg.population if k in shared and run.n_trained else 0
+        bar.bar.update((run.n_trained - copied) * run.cfg.ppo_updates)
 
     def open_waiting():
         for k in list(waiting):
