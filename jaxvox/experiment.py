@@ -37,6 +37,7 @@ import argparse
 import dataclasses
 import datetime as _dt
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -270,6 +271,20 @@ def _now() -> str:
     return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
 
 
+def machine() -> dict:
+    """This machine's CPU model and core count, kept with each session in the manifest: one
+    grid's sessions can run on machines of very different speed (benchmarks/README.md)."""
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count()}
+
+
 def _commit() -> str | None:
     try:
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
@@ -388,7 +403,8 @@ def _one_by_one(exp: Path, m: dict, specs, cfgs, devices: int, common) -> int:
               f"python -m jaxvox.evolve {' '.join(argv)}")
         t0, before = time.time(), trained(out)
         rec["status"] = "running"
-        rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices})
+        rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices,
+                                **machine()})
         rf.write_json(exp / MANIFEST, m)
         rc = evolve.main(argv)
         sess = rec["sessions"][-1]
@@ -448,7 +464,8 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
     for rec in recs:
         rec["status"] = "running"
         rec["sessions"].append({"start": _now(), "t0": time.time(), "end": None,
-                                "devices": devices, "lockstep": [s.key for s, _ in group]})
+                                "devices": devices, "lockstep": [s.key for s, _ in group],
+                                **machine()})
     rf.write_json(exp / MANIFEST, m)
 
     # the trainers before anything runs on JAX (they set the CPU's device count)
