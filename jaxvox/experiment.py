@@ -271,9 +271,10 @@ def _now() -> str:
     return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
 
 
-def machine() -> dict:
-    """This machine's CPU model and core count, kept with each session in the manifest: one
-    grid's sessions can run on machines of very different speed (benchmarks/README.md)."""
+def session_info() -> dict:
+    """This machine's CPU model and core count and the code's commit, kept with each session
+    in the manifest: one grid's sessions can run on machines of very different speed
+    (benchmarks/README.md) and with later code."""
     model = platform.processor() or "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -282,7 +283,7 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    return {"cpu": model, "cores": os.cpu_count()}
+    return {"cpu": model, "cores": os.cpu_count(), "jaxvox_commit": _commit()}
 
 
 def _commit() -> str | None:
@@ -404,7 +405,7 @@ def _one_by_one(exp: Path, m: dict, specs, cfgs, devices: int, common) -> int:
         t0, before = time.time(), trained(out)
         rec["status"] = "running"
         rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices,
-                                **machine()})
+                                **session_info()})
         rf.write_json(exp / MANIFEST, m)
         rc = evolve.main(argv)
         sess = rec["sessions"][-1]
@@ -465,7 +466,7 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
         rec["status"] = "running"
         rec["sessions"].append({"start": _now(), "t0": time.time(), "end": None,
                                 "devices": devices, "lockstep": [s.key for s, _ in group],
-                                **machine()})
+                                **session_info()})
     rf.write_json(exp / MANIFEST, m)
 
     # the trainers before anything runs on JAX (they set the CPU's device count)

@@ -359,8 +359,9 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
     m = json.loads((side / ex.MANIFEST).read_text())
     assert all(r["status"] == "done" for r in m["runs"])
     assert m["runs"][0]["sessions"][-1]["lockstep"] == [r["key"] for r in m["runs"]]
-    assert m["runs"][0]["sessions"][-1]["cpu"] == ex.machine()["cpu"] != ""
-    assert m["runs"][0]["sessions"][-1]["cores"] == os.cpu_count()
+    last = m["runs"][0]["sessions"][-1]
+    assert last["cpu"] == ex.session_info()["cpu"] != "" and last["cores"] == os.cpu_count()
+    assert last["jaxvox_commit"] == m["jaxvox_commit"]
     assert not list(side.glob("lockstep-*.npz"))
     for r in m["runs"]:
         a, b = folder_files(one / r["folder"]), folder_files(side / r["folder"])
