@@ -162,7 +162,7 @@ def jumpstart(runs: list[Run]) -> dict:
                 if bool(c["inherited"]) == (kind == "inherited")]
         if not kids:
             continue
-        first, first_upd, by_upd, whole, seeds = [], [], {}, [], []
+        first, first_upd, by_upd, whole, seeds, robots = [], [], {}, [], [], []
         for seed, c in kids:
             ev = read_curve(c["curve"])
             if not ev:
@@ -171,6 +171,7 @@ def jumpstart(runs: list[Run]) -> dict:
             first.append(ev[0][1])
             whole.append(float(np.mean([v for _, v in ev])))
             seeds.append(seed)
+            robots.append([seed, int(c["gen"]), int(c["id"]), S.body_hash(c["body"])])
             for u, v in ev:
                 by_upd.setdefault(u, []).append(v)
         if not first:
@@ -179,8 +180,10 @@ def jumpstart(runs: list[Run]) -> dict:
         out[kind] = {
             "children": len(kids), "first_eval": _stats(first),
             "first_eval_updates": sorted(set(first_upd)),
-            # per evaluated child: its seed, first evaluation, mean over all its evaluations
-            "values": {"seed": seeds, "first_eval": first, "curve_mean": whole},
+            # per evaluated child: its seed, (seed, generation, slot, body hash), first
+            # evaluation, mean over all its evaluations
+            "values": {"seed": seeds, "robot": robots, "first_eval": first,
+                       "curve_mean": whole},
             "curve": {"update": ups,
                       "mean": [float(np.mean(by_upd[u])) for u in ups],
                       "sd": [float(np.std(by_upd[u], ddof=1)) if len(by_upd[u]) > 1 else 0.0
@@ -208,13 +211,36 @@ def contrast(a, b, resamples: int = 10_000, seed: int = 0) -> dict:
             "p_one_sided": float(p)}
 
 
+def paired_contrast(d, resamples: int = 10_000, seed: int = 0) -> dict:
+    """mean(d) of paired differences `d`, with a 95% bootstrap interval (pairs resampled) and
+    the one-sided sign-flip permutation p-value of a mean at least as large. Fixed `seed`."""
+    d = np.asarray(d, np.float64)
+    mean = float(d.mean())
+    rng = np.random.default_rng(seed)
+    lo, hi = np.quantile(d[rng.integers(0, len(d), (resamples, len(d)))].mean(1),
+                         [0.025, 0.975])
+    flips = (rng.integers(0, 2, (resamples, len(d))) * 2 - 1) * d
+    p = (1 + int(np.sum(flips.mean(1) >= mean - 1e-12 * max(1.0, abs(mean))))) / (resamples + 1)
+    return {"pairs": int(len(d)), "diff": mean, "ci95": [float(lo), float(hi)],
+            "p_one_sided": float(p)}
+
+
 def jumpstart_contrast(inh: dict, fresh: dict) -> dict:
     """Inherited children of an arm against the baseline's fresh ones: the first evaluation and
-    the mean evaluation return over training, pooled (`contrast`) and seed by seed."""
+    the mean evaluation return over training, pooled (`contrast`) and seed by seed. Inherited
+    children with a fresh twin (same seed, generation, slot and body) are also compared twin
+    by twin (`paired`, from `paired_contrast`; None with fewer than 2 twins): the same body
+    with the same PPO keys, started from inherited or fresh weights. The mutation-only lamarck
+    arm's first children are all twins of the baseline's (both arms draw them from the
+    seed's GA random stream and the shared generation 0); later generations part ways."""
+    a, b = inh["values"], fresh["values"]
+    twin = {tuple(r): i for i, r in enumerate(b["robot"])}
+    pairs = [(i, twin[tuple(r)]) for i, r in enumerate(a["robot"]) if tuple(r) in twin]
     out = {}
     for measure in ("first_eval", "curve_mean"):
-        a, b = inh["values"], fresh["values"]
         c = contrast(a[measure], b[measure])
+        c["paired"] = paired_contrast([a[measure][i] - b[measure][j] for i, j in pairs]) \
+            if len(pairs) >= 2 else None
         by_seed = {}
         for sd in sorted(set(a["seed"]) & set(b["seed"])):
             va = [v for s_, v in zip(a["seed"], a[measure]) if s_ == sd]
@@ -349,8 +375,13 @@ def claims(res: dict) -> list[dict]:
         for a, d in arms.items():
             c = d.get("jumpstart_contrast", {}).get("first_eval")
             if c:
-                measured += (f"; {a} {c['diff']:+.4g}, 95% CI [{c['ci95'][0]:+.4g}, "
-                             f"{c['ci95'][1]:+.4g}], p = {c['p_one_sided']:.2g}, ahead in "
+                pc = c["paired"]
+                how = (f"{pc['pairs']} twins (same bodies)" if pc else
+                       f"{c['n_a']} vs {c['n_b']} children")
+                pc = pc or c
+                measured += (f"; {a} {pc['diff']:+.4g} over {how}, 95% CI "
+                             f"[{pc['ci95'][0]:+.4g}, {pc['ci95'][1]:+.4g}], p = "
+                             f"{pc['p_one_sided']:.2g}, ahead in "
                              f"{c['seeds_ahead']}/{len(c['by_seed'])} seeds")
         first = max(u for j in inh + [fresh] for u in j["first_eval_updates"])
         if first > 0.1 * s["ppo_updates"]:
@@ -467,11 +498,16 @@ def tables(results: list[tuple[str, dict]]) -> dict[str, tuple[list, list]]:
                                              "mean_eval_return", "sd"],
                         [name, a, kind, u, n, m, s])
             for measure, c in d.get("jumpstart_contrast", {}).items():
+                pc = c["paired"] or {}
                 put("jumpstart_contrast", ["setting", "arm", "measure", "inherited", "fresh",
                                            "difference", "ci95_low", "ci95_high",
-                                           "p_one_sided", "seeds_ahead", "seeds"],
+                                           "p_one_sided", "seeds_ahead", "seeds", "twins",
+                                           "twin_difference", "twin_ci95_low",
+                                           "twin_ci95_high", "twin_p_one_sided"],
                     [name, a, measure, c["n_a"], c["n_b"], c["diff"], c["ci95"][0],
-                     c["ci95"][1], c["p_one_sided"], c["seeds_ahead"], len(c["by_seed"])])
+                     c["ci95"][1], c["p_one_sided"], c["seeds_ahead"], len(c["by_seed"]),
+                     pc.get("pairs"), pc.get("diff"), pc.get("ci95", [None])[0],
+                     pc.get("ci95", [None, None])[1], pc.get("p_one_sided")])
         for c in res["claims"]:
             put("claims", ["setting", "claim", "paper", "measured", "testable", "why_not"],
                 [name, c["claim"], c["paper"], c["measured"], "yes" if c["testable"] else "no",

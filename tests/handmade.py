@@ -34,11 +34,13 @@ def children_per_gen(population: int, n_gens: int) -> list[int]:
 
 def make_run(path, best, *, task="Carrier-v0", method="baseline", crossover_rate=0.0,
              seed=0, population=4, ppo_updates=600, eval_interval=50, controllers=False,
-             gen0_seed=None) -> dict:
+             gen0_seed=None, children_key=None) -> dict:
     """Write the run folder; returns {(gen, id): info} of its robots.
 
     Generation 0 depends only on (`gen0_seed` or `seed`, population, best[0]), so the arms of
-    one seed share it byte for byte, as the experiment runner makes them."""
+    one seed share it byte for byte, as the experiment runner makes them. The children's
+    bodies depend on (seed, generation, `children_key`; default: whether the method is
+    lamarck): runs of one seed and key have the same children's bodies in the same slots."""
     born = children_per_gen(population, len(best))
     budget = int(sum(born))
     cfg = EvolveConfig(task=task, method=method, crossover_rate=crossover_rate,
@@ -57,7 +59,8 @@ def make_run(path, best, *, task="Carrier-v0", method="baseline", crossover_rate
             slots = list(range(population))
             elites: list[dict] = []
         else:
-            rng = np.random.default_rng([seed, 1000 + g, int(method == "lamarck")])
+            key = int(method == "lamarck") if children_key is None else children_key
+            rng = np.random.default_rng([seed, 1000 + g, key])
             order = sorted(range(population), key=lambda i: (-pop[i]["fitness"], i))
             elites = [pop[i] for i in order[:2]]
             slots = sorted(order[2:2 + b])

@@ -89,6 +89,7 @@ def test_numbers_match_the_hand_computation(tmp_path):
             np.mean(kid_fit[("lamarck", sd)]) - np.mean(kid_fit[("baseline", sd)])
             + JUMP_FRESH - JUMP_INHERITED)
     assert "jumpstart_contrast" not in base
+    assert js["first_eval"]["paired"] is None          # other bodies than the baseline's
     # the file lists both measures of both lamarck arms
     con = rows(out / "jumpstart_contrast.csv")
     assert [(r["arm"], r["measure"]) for r in con] == [
@@ -181,3 +182,46 @@ def test_contrast_interval_and_permutation_p():
     assert same["diff"] == 0.0 and same["p_one_sided"] > 0.4
     # the wrong direction: p near 1
     assert an.contrast(b, a)["p_one_sided"] > 0.95
+
+
+def test_twins_paired_where_the_lamarck_arm_has_the_baselines_bodies(tmp_path):
+    # as in the runner: mutation-only lamarck and the baseline of one seed draw the same
+    # children's bodies into the same slots (children_key 0 for both); lamarck-cx other ones
+    best = {a: {sd: c for sd, c in seeds.items()} for a, seeds in BEST.items()}
+    robots = {}
+    for arm, seeds in best.items():
+        for sd, curve in seeds.items():
+            robots[(arm, sd)] = make_run(
+                tmp_path / f"Carrier-v0-{arm}-s{sd}", curve, method=ARM[arm][0],
+                crossover_rate=ARM[arm][1], seed=sd, ppo_updates=600,
+                children_key=0 if arm != "lamarck-cx" else 1)
+    res = an.analyse(sorted(tmp_path.glob("Carrier-v0-*")), tmp_path / "analysis")
+    arms = res["settings"][0][1]["arms"]
+    pc = arms["lamarck"]["jumpstart_contrast"]["first_eval"]["paired"]
+    lam, bl = robots[("lamarck", 0)], robots[("baseline", 0)]
+    twins = [(lam[k]["fitness"] - JUMP_INHERITED) - (bl[k]["fitness"] - JUMP_FRESH)
+             for sd in (0, 1) for lam, bl in [(robots[("lamarck", sd)],
+                                                robots[("baseline", sd)])]
+             for k in lam if k[0] > 0 and k in bl and
+             np.array_equal(lam[k]["body"], bl[k]["body"])]
+    # generation 1 (2 children per seed) follows the shared generation 0: twins throughout
+    assert sum(k[0] == 1 for sd in (0, 1) for k in robots[("lamarck", sd)]) == 4
+    assert 4 <= pc["pairs"] == len(twins) < 12
+    assert pc["diff"] == pytest.approx(np.mean(twins))
+    assert pc["ci95"][0] <= pc["diff"] <= pc["ci95"][1]
+    assert arms["lamarck-cx"]["jumpstart_contrast"]["first_eval"]["paired"] is None
+    claim = res["settings"][0][1]["claims"][-1]["measured"]
+    assert "lamarck +" in claim and f"over {len(twins)} twins (same bodies)" in claim, claim
+    row = [r for r in rows(tmp_path / "analysis" / "jumpstart_contrast.csv")
+           if r["arm"] == "lamarck" and r["measure"] == "first_eval"][0]
+    assert row["twins"] == str(len(twins)) and float(row["twin_difference"]) == pytest.approx(pc["diff"])
+
+
+def test_paired_contrast_sign_flips():
+    d = np.array([0.3, 0.5, 0.2, 0.4, 0.6, 0.1, 0.35, 0.45])
+    c = an.paired_contrast(d, resamples=4999)
+    assert c["pairs"] == 8 and c["diff"] == pytest.approx(d.mean())
+    # every difference positive: only the all-plus sign pattern (1 in 256) does as well
+    assert c["p_one_sided"] == pytest.approx(1 / 256, abs=0.003)
+    assert c["ci95"][0] > 0
+    assert an.paired_contrast(d * np.array([1, -1] * 4))["p_one_sided"] > 0.1
