@@ -367,6 +367,12 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
         a, b = folder_files(one / r["folder"]), folder_files(side / r["folder"])
         assert len(a) > 20 and a == b, r["folder"]
         assert (side / r["folder"] / "best.gif").exists()
+    # the mutation-only lamarck arm's first children are the baseline's bodies in the same
+    # slots (the analysis compares them twin by twin)
+    twins = [sorted((f.parent.name, f.read_bytes()) for f in
+                    (side / f"Walker-v0-{arm}-s0").glob("gen_01/id_*/body.npy"))
+             for arm in ("lamarck", "baseline")]
+    assert twins[0] and twins[0] == twins[1]
     # inherited in the lamarck arms' children only
     kids = [json.loads(f.read_text()) for f in (side / "Walker-v0-baseline-s0").glob(
         "gen_01/id_*/info.json")]
