@@ -162,7 +162,7 @@ def jumpstart(runs: list[Run]) -> dict:
                 if bool(c["inherited"]) == (kind == "inherited")]
         if not kids:
             continue
-        first, first_upd, by_upd, whole, seeds, robots = [], [], {}, [], [], []
+        first, first_upd, by_upd, whole, robots = [], [], {}, [], []
         for seed, c in kids:
             ev = read_curve(c["curve"])
             if not ev:
@@ -170,7 +170,6 @@ def jumpstart(runs: list[Run]) -> dict:
             first_upd.append(ev[0][0])
             first.append(ev[0][1])
             whole.append(float(np.mean([v for _, v in ev])))
-            seeds.append(seed)
             robots.append([seed, int(c["gen"]), int(c["id"]), S.body_hash(c["body"])])
             for u, v in ev:
                 by_upd.setdefault(u, []).append(v)
@@ -180,10 +179,9 @@ def jumpstart(runs: list[Run]) -> dict:
         out[kind] = {
             "children": len(kids), "first_eval": _stats(first),
             "first_eval_updates": sorted(set(first_upd)),
-            # per evaluated child: its seed, (seed, generation, slot, body hash), first
-            # evaluation, mean over all its evaluations
-            "values": {"seed": seeds, "robot": robots, "first_eval": first,
-                       "curve_mean": whole},
+            # per evaluated child: (seed, generation, slot, body hash), first evaluation,
+            # mean over all its evaluations
+            "values": {"robot": robots, "first_eval": first, "curve_mean": whole},
             "curve": {"update": ups,
                       "mean": [float(np.mean(by_upd[u])) for u in ups],
                       "sd": [float(np.std(by_upd[u], ddof=1)) if len(by_upd[u]) > 1 else 0.0
@@ -242,9 +240,9 @@ def jumpstart_contrast(inh: dict, fresh: dict) -> dict:
         c["paired"] = paired_contrast([a[measure][i] - b[measure][j] for i, j in pairs]) \
             if len(pairs) >= 2 else None
         by_seed = {}
-        for sd in sorted(set(a["seed"]) & set(b["seed"])):
-            va = [v for s_, v in zip(a["seed"], a[measure]) if s_ == sd]
-            vb = [v for s_, v in zip(b["seed"], b[measure]) if s_ == sd]
+        for sd in sorted({r[0] for r in a["robot"]} & {r[0] for r in b["robot"]}):
+            va = [v for r, v in zip(a["robot"], a[measure]) if r[0] == sd]
+            vb = [v for r, v in zip(b["robot"], b[measure]) if r[0] == sd]
             by_seed[sd] = float(np.mean(va) - np.mean(vb))
         c["by_seed"] = by_seed
         c["seeds_ahead"] = sum(v > 0 for v in by_seed.values())

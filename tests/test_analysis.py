@@ -214,7 +214,8 @@ def test_twins_paired_where_the_lamarck_arm_has_the_baselines_bodies(tmp_path):
     assert "lamarck +" in claim and f"over {len(twins)} twins (same bodies)" in claim, claim
     row = [r for r in rows(tmp_path / "analysis" / "jumpstart_contrast.csv")
            if r["arm"] == "lamarck" and r["measure"] == "first_eval"][0]
-    assert row["twins"] == str(len(twins)) and float(row["twin_difference"]) == pytest.approx(pc["diff"])
+    assert row["twins"] == str(len(twins))
+    assert float(row["twin_difference"]) == pytest.approx(pc["diff"])
 
 
 def test_paired_contrast_sign_flips():
