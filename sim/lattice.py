@@ -1153,11 +1153,19 @@ def _unfold(y, n):
     return jnp.moveaxis(y, -1, 0)
 
 
+# `_run` under jit only so that JAX traces it once per shape: custom_vmap traces the core at
+# every vmap level it passes (an env step under PPO's vmaps over envs and bodies: three times)
+# and a program holds several env steps (rollout, evaluation), so many of these traces repeat
+# one already made; a repeated shape is a cache hit here (docs/engine.md, "Tracing"). XLA
+# inlines the call: the compiled program computes the same bits.
+_run_jit = jax.jit(_run, static_argnums=(5, 6))
+
+
 @functools.lru_cache(maxsize=None)
 def _core(n_sub: int, stages: tuple):
     @custom_vmap
     def core(lat, P, V, VT, goals):
-        return _run(lat, P, V, VT, goals, n_sub, stages)
+        return _run_jit(lat, P, V, VT, goals, n_sub, stages)
 
     @core.def_vmap
     def _core_vmap(axis_size, in_batched, lat, P, V, VT, goals):
