@@ -4,7 +4,11 @@ Cases per world: 10 bodies from evogym's own sampler plus hand-made edge cases (
 Walker-v0, the corner-touch and U-shaped bodies everywhere), uniform random and slow sinusoidal
 actions, 200 steps, and evogym's self-collision instability case.
 
-* Exact mode: identical bits, positions and velocities, at every step of every case.
+* Exact mode: identical bits, positions and velocities, at every step of every case; in CI
+  over the first N_EXACT_SAMPLED = 5 sampled bodies of each world and its edge bodies (exact
+  mode costs ~13.5 s per body of BridgeWalker-v0 for 200 steps on a 2-core AMD EPYC: measured
+  168 s for 12 bodies, 81 s for 6; with ten sampled bodies the seven exact tests took 808 s
+  of a 2,453 s run of the whole suite on 2 workers), over all ten with JAXVOX_SLOW_TESTS=1.
 * Fast mode: max |dpos| <= 1e-9 voxels over the first 50 steps and <= 1e-6 over 100 steps.
   Fast mode sums contacts in another order and uses XLA's tanh, so it starts ~1e-14 away from
   evogym; the soft bodies' dynamics are chaotic and amplify that by e every 7-11 steps in the
@@ -15,6 +19,8 @@ actions, 200 steps, and evogym's self-collision instability case.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -23,6 +29,7 @@ from tests.reference import cases as C
 
 WORLDS = C.PAPER_TASKS
 N_SAMPLED = 10
+N_EXACT_SAMPLED = N_SAMPLED if os.environ.get("JAXVOX_SLOW_TESTS") == "1" else 5
 T_FAST, T_EXACT = 100, 200
 EDGE_EVERYWHERE = ("corner_touch", "u_shape")
 
@@ -70,13 +77,15 @@ def _compare(case, res, r, steps):
 def test_exact_mode_is_bit_identical(reference, world):
     by_world, _ = reference
     pairs = by_world[world]
+    pairs = pairs[:N_EXACT_SAMPLED] + pairs[N_SAMPLED:]     # the sampled bodies come first
     rolls = sim.rollout_many(world, [c["body"] for c, _ in pairs], pairs[0][1]["robot_pos"],
                              [c["actions"][:T_EXACT] for c, _ in pairs], mode="exact")
     for k, ((case, res), r) in enumerate(zip(pairs, rolls)):
         assert not r.overflow
         dp, dv = _compare(case, res, r, T_EXACT)
         assert dp == 0.0 and dv == 0.0, f"case {k}: exact mode differs, |dpos| {dp}, |dvel| {dv}"
-    print(f"{world}: exact, {len(pairs)} bodies x {T_EXACT} steps, bit-identical")
+    print(f"{world}: exact, {len(pairs)} bodies ({N_EXACT_SAMPLED} sampled) x {T_EXACT} steps, "
+          "bit-identical")
 
 
 @pytest.mark.parametrize("world", WORLDS)
