@@ -226,6 +226,24 @@ def _lattice_substeps(model: Model, state: State, goals, n: int):
     return new, unstable
 
 
+def false_like(x) -> jax.Array:
+    """A False computed from the array `x`: under vmap it is batched wherever `x` is.
+
+    A scan whose carry starts unbatched in an entry that its body makes batched is batched
+    twice by vmap (JAX batches the body again with that entry batched), and a scan inside it
+    twice per outer pass: exact mode's rollout traced in 28 s instead of 13 (docs/engine.md,
+    "Tracing"). Carries start batched with this: `signbit(v) & ~signbit(v)` is False for every
+    value, NaN included."""
+    v = jnp.ravel(x)[0]
+    return jnp.signbit(v) & ~jnp.signbit(v)
+
+
+def batched_like(tree, no):
+    """`tree` with every array leaf passed through `where(no, leaf, leaf)` (the same bits) so
+    that it is batched wherever the False `no` (`false_like`) is."""
+    return jax.tree.map(lambda a: jnp.where(no, a, a), tree)
+
+
 def _step_exact(model, state, action):
     return _step(model, state, action, True)
 
@@ -242,7 +260,8 @@ def _step(model: Model, state: State, action: jax.Array, exact: bool):
                                 lambda s: substep(model, s, goals, exact), st)
         return (new, bad | now_bad), None
 
-    (state, unstable), _ = lax.scan(one, (state, jnp.bool_(False)), None, length=C.SUBSTEPS)
+    (state, unstable), _ = lax.scan(one, (state, false_like(state.pos)), None,
+                                    length=C.SUBSTEPS)
     return _snapshot(state, unstable), unstable
 
 

@@ -11,7 +11,7 @@ from jax import lax
 
 from . import constants as C
 from .build import _options, build
-from .dynamics import MODES, init, step
+from .dynamics import MODES, batched_like, false_like, init, step
 from .types import Model
 
 
@@ -31,7 +31,8 @@ def _scan(model: Model, actions, mode):
         return (new, dead | bad), (new.snap_pos, new.snap_vel, bad & ~dead)
 
     s0 = init(model)
-    (last, _), (P, V, bad) = lax.scan(body, (s0, jnp.bool_(False)), actions)
+    no = false_like(s0.pos)                       # the carry starts batched (see false_like)
+    (last, _), (P, V, bad) = lax.scan(body, (batched_like(s0, no), no), actions)
     return (jnp.concatenate([s0.snap_pos[None], P]), jnp.concatenate([s0.snap_vel[None], V]),
             bad, last.overflow)
 

@@ -18,6 +18,7 @@ import numpy as np
 from jax import lax
 
 import sim
+from sim.dynamics import batched_like, false_like
 
 from jaxvox.envs.env import Env, EnvParams, make, stack_params
 
@@ -42,7 +43,8 @@ def _episode(env: Env, params: EnvParams, key, actions):
         new = jax.tree.map(lambda x, y: jnp.where(dead, x, y), st, new)
         return (new, dead | term), (obs, r, term, info["unstable"])
 
-    (last, _), (obs, rew, term, bad) = lax.scan(body, (s0, jnp.bool_(False)), actions)
+    no = false_like(s0.sim.pos)                   # the carry starts batched (see false_like)
+    (last, _), (obs, rew, term, bad) = lax.scan(body, (batched_like(s0, no), no), actions)
     return jnp.concatenate([obs0[None], obs]), rew, term, bad, last.sim.overflow, s0.task
 
 
