@@ -26,12 +26,30 @@ EXACT_COMPILER_OPTIONS = {"xla_disable_hlo_passes": "algsimp"}
 MODES = ("fast", "exact")
 
 
+def false_like(x) -> jax.Array:
+    """A False computed from the array `x`: under vmap it is batched wherever `x` is.
+
+    A scan whose carry starts unbatched in an entry that its body makes batched is batched
+    twice by vmap (JAX batches the body again with that entry batched), and a scan inside it
+    twice per outer pass: exact mode's rollout traced in 28 s instead of 14 (docs/engine.md,
+    "Tracing"). Carries start batched with this: `signbit(v) & ~signbit(v)` is False for every
+    value, NaN included."""
+    v = jnp.ravel(x)[0]
+    return jnp.signbit(v) & ~jnp.signbit(v)
+
+
+def batched_like(tree, no):
+    """`tree` with every array leaf passed through `where(no, leaf, leaf)` (the same bits) so
+    that it is batched wherever the False `no` (`false_like`) is."""
+    return jax.tree.map(lambda a: jnp.where(no, a, a), tree)
+
+
 def init(model: Model) -> State:
-    """The state right after loading (evogym's history[0])."""
+    """The state right after loading (evogym's history[0]); batched wherever the model is."""
     p = model.pos0
-    z = jnp.zeros_like(p)
-    return State(pos=p, vel=z, pos_last=p, vel_true=z, snap_pos=p, snap_vel=z,
-                 time=jnp.zeros((), jnp.int32), overflow=jnp.zeros((), bool))
+    z, t, o = batched_like((jnp.zeros_like(p), jnp.zeros((), jnp.int32), jnp.zeros((), bool)),
+                           false_like(p))
+    return State(pos=p, vel=z, pos_last=p, vel_true=z, snap_pos=p, snap_vel=z, time=t, overflow=o)
 
 
 def actuator_goals(model: Model, action: jax.Array) -> jax.Array:
@@ -224,24 +242,6 @@ def _lattice_substeps(model: Model, state: State, goals, n: int):
     new = state.replace(pos=pos, vel=vel, pos_last=pos, vel_true=vel_true,
                         overflow=state.overflow | overflow)
     return new, unstable
-
-
-def false_like(x) -> jax.Array:
-    """A False computed from the array `x`: under vmap it is batched wherever `x` is.
-
-    A scan whose carry starts unbatched in an entry that its body makes batched is batched
-    twice by vmap (JAX batches the body again with that entry batched), and a scan inside it
-    twice per outer pass: exact mode's rollout traced in 28 s instead of 13 (docs/engine.md,
-    "Tracing"). Carries start batched with this: `signbit(v) & ~signbit(v)` is False for every
-    value, NaN included."""
-    v = jnp.ravel(x)[0]
-    return jnp.signbit(v) & ~jnp.signbit(v)
-
-
-def batched_like(tree, no):
-    """`tree` with every array leaf passed through `where(no, leaf, leaf)` (the same bits) so
-    that it is batched wherever the False `no` (`false_like`) is."""
-    return jax.tree.map(lambda a: jnp.where(no, a, a), tree)
 
 
 def _step_exact(model, state, action):

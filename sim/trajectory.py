@@ -11,7 +11,7 @@ from jax import lax
 
 from . import constants as C
 from .build import _options, build
-from .dynamics import MODES, batched_like, false_like, init, step
+from .dynamics import MODES, false_like, init, step
 from .types import Model
 
 
@@ -31,8 +31,8 @@ def _scan(model: Model, actions, mode):
         return (new, dead | bad), (new.snap_pos, new.snap_vel, bad & ~dead)
 
     s0 = init(model)
-    no = false_like(s0.pos)                       # the carry starts batched (see false_like)
-    (last, _), (P, V, bad) = lax.scan(body, (batched_like(s0, no), no), actions)
+    # the carry starts batched (see false_like): s0 is, and so is this flag
+    (last, _), (P, V, bad) = lax.scan(body, (s0, false_like(s0.pos)), actions)
     return (jnp.concatenate([s0.snap_pos[None], P]), jnp.concatenate([s0.snap_vel[None], V]),
             bad, last.overflow)
 

@@ -29,6 +29,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 import sim.shard
+from sim.dynamics import batched_like, false_like
 
 from jaxvox.rl import ppo_core as core
 from jaxvox.rl import policy as pol
@@ -365,7 +366,9 @@ def _eval_step(su: Setup, params, stats, ep, layout, key, c):
 
 def _eval_start(su: Setup, ep, key):
     obs, st = su.eval_env.reset(key, ep)
-    return obs, st, jnp.zeros((), obs.dtype), jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+    zeros = (jnp.zeros((), obs.dtype), jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+    # batched from the start like obs, so that vmap batches the episode's body once
+    return (obs,) + batched_like((st,) + zeros, false_like(obs))
 
 
 def evaluate(su: Setup, params, stats, ep: EnvParams, layout, key):

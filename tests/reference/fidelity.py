@@ -41,6 +41,7 @@ import sim
 import sim.constants
 import sim.dynamics
 import sim.exactmath
+from sim.dynamics import false_like
 from tests.reference import cases as C
 from tests.reference.recorder import episode_params
 
@@ -124,7 +125,7 @@ def _env_step_exact(model, state, action):
                                 lambda s: sim.substep(model, s, goals, True), st)
         return (new, bad | now_bad), (new.pos, new.vel, now_bad)
 
-    (new, bad), (P, V, B) = lax.scan(one, (state, jnp.bool_(False)), None,
+    (new, bad), (P, V, B) = lax.scan(one, (state, false_like(state.pos)), None,
                                      length=sim.constants.SUBSTEPS)
     new = new.replace(snap_pos=jnp.where(bad, state.snap_pos, new.pos),
                       snap_vel=jnp.where(bad, state.snap_vel, new.vel),
@@ -148,7 +149,8 @@ def _exact_program(model, acts):
         return (new, dead | bad), (new.snap_pos, st, first + (cf,))
 
     s0 = sim.init(model)
-    (last, _), (P, states, sub) = lax.scan(step, (s0, jnp.bool_(False)), acts)
+    # the carry starts batched (sim.dynamics.false_like): one batching pass
+    (last, _), (P, states, sub) = lax.scan(step, (s0, false_like(s0.pos)), acts)
     return jnp.concatenate([s0.snap_pos[None], P]), states, sub, last.overflow
 
 
@@ -167,7 +169,7 @@ def _fast_program(model, acts, states):
         return (new, dead | bad), new.snap_pos
 
     s0 = sim.init(model)
-    (last, _), P = lax.scan(step, (s0, jnp.bool_(False)), acts)
+    (last, _), P = lax.scan(step, (s0, false_like(s0.pos)), acts)
     sub = jax.vmap(_fast_substep, in_axes=(None, 0, 0))(model, states, acts)
     return jnp.concatenate([s0.snap_pos[None], P]), sub, last.overflow
 
