@@ -415,15 +415,34 @@ def eval_point(su: Setup, s: BodyState, ep, layout, j):
 
 # --- the batch: the program that `make_train` and `Pieces` run ---------------------------------
 
-def _over_bodies(su: Setup, fn, n_batched: int, n_shared: int = 0):
-    """`fn(su, *batched, *shared)` vmapped over the body axis of its first `n_batched`
-    arguments, as a `shard_map` over the mesh's devices where there are several."""
-    f = jax.vmap(functools.partial(fn, su), (0,) * n_batched + (None,) * n_shared)
+def _per_device(su: Setup, f, n_batched: int, n_shared: int = 0):
+    """`f` (over a batch of bodies, its first `n_batched` arguments split on their leading
+    axis) on each device's slice, as a `shard_map` over the mesh's devices where there are
+    several."""
     if su.devices == 1:
         return f
     split = P(su.mesh.axis_names[0])
     return jax.shard_map(f, mesh=su.mesh, in_specs=(split,) * n_batched + (P(),) * n_shared,
                          out_specs=(split, split), check_vma=False)
+
+
+def _over_bodies(su: Setup, fn, n_batched: int, n_shared: int = 0):
+    """`fn(su, *batched, *shared)` vmapped over the body axis of its first `n_batched`
+    arguments, on each device's slice (`_per_device`)."""
+    f = jax.vmap(functools.partial(fn, su), (0,) * n_batched + (None,) * n_shared)
+    return _per_device(su, f, n_batched, n_shared)
+
+
+def _eval_if_ready(su: Setup, s: BodyState, env, layout, j, ev):
+    """The evaluation at update `j` of a slice of bodies where `ev` and one of them may be
+    evaluated, else `(s, nan)`: an evaluation episode is skipped where no body counts (e.g.
+    update 0). Each device decides for its own slice, so the devices never meet in a
+    collective (XLA's CPU runtime aborts a process whose device comes 40 s late to one:
+    benchmarks/README.md, session 18); a body's result is the same either way (eval_point)."""
+    ready = ev & jnp.any(s.episodes >= su.cfg.eval_min_episodes)
+    run = jax.vmap(functools.partial(eval_point, su), (0, 0, 0, None))
+    nan = jnp.full(s.best_return.shape, jnp.nan, s.best_return.dtype)
+    return jax.lax.cond(ready, lambda s: run(s, env, layout, j), lambda s: (s, nan), s)
 
 
 def init(su: Setup, key, bodies: Bodies, init_params=None, init_obs_stats=None) -> BodyState:
@@ -438,9 +457,8 @@ def advance(su: Setup, s: BodyState, bodies: Bodies, start, length: int):
     `(state, metrics (length, B), eval returns (length, B), nan off evaluation points)`.
     Running 0 .. num_updates - 1 in pieces gives the bits of one piece."""
     cfg = su.cfg
-    v_update, v_eval = _over_bodies(su, update, 3), _over_bodies(su, eval_point, 3, 1)
-    B = bodies.layout.n_act.shape[0]
-    nan = jnp.full((B,), jnp.nan, s.best_return.dtype)
+    v_update = _over_bodies(su, update, 3)
+    v_eval = _per_device(su, functools.partial(_eval_if_ready, su), 3, 2)
     js = jnp.asarray(start, jnp.int32) + jnp.arange(length, dtype=jnp.int32)
     is_eval = np.zeros(cfg.num_updates, bool)
     is_eval[cfg.eval_updates()] = True
@@ -450,16 +468,10 @@ def advance(su: Setup, s: BodyState, bodies: Bodies, start, length: int):
     def one(s, xs):
         j, ev = xs
         s, m = v_update(s, bodies.env, bodies.layout)
-
-        def do_eval(s):
-            s, r = v_eval(s, bodies.env, bodies.layout, j)
-            if cfg.progress is not None:
-                jax.debug.callback(cfg.progress, j, r, s.best_return, ordered=True)
-            return s, r
-
-        # skip the episode entirely where no body may be evaluated yet (e.g. update 0)
-        ready = ev & jnp.any(s.episodes >= cfg.eval_min_episodes)
-        s, r = jax.lax.cond(ready, do_eval, lambda s: (s, nan), s)
+        s, r = v_eval(s, bodies.env, bodies.layout, j, ev)
+        if cfg.progress is not None:
+            jax.lax.cond(ev, lambda: jax.debug.callback(cfg.progress, j, r, s.best_return,
+                                                        ordered=True), lambda: None)
         return s, (m, r)
 
     s, (metrics, rets) = jax.lax.scan(one, s, (js, jnp.asarray(is_eval)[js]))
