@@ -74,11 +74,12 @@ PPO_SCRIPT = textwrap.dedent("""
     opts = ppo.compiler_options(cfg)
     sharded = jax.jit(ppo.make_train(cfg, shard.batch_mesh(devs)), compiler_options=opts)
     plain = jax.jit(ppo.make_train(cfg), compiler_options=opts)
-    got = jax.device_get(sharded(keys, ppo.make_bodies(cfg, bodies)))
+    compiled = sharded.lower(keys, ppo.make_bodies(cfg, bodies)).compile()   # compiled once
+    got = jax.device_get(compiled(keys, ppo.make_bodies(cfg, bodies)))
     # the devices never meet in a collective during the training: XLA's CPU runtime aborts a
     # process whose device comes 40 s late to one (benchmarks/cpu_collective_timeout.py);
     # only dropping the padding body at the end gathers (make_train; Pieces pads outside)
-    hlo = sharded.lower(keys, ppo.make_bodies(cfg, bodies)).compile().as_text()
+    hlo = compiled.as_text()
     found = [op for op in ("all-reduce", "all-to-all", "collective-permute", "reduce-scatter")
              if op in hlo]
     assert not found, found
