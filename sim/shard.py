@@ -56,7 +56,42 @@ def pad_batch(tree, multiple: int):
     if extra == 0:
         return tree, n
     idx = np.concatenate([np.arange(n), np.full(extra, n - 1)])
-    return jax.tree.map(lambda x: x[idx], tree), n
+    return jax.tree.map(lambda x: take_rows(x, idx), tree), n
+
+
+# --- host-side batching -----------------------------------------------------------------------
+# An eager `jnp.stack` or `x[idx]` on a jax array compiles a small XLA program for every new
+# shape: stacking one generation's env params and policy layouts and padding its batch took
+# ~500 of them (~15 s) at every start of `python -m jaxvox.evolve`. Concrete arrays are batched
+# here with numpy instead (the same values: copies of rows); a tracer goes through jnp.
+
+def _traced(xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def take_rows(x, idx):
+    """`x[idx]` along the leading axis; a numpy array unless `x` is traced (PRNG keys stay
+    typed keys)."""
+    if _traced([x]):
+        return x[idx]
+    if _is_key(x):
+        data = np.asarray(jax.random.key_data(x))[idx]
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    return np.asarray(x)[idx]
+
+
+def stack_rows(xs):
+    """`jnp.stack(xs)`, as a numpy array unless an entry is traced. The dtype is the entries'
+    (numpy arrays carry no weak type: a weakly typed scalar stacks as its full dtype)."""
+    xs = list(xs)
+    if _traced(xs) or any(_is_key(x) for x in xs):
+        import jax.numpy as jnp
+        return jnp.stack(xs)
+    return np.stack([np.asarray(x) for x in xs])
 
 
 def put(tree, mesh: Mesh):

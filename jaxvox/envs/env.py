@@ -175,4 +175,4 @@ def make(name: str, mode: str = "fast") -> Env:
 
 def stack_params(params_list) -> EnvParams:
     """Batch the params of several bodies of one task (leading axis = body)."""
-    return jax.tree.map(lambda *x: jnp.stack(x), *params_list)
+    return jax.tree.map(lambda *x: sim.shard.stack_rows(x), *params_list)

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import sim.shard
 from jaxvox.rl import ppo_core
 from sim.constants import ROBOT_SIZE
 
@@ -156,7 +157,7 @@ def body_layout(env, body) -> Layout:
 
 
 def stack_layouts(layouts) -> Layout:
-    return jax.tree.map(lambda *x: jnp.stack(x), *layouts)
+    return jax.tree.map(lambda *x: sim.shard.stack_rows(x), *layouts)
 
 
 def obs_to_slots(obs: jax.Array, layout: Layout) -> jax.Array:

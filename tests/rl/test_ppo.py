@@ -311,3 +311,36 @@ def test_evaluate_and_its_recorded_episode_agree():
     assert np.isfinite(float(ret)) and float(ret) == float(ret2)
     assert pos.shape == (12,) + one.env.model.pos0.shape and not bool(done[0])
     assert not np.array_equal(np.asarray(pos[0]), np.asarray(pos[-1]))     # the robot moved
+
+
+def test_host_batching_compiles_no_xla_program(walker_env, caplog):
+    """Stacking bodies (env params, slot layouts), padding the batch to the devices and cutting
+    the padding off a result run on the host: no eager XLA program is compiled (each new shape
+    of an eager jnp op compiled one: ~570 at a start of `python -m jaxvox.evolve`), and the
+    values, dtypes and typed keys are jnp's."""
+    import sim.shard
+    plist = [walker_env.params(b) for b in (WALKER_BODY, SMALL_BODY, CORNER_BODY)]
+    lays = [pol.body_layout(walker_env, b) for b in (WALKER_BODY, SMALL_BODY, CORNER_BODY)]
+    keys = jax.random.split(jax.random.key(3), 3)
+    want = jax.tree.map(lambda *x: jnp.stack(x), *plist)
+    with jax.log_compiles(True), caplog.at_level("DEBUG"):
+        caplog.clear()
+        got = jaxvox.stack_params(plist)
+        lay = pol.stack_layouts(lays)
+        (pk, pb, pl), n = sim.shard.pad_batch((keys, got, lay), 2)
+        cut = jax.tree.map(lambda x: sim.shard.take_rows(x, np.arange(3)), pb)
+        compiled = [r.getMessage() for r in caplog.records if "XLA compilation" in r.getMessage()]
+    assert compiled == [], compiled
+    assert n == 3 and pk.shape == (4,) and jax.dtypes.issubdtype(pk.dtype, jax.dtypes.prng_key)
+    np.testing.assert_array_equal(jax.random.key_data(pk)[3], jax.random.key_data(keys)[2])
+    for u, w, c in zip(jax.tree.leaves(got), jax.tree.leaves(want), jax.tree.leaves(cut)):
+        assert u.dtype == w.dtype and c.dtype == w.dtype
+        np.testing.assert_array_equal(u, w)
+        np.testing.assert_array_equal(c, w)
+    for u, p in zip(jax.tree.leaves(pb), jax.tree.leaves(got)):
+        assert u.shape[0] == 4
+        np.testing.assert_array_equal(u[3], p[2])
+    np.testing.assert_array_equal(jax.tree.leaves(pl)[0][:3], jax.tree.leaves(lay)[0])
+    # under a trace the same helpers stay jnp
+    traced = jax.jit(lambda ps: sim.shard.stack_rows(ps))(jax.tree.leaves(plist[0])[:1] * 2)
+    np.testing.assert_array_equal(traced, np.stack(jax.tree.leaves(plist[0])[:1] * 2))
