@@ -228,7 +228,7 @@ class JaxvoxVectorEnv(VectorEnv):
         self.num_envs = len(bodies)
         self.bodies, self.connections = bodies, connections
         plist = [self.functional.params(b, c, goals) for b, c in zip(bodies, connections)]
-        self.params = stack_params(plist)
+        self.params = jax.device_put(stack_params(plist))    # on the device once, not per step
         self.max_episode_steps = int(self.functional.max_episode_steps
                                      if max_episode_steps is None else max_episode_steps)
         self.obs_mask = np.asarray(self.params.obs_mask)          # (num_envs, obs_size)

@@ -41,8 +41,9 @@ class Pieces:
     def _place(self, tree):
         """Batched leaves split over the devices, as `advance` returns them: jit compiles a
         program per input sharding, so a state fresh from `begin` or a checkpoint would
-        otherwise cost a second compilation of `advance`."""
-        return tree if self._sharding is None else jax.device_put(tree, self._sharding)
+        otherwise cost a second compilation of `advance`. Host (numpy) leaves move to the
+        device once here, not at every `advance`."""
+        return jax.device_put(tree, self._sharding)     # None: the default device
 
     def pad(self, tree):
         """`tree`'s batch (leading axis; None leaves stay None) padded to the device count
