@@ -41,6 +41,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -55,6 +56,8 @@ from jaxvox.envs.tasks import TASK_NAMES
 
 MANIFEST = "experiment.json"
 LOG = "experiment.log"
+HEARTBEAT = "heartbeat.json"
+HEARTBEAT_S = 60.0
 FORMAT = 1
 
 #: arm name -> (evolve --method, --crossover-rate)
@@ -325,12 +328,53 @@ def _last_write(run: Path) -> float | None:
     return max(times) if times else None
 
 
+class _Heartbeat:
+    """While the runner lives, FOLDER/heartbeat.json holds the time, rewritten every `every`
+    seconds (a daemon thread): a session that a kill leaves open ends at the last beat. File
+    times cannot tell that once the folder went through git (a checkout stamps every file
+    with its own time: a session of 2026-12-22 was closed 36 h long that way)."""
+
+    def __init__(self, exp: Path, every: float = HEARTBEAT_S):
+        self.path, self.every, self.start = Path(exp) / HEARTBEAT, every, time.time()
+        self._stop = threading.Event()
+        self.beat()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def beat(self) -> None:
+        rf.write_json(self.path, {"pid": os.getpid(), "start": self.start, "alive": time.time()})
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every):
+            self.beat()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.beat()
+
+
+def _last_beat(exp: Path) -> dict | None:
+    """The last heartbeat ({"start", "alive"} times), or None when missing or unreadable (it
+    only dates a killed session; the file times are used then)."""
+    try:
+        hb = rf.read_json(Path(exp) / HEARTBEAT)
+        return {"start": float(hb["start"]), "alive": float(hb["alive"])}
+    except (RunFolderError, KeyError, TypeError, ValueError):
+        return None
+
+
 def _close_killed_sessions(m: dict, exp: Path) -> None:
-    """Sessions a kill left open get their end from the run folder's last write."""
+    """Sessions a kill left open end at the last heartbeat of the process that opened them
+    (`end_from`: "heartbeat"), else at the run folder's last write ("file times")."""
+    hb = _last_beat(exp)
     for r in m["runs"]:
         for s in r["sessions"]:
             if s.get("end") is None:
-                last = _last_write(exp / r["folder"])
+                if hb is not None and s["t0"] >= hb["start"] - 1.0:
+                    last, s["end_from"] = max(hb["alive"], s["t0"]), "heartbeat"
+                else:
+                    last, s["end_from"] = _last_write(exp / r["folder"]), "file times"
                 s["end"] = None if last is None else _dt.datetime.fromtimestamp(
                     last).astimezone().isoformat(timespec="seconds")
                 s["wall_s"] = None if last is None else max(0.0, last - s["t0"])
@@ -564,10 +608,14 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
     common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
     if not progress:
         common.append("--no-progress")
-    if m.get("lockstep"):
-        rc = _lockstep(exp, m, specs, cfgs, devices, checkpoint_minutes, progress)
-    else:
-        rc = _one_by_one(exp, m, specs, cfgs, devices, common)
+    heart = _Heartbeat(exp)
+    try:
+        if m.get("lockstep"):
+            rc = _lockstep(exp, m, specs, cfgs, devices, checkpoint_minutes, progress)
+        else:
+            rc = _one_by_one(exp, m, specs, cfgs, devices, common)
+    finally:
+        heart.stop()
     if rc:
         return rc
     print(f"all {len(specs)} runs finished")

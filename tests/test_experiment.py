@@ -419,3 +419,41 @@ def test_tiny_protocol_side_by_side_for_real(tmp_path):
                                       and np.isfinite(k["fitness"]) for k in kids), kids
     m = json.loads((exp / ex.MANIFEST).read_text())
     assert m["lockstep"] and all(r["status"] == "done" for r in m["runs"])
+
+
+def test_a_killed_session_ends_at_its_last_heartbeat(tmp_path):
+    """A session a kill left open is closed at the last heartbeat of the process that opened
+    it, not at the folder's file times (a git checkout stamps every file with the checkout's
+    time); without a heartbeat of that process, the file times, marked as such."""
+    exp, t0 = tmp_path / "exp", 1_800_000_000.0
+    (exp / "run").mkdir(parents=True)
+    (exp / "run" / "config.json").write_text("{}")
+    os.utime(exp / "run" / "config.json", (t0 + 50_000, t0 + 50_000))      # "checked out" later
+    m = {"runs": [{"folder": "run", "sessions": [{"t0": t0 - 900, "end": "x", "wall_s": 5.0},
+                                                  {"t0": t0, "end": None}]}]}
+    rf.write_json(exp / ex.HEARTBEAT, {"pid": 1, "start": t0 - 2, "alive": t0 + 321.5})
+    ex._close_killed_sessions(m, exp)
+    old, s = m["runs"][0]["sessions"]
+    assert old == {"t0": t0 - 900, "end": "x", "wall_s": 5.0}            # closed ones untouched
+    assert s["killed"] and s["end_from"] == "heartbeat" and s["wall_s"] == 321.5
+    # a heartbeat of a later process cannot date it: the file times
+    s.update(end=None)
+    rf.write_json(exp / ex.HEARTBEAT, {"pid": 2, "start": t0 + 10, "alive": t0 + 20})
+    ex._close_killed_sessions(m, exp)
+    assert s["end_from"] == "file times" and s["wall_s"] == 50_000
+    (exp / ex.HEARTBEAT).write_text("{not json")                          # unreadable: same
+    s.update(end=None)
+    ex._close_killed_sessions(m, exp)
+    assert s["end_from"] == "file times"
+
+
+def test_the_heartbeat_beats(tmp_path):
+    import time
+    heart = ex._Heartbeat(tmp_path, every=0.05)
+    first = json.loads((tmp_path / ex.HEARTBEAT).read_text())
+    time.sleep(0.3)
+    heart.stop()
+    last = json.loads((tmp_path / ex.HEARTBEAT).read_text())
+    assert last["pid"] == os.getpid() and last["start"] == first["start"]
+    assert last["alive"] - first["alive"] >= 0.2
+    assert not heart._thread.is_alive()
