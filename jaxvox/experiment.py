@@ -28,8 +28,10 @@ both give the same folder).
 Resumable as a whole: a finished run is skipped, an unfinished one continues with evolve's
 resume (from its last generation, or from its training checkpoint), a missing one starts.
 `experiment.json` in the experiment folder is the manifest (protocol, arms, the runs with
-their evolve arguments, status and wall time); the analysis (`jaxvox.analysis`) is written to
-`analysis/` once every run is finished.
+their evolve arguments, status and wall time per session); `heartbeat.json` holds the time,
+rewritten every minute while the runner lives, so that a session a kill leaves open is closed
+at its last beat. The analysis (`jaxvox.analysis`) is written to `analysis/` once every run is
+finished.
 """
 from __future__ import annotations
 
