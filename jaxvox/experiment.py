@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import functools
 import os
 import platform
 import shutil
@@ -291,7 +292,10 @@ def session_info() -> dict:
     return {"cpu": model, "cores": os.cpu_count(), "jaxvox_commit": _commit()}
 
 
+@functools.lru_cache(maxsize=None)
 def _commit() -> str | None:
+    """HEAD when this process first asks (its code was imported then: a later commit in the
+    checkout does not change what the process runs)."""
     try:
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
                            capture_output=True, text=True, timeout=10)
@@ -610,6 +614,7 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
     common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
     if not progress:
         common.append("--no-progress")
+    _commit()                                  # the code's commit, before any run starts
     heart = _Heartbeat(exp)
     try:
         if m.get("lockstep"):
