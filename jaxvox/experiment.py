@@ -614,7 +614,6 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
     common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
     if not progress:
         common.append("--no-progress")
-    _commit()                                  # the code's commit, before any run starts
     heart = _Heartbeat(exp)
     try:
         if m.get("lockstep"):

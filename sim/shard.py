@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
@@ -74,8 +75,8 @@ def _is_key(x) -> bool:
 
 
 def take_rows(x, idx):
-    """`x[idx]` along the leading axis; a numpy array unless `x` is traced (PRNG keys stay
-    typed keys)."""
+    """`x[idx]` along the leading axis (`idx`: an index array or a slice); a numpy array
+    unless `x` is traced (PRNG keys stay typed keys)."""
     if _traced([x]):
         return x[idx]
     if _is_key(x):
@@ -89,7 +90,6 @@ def stack_rows(xs):
     (numpy arrays carry no weak type: a weakly typed scalar stacks as its full dtype)."""
     xs = list(xs)
     if _traced(xs) or any(_is_key(x) for x in xs):
-        import jax.numpy as jnp
         return jnp.stack(xs)
     return np.stack([np.asarray(x) for x in xs])
 

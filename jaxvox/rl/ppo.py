@@ -511,9 +511,8 @@ def make_train(cfg: PPOConfig, mesh=None):
 
 def first_bodies(res: TrainResult, n: int) -> TrainResult:
     """`res` of its first `n` bodies (padding dropped)."""
-    rows = np.arange(n)          # host arrays are cut with numpy (no eager XLA program)
-    cut = jax.tree.map(lambda x: x[:n] if isinstance(x, jax.core.Tracer)
-                       else sim.shard.take_rows(x, rows), res.replace(eval_updates=None))
+    cut = jax.tree.map(lambda x: sim.shard.take_rows(x, slice(0, n)),   # host: numpy
+                       res.replace(eval_updates=None))
     return cut.replace(eval_updates=res.eval_updates)
 
 
