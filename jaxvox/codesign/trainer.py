@@ -115,6 +115,8 @@ class Trainer:
             raise ValueError("a shared Pieces must have this run's PPO settings")
         self.pieces = pieces
         self._apply = self._fresh = None
+        #: robot-updates taken over from checkpoints by `train` (not trained by this process)
+        self.resumed_robot_updates = 0
 
     def env_steps_per_robot(self) -> int:
         p = self.pcfg
@@ -158,6 +160,8 @@ class Trainer:
         ck, before = self._resume(ckpt, tag, keys, bodies, init, stats, log)
         if ck is None:
             ck = self.pieces.begin(keys, bodies, init, stats)
+        else:
+            self.resumed_robot_updates += n * int(ck.done)
         # wall time of this training, over every process that worked on it (compilation in)
         took = lambda: before + time.perf_counter() - t0  # noqa: E731
         def save(ck):

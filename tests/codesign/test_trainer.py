@@ -12,6 +12,7 @@ import dataclasses
 
 import jax
 import numpy as np
+import pytest
 
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
@@ -72,3 +73,26 @@ def test_train_together_gives_each_run_its_own_bits():
     assert all(r.inherited for r in together[0]) and not together[1][0].inherited
     # the three robots trained differently (their results are not one robot's, copied)
     assert len({r.fitness for r in together[0] + together[1]}) == 3
+
+
+def test_a_resumed_training_counts_the_updates_it_took_over(tmp_path, monkeypatch):
+    """`resumed_robot_updates` counts what a checkpoint brought (the experiment runner's pace
+    per robot-update is this process's own training only)."""
+    from jaxvox.codesign import runfolder as rf
+    t = Trainer(dataclasses.replace(TINY, population=7), devices=1, checkpoint_s=0.0)
+    parents, kids, fresh = _robots()
+    ckpt = tmp_path / "training.npz"
+
+    def stop(point):
+        if point == "update-1-1":
+            raise KeyboardInterrupt
+    monkeypatch.setattr(rf, "fault", stop)
+    with pytest.raises(KeyboardInterrupt):
+        t.train(t.prepare(copy.deepcopy(kids), parents, np.random.default_rng(5), 1, size=4),
+                ckpt, log=lambda s: None)
+    assert ckpt.exists() and t.resumed_robot_updates == 0
+    logs: list = []
+    t.train(t.prepare(copy.deepcopy(kids), parents, np.random.default_rng(5), 1, size=4),
+            ckpt, log=logs.append)
+    assert any("after update 1 of 2" in s for s in logs), logs
+    assert t.resumed_robot_updates == len(kids) * 1
