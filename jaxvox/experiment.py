@@ -602,7 +602,7 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
     print(f"{name}: {len(runs)} arms finished side by side")
     # robot-updates this process trained: a checkpoint's updates were trained before it
     return sum((r.n_trained - before[k]) * r.cfg.ppo_updates for k, r in runs.items()) \
-        - sum(t.resumed_robot_updates for t in {id(t): t for t in trainers.values()}.values())
+        - sum(t.resumed_robot_updates for t in trainers.values())
 
 
 def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,

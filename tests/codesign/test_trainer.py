@@ -14,6 +14,7 @@ import jax
 import numpy as np
 import pytest
 
+from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
 from jaxvox.codesign.population import Robot
@@ -78,9 +79,8 @@ def test_train_together_gives_each_run_its_own_bits():
 def test_a_resumed_training_counts_the_updates_it_took_over(tmp_path, monkeypatch):
     """`resumed_robot_updates` counts what a checkpoint brought (the experiment runner's pace
     per robot-update is this process's own training only)."""
-    from jaxvox.codesign import runfolder as rf
     t = Trainer(dataclasses.replace(TINY, population=7), devices=1, checkpoint_s=0.0)
-    parents, kids, fresh = _robots()
+    parents, kids, _ = _robots()
     ckpt = tmp_path / "training.npz"
 
     def stop(point):
