@@ -2,7 +2,8 @@
 
     python benchmarks/fidelity.py                              # all 32 tasks
     python benchmarks/fidelity.py --tasks Walker-v0,Carrier-v0 --sampled 2
-    python benchmarks/fidelity.py --markdown results/fidelity-cpu-<stamp>.json   # table only
+    python benchmarks/fidelity.py --tasks Walker-v0 --out results/f.json   # resumable
+    python benchmarks/fidelity.py --markdown results/a.json,results/b.json     # table only
 
 The protocol of `tests/test_fast_fidelity.py` (`tests/reference/fidelity.py`), on every task:
 per task the first `--sampled` evogym-sampled bodies of the task's seeds and the edge shapes
@@ -19,7 +20,10 @@ before every step (positions, velocities, contact forces).
 
 Writes `benchmarks/results/fidelity-<backend>-<stamp>.json` (config, machine, timings, one row
 per body) as each task finishes and prints the markdown table of docs/tasks.md ("Fast-mode
-fidelity"). Expected run time on the shared 2-core CPU (one process, load 8-10): 5-7 CPU
+fidelity"). With `--out` naming a file an earlier run wrote, the tasks it finished are kept and
+skipped (an interrupted run goes on where it stopped; its settings must be the same); two
+processes given disjoint `--tasks` and their own `--out` use both cores, and `--markdown`
+joins their files into one table. Expected run time on the shared 2-core CPU (one process, load 8-10): 5-7 CPU
 min per task with the defaults (two compiled programs per world, 7 exact rollouts of 100
 steps per body), about 3-4 h for all 32 (Traverser-v0's 27 blocks alone ~20 min).
 """
@@ -59,8 +63,10 @@ def parse_args(argv=None):
                     help="exact rollouts with every action moved by one ulp (the yardstick)")
     ap.add_argument("--state-nudged", type=int, default=3,
                     help="exact rollouts from initial positions moved by one ulp (reported only)")
-    ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
-    ap.add_argument("--markdown", default=None, help="print the table of this JSON and exit")
+    ap.add_argument("--out", default=None,
+                    help="JSON path (default benchmarks/results/...); an existing one is resumed")
+    ap.add_argument("--markdown", default=None,
+                    help="print the table of these comma-separated JSON files and exit")
     return ap.parse_args(argv)
 
 
@@ -88,10 +94,32 @@ def markdown(rows) -> str:
     return "\n".join(out)
 
 
+def _resume(out: Path, result: dict) -> set[str]:
+    """Take over the finished tasks of an earlier run written to `out` (same settings only)."""
+    if not out.exists():
+        return set()
+    try:
+        old = json.loads(out.read_text())
+        old_config, old_rows, old_seconds = old["config"], old["rows"], old["seconds"]
+    except (ValueError, KeyError, TypeError) as e:
+        sys.exit(f"{out} exists but is not a fidelity result ({e!r}); name another --out")
+    same = {k: v for k, v in result["config"].items() if k != "tasks"}
+    if {k: old_config.get(k) for k in same} != same:
+        sys.exit(f"{out} was written with other settings ({old_config}); name another --out")
+    done = {t for t in old_seconds if t != "total"}
+    result["rows"] = [r for r in old_rows if r["task"] in done]
+    result["seconds"] = old_seconds
+    result["resumed_from"] = old.get("resumed_from", []) + [old["date"]]
+    return done
+
+
 def main(argv=None):
     args = parse_args(argv)
     if args.markdown:
-        print(markdown(json.loads(Path(args.markdown).read_text())["rows"]))
+        rows = []
+        for path in [p for p in args.markdown.split(",") if p]:
+            rows += json.loads(Path(path).read_text())["rows"]
+        print(markdown(rows))
         return
     tasks = [t for t in args.tasks.split(",") if t]
     unknown = set(tasks) - set(C.ALL_TASKS)
@@ -114,8 +142,12 @@ def main(argv=None):
                    "floor": F.FLOOR, "substep_rtol": F.SUBSTEP_RTOL},
         "seconds": {}, "rows": [],
     }
-    t_all = time.time()
+    done = _resume(out, result)
+    t_all = time.time() - result["seconds"].get("total", 0.0)
     for task in tasks:
+        if task in done:
+            print(f"{task}: kept from {out}", flush=True)
+            continue
         t0 = time.time()
         bodies = F.named_bodies(task, evogym.sample_bodies(F.sample_seeds(task, args.sampled)))
         cpu = {}
