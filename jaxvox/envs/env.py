@@ -26,6 +26,7 @@ import numpy as np
 from flax import struct
 
 import sim
+import sim.shard
 from jaxvox.envs import tasks as T
 from jaxvox.envs.tasks.base import Ctx
 from jaxvox.envs.tasks.common import VOXEL, Consts
