@@ -1,6 +1,6 @@
 """The package layout: every module imports in a fresh interpreter, the import graph has no
 cycle and its layers import one way, no project import hides inside a function, no module
-reaches for another package's private names, and `import sim` / `import jaxvox` leave JAX's
+reaches for another package's private names or uses a submodule it did not import, and `import sim` / `import jaxvox` leave JAX's
 64-bit switch alone (the simulator refuses to build without it, the entry points turn it on).
 
 The graph is read from the source (`ast`), so the check also sees imports that a run of the
@@ -111,6 +111,35 @@ def graph():
     return edges, problems
 
 
+def direct_imports(path: Path, mod: str) -> set[str]:
+    """The project modules that the module at `path` imports by name (not what they import)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name in MODULES}
+        elif isinstance(node, ast.ImportFrom):
+            base = base_of(mod, node)
+            out |= {base} | {f"{base}.{a.name}" for a in node.names}
+    return out & set(MODULES)
+
+
+def unimported_submodules() -> list[str]:
+    """Uses of `pkg.sub.name` where neither the module nor pkg/__init__ imports `pkg.sub`: such
+    an attribute exists only if some other import happened to load it first."""
+    problems = []
+    for mod, path in MODULES.items():
+        mine = direct_imports(path, mod)
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)):
+                continue
+            pkg, sub = node.value.id, f"{node.value.id}.{node.attr}"
+            if pkg in PACKAGES and pkg in mine and sub in MODULES and sub not in mine \
+                    and sub not in direct_imports(MODULES[pkg], pkg) and not mod.startswith(sub):
+                problems.append(f"{path.relative_to(ROOT)}:{node.lineno}: uses {sub} "
+                                f"without importing it")
+    return problems
+
+
 def cycles(edges) -> list[list[str]]:
     """Every strongly connected component of more than one module (Tarjan)."""
     index, low, stack, on, out = {}, {}, [], set(), []
@@ -146,6 +175,7 @@ def test_import_graph_has_layers_and_no_cycle():
     edges, problems = graph()
     assert not problems, "\n".join(problems)
     assert not cycles(edges), cycles(edges)
+    assert not unimported_submodules(), "\n".join(unimported_submodules())
     upward = [f"{m} (layer {LAYERS[layer(m)]}) imports {d} (layer {LAYERS[layer(d)]})"
               for m, ds in edges.items() for d in ds if layer(d) > layer(m)]
     assert not upward, "\n".join(upward)
