@@ -1,10 +1,11 @@
-"""The package layout: every module imports in a fresh interpreter, the import graph has no
-cycle and its layers import one way, no project import hides inside a function, no module
-reaches for another package's private names or uses a submodule it did not import, and `import sim` / `import jaxvox` leave JAX's
-64-bit switch alone (the simulator refuses to build without it, the entry points turn it on).
+"""The package layout: every module imports in a fresh interpreter, the import graph has no cycle
+and its layers import one way, no project import hides inside a function, no module reaches for
+another package's private names or uses a submodule it did not import, and `import sim` /
+`import jaxvox` leave JAX's 64-bit switch alone (the simulator refuses to build without it, the
+entry points turn it on).
 
-The graph is read from the source (`ast`), so the check also sees imports that a run of the
-code would not reach."""
+The graph is read from the source (`ast`), so the check also sees imports that a run of the code
+would not reach."""
 from __future__ import annotations
 
 import ast
