@@ -94,6 +94,29 @@ def markdown(rows) -> str:
     return "\n".join(out)
 
 
+def summary(rows) -> str:
+    """One line per task: its worst body by each measure (the table's short form)."""
+    out = ["| task | worst fast (body) | exact, actions 1 ulp, same body | largest ratio (body) "
+           "| within | exact bit-identical | worst one-substep pos / vel / force | contact states |",
+           "|---|---|---|---|---|---|---|---|"]
+    for task in dict.fromkeys(r["task"] for r in rows):
+        rs = [r for r in rows if r["task"] == task]
+        worst = max(rs, key=lambda r: r["fast_div"])
+        top = max(rs, key=lambda r: r["ratio"])
+        bad = [r["body"] for r in rs if not r["passes"]]
+        within = f"all {len(rs)}" if not bad else \
+            f"{len(rs) - len(bad)} of {len(rs)} (**not** {', '.join(bad)})"
+        exact = sum(r["exact_div"] == 0 and not r["overflow"] for r in rs)
+        exact = f"all {len(rs)}" if exact == len(rs) else f"**{exact} of {len(rs)}**"
+        sub = " / ".join(_e(max(r[q] for r in rs)) for q in ("substep_pos", "substep_vel",
+                                                              "substep_force"))
+        states = f"{sum(r['contact_states'] for r in rs)} / {sum(r['steps'] for r in rs)}"
+        out.append(f"| {task} | {_e(worst['fast_div'])} ({worst['body']}) "
+                   f"| {_e(worst['nudged_div'])} | {top['ratio']:.2g} ({top['body']}) | {within} "
+                   f"| {exact} | {sub} | {states} |")
+    return "\n".join(out)
+
+
 def _resume(out: Path, result: dict) -> set[str]:
     """Take over the finished tasks of an earlier run written to `out` (same settings only)."""
     if not out.exists():
@@ -119,7 +142,7 @@ def main(argv=None):
         rows = []
         for path in [p for p in args.markdown.split(",") if p]:
             rows += json.loads(Path(path).read_text())["rows"]
-        print(markdown(rows))
+        print(summary(rows) + "\n\n" + markdown(rows))
         return
     tasks = [t for t in args.tasks.split(",") if t]
     unknown = set(tasks) - set(C.ALL_TASKS)
@@ -163,7 +186,7 @@ def main(argv=None):
         tmp = out.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=1))
         os.replace(tmp, out)
-    print(markdown(result["rows"]))
+    print(summary(result["rows"]) + "\n\n" + markdown(result["rows"]))
     print(f"wrote {out}")
 
 

@@ -26,7 +26,7 @@ def _row(task, body, fast_div=1e-11):
     return {"task": task, "body": body, "fast_div": fast_div, "nudged_div": 2e-11, "ratio": 0.5,
             "passes": True, "first_step_over": None, "exact_div": 0.0, "overflow": False,
             "state_nudged_div": 1e-3, "substep_pos": 1e-16, "substep_vel": 1e-13,
-            "substep_force": 1e-16, "contact_states": 100}
+            "substep_force": 1e-16, "contact_states": 100, "steps": 100}
 
 
 def _written(path, tasks, date="20261224-130000"):
@@ -68,11 +68,20 @@ def test_a_resumed_run_refuses_other_settings_or_a_corrupt_file(tmp_path):
     assert out.read_text() == '{"rows": ['          # never overwritten
 
 
-def test_markdown_joins_several_files(tmp_path, capsys):
+def test_markdown_joins_several_files_and_sums_up_each_task(tmp_path, capsys):
     fid = _script()
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     _written(a, ["Walker-v0"])
+    d = json.loads(a.read_text())
+    d["rows"][1].update(fast_div=3e-9, ratio=150.0, passes=False, first_step_over=40)
+    a.write_text(json.dumps(d))
     _written(b, ["Carrier-v0"])
     fid.main(["--markdown", f"{a},{b}"])
-    lines = capsys.readouterr().out.splitlines()
-    assert [line.split(" | ")[0] for line in lines[2:]] == ["| Walker-v0"] * 2 + ["| Carrier-v0"] * 2
+    short, _, long = capsys.readouterr().out.partition("\n\n")
+    short, long = short.splitlines()[2:], long.splitlines()[2:]
+    assert short[0].startswith("| Walker-v0 | 3.0e-09 (b) | 2.0e-11 | 1.5e+02 (b) "
+                               "| 1 of 2 (**not** b) | all 2 |")
+    assert short[1].startswith("| Carrier-v0 | 1.0e-11 (a) | 2.0e-11 | 0.5 (a) | all 2 |")
+    assert short[1].endswith("| 200 / 200 |")
+    assert [line.split(" | ")[0] for line in long] == ["| Walker-v0"] * 2 + ["| Carrier-v0"] * 2
+    assert "**no** (step 40)" in long[1]
