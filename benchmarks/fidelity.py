@@ -15,8 +15,11 @@ divergence and their ratio (voxel units, every point, over the 100 steps), the v
 within 10x the nudged divergence or 1e-9), the largest divergence of `--state-nudged` exact
 rollouts started from initial positions moved by one ulp (reported, not judged: evogym's
 sensitivity also where actions cannot reach, e.g. a loose package the robot never touches),
-and the one-substep relative errors of fast mode against exact mode from the exact states
-before every step (positions, velocities, contact forces).
+the one-substep relative errors of fast mode against exact mode from the exact states
+before every step (positions, velocities, contact forces), fast mode's whole env step from each
+of those states against exact mode's next state (`step_div`, voxel units: rounding only, unless
+a contact is missed inside the step; `--no-one-step` skips it), and the divergences of the
+robot's own points alone (`fast_div_robot`, `nudged_div_robot`).
 
 Writes `benchmarks/results/fidelity-<backend>-<stamp>.json` (config, machine, timings, one row
 per body) as each task finishes and prints the markdown table of docs/tasks.md ("Fast-mode
@@ -63,6 +66,8 @@ def parse_args(argv=None):
                     help="exact rollouts with every action moved by one ulp (the yardstick)")
     ap.add_argument("--state-nudged", type=int, default=3,
                     help="exact rollouts from initial positions moved by one ulp (reported only)")
+    ap.add_argument("--no-one-step", action="store_true",
+                    help="skip fast mode's whole env step from each exact state (a 3rd program)")
     ap.add_argument("--out", default=None,
                     help="JSON path (default benchmarks/results/...); an existing one is resumed")
     ap.add_argument("--markdown", default=None,
@@ -117,6 +122,14 @@ def summary(rows) -> str:
     return "\n".join(out)
 
 
+def _memory_maps() -> int | None:
+    """How many memory maps this process holds (Linux; None elsewhere)."""
+    try:
+        return len(Path("/proc/self/maps").read_text().splitlines())
+    except OSError:
+        return None
+
+
 def _resume(out: Path, result: dict) -> set[str]:
     """Take over the finished tasks of an earlier run written to `out` (same settings only)."""
     if not out.exists():
@@ -161,7 +174,7 @@ def main(argv=None):
         "processor": platform.processor(), "load_average_start": os.getloadavg(),
         "config": {"tasks": tasks, "sampled": args.sampled, "edges": list(F.EDGE_NAMES),
                    "steps": F.T_ROLL, "nudged": args.nudged, "state_nudged": args.state_nudged,
-                   "yardstick": F.YARDSTICK,
+                   "yardstick": F.YARDSTICK, "one_step": not args.no_one_step,
                    "floor": F.FLOOR, "substep_rtol": F.SUBSTEP_RTOL},
         "seconds": {}, "rows": [],
     }
@@ -175,7 +188,7 @@ def main(argv=None):
         bodies = F.named_bodies(task, evogym.sample_bodies(F.sample_seeds(task, args.sampled)))
         cpu = {}
         rows = F.measure(task, bodies, F.record(evogym, task, bodies), args.nudged,
-                         args.state_nudged, seconds=cpu)
+                         args.state_nudged, seconds=cpu, one_step=not args.no_one_step)
         result["rows"] += rows
         result["seconds"][task] = {"wall": round(time.time() - t0, 1), **cpu}
         for r in rows:
@@ -183,6 +196,12 @@ def main(argv=None):
         print(f"{task}: {result['seconds'][task]} (wall s; CPU s per program)", flush=True)
         result["load_average_end"] = os.getloadavg()
         result["seconds"]["total"] = round(time.time() - t_all, 1)
+        # each task compiles its own programs; dropping them keeps a 32-task process under the
+        # kernel's limit of memory maps (LLVM gives every compiled section its own: a run of
+        # 16 tasks without this reached 62,795 of 65,530 and died "Unable to allocate section
+        # memory")
+        jax.clear_caches()
+        result["memory_maps"] = result.get("memory_maps", []) + [[task, _memory_maps()]]
         tmp = out.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=1))
         os.replace(tmp, out)

@@ -174,11 +174,21 @@ def _fast_program(model, acts, states):
     return jnp.concatenate([s0.snap_pos[None], P]), sub, last.overflow
 
 
+def _fast_one_steps(model, acts, states):
+    """Fast mode's whole env step (30 substeps) from each exact state: (T_ROLL, N, 2)."""
+    return jax.vmap(lambda s, a: sim.step(model, s, a, "fast")[0].snap_pos)(states, acts)
+
+
 _EXACT = jax.jit(jax.vmap(_exact_program), compiler_options=sim.EXACT_COMPILER_OPTIONS)
 def _fast(models):
     """Fast mode as users run it: with the models' XLA options (`sim.compiler_options`)."""
     return jax.jit(jax.vmap(_fast_program),
                    compiler_options=sim.compiler_options("fast", models[0]))
+def _fast_one(models):
+    return jax.jit(jax.vmap(_fast_one_steps),
+                   compiler_options=sim.compiler_options("fast", models[0]))
+
+
 _COMPILED: dict = {}
 
 
@@ -215,6 +225,15 @@ def _evogym_path(res) -> np.ndarray:
 
 # --- the measurement ---------------------------------------------------------------------------
 
+def _step_div(model, one, P_exact, res) -> float:
+    """Largest |fast env step from exact state t - exact state t + 1| (voxel units, every point)
+    over the steps before evogym's unstable stop, if any."""
+    T = T_ROLL if res["unstable_step"] < 0 else int(res["unstable_step"])
+    if T == 0:
+        return 0.0
+    return float(np.abs(_voxels(model, one[:T]) - _voxels(model, P_exact[1:T + 1])).max())
+
+
 def substep_errors(model, fast, exact) -> dict:
     """Relative errors of fast mode's substep against exact mode's, one per state.
 
@@ -250,13 +269,15 @@ def nudge_start(model, seed):
 
 
 def measure(task: str, bodies, results, n_nudged: int = N_NUDGED, n_state_nudged: int = 0,
-            seconds=None) -> list[dict]:
+            seconds=None, one_step: bool = False) -> list[dict]:
     """Both measurements for every body of one task: `bodies` [(name, body)], `results`
     evogym's recordings of them (`record`). Two programs: every exact rollout of the task in one
     vmapped call (per body the unperturbed one, `n_nudged` with nudged actions and
     `n_state_nudged` from nudged initial positions, reported only), then every fast rollout
     with the fast substeps from the unperturbed exact states. One row per body; the programs'
-    compile and run CPU seconds go into the dict `seconds` if given."""
+    compile and run CPU seconds go into the dict `seconds` if given. `one_step`: also a third
+    program, fast mode's whole env step from each exact state, against exact mode's next state
+    (`step_div`: rounding only, unless a contact is missed inside the step)."""
     seconds = {} if seconds is None else seconds
     models = [model_of(task, b, r) for (_, b), r in zip(bodies, results)]
     acts = [sim.pad_actions(m, actions(task, k, b))[:T_ROLL]
@@ -277,12 +298,17 @@ def measure(task: str, bodies, results, n_nudged: int = N_NUDGED, n_state_nudged
     P_fa, sub_fa, of_fa = jax.device_get(_timed("fast", _fast(models), _stack(models),
                                                 jnp.asarray(np.stack(acts)), states,
                                                 seconds=seconds))
+    P_one = None if not one_step else jax.device_get(
+        _timed("fast_one_step", _fast_one(models), _stack(models), jnp.asarray(np.stack(acts)),
+               states, seconds=seconds))
     P_ex, states, sub_ex, of_ex = jax.device_get((P_ex, states, sub_ex, of_ex))
     rows = []
     for k, ((name, _), m, res) in enumerate(zip(bodies, models, results)):
         ref = _evogym_path(res)
         div = [np.abs(_voxels(m, P_ex[R * k + j]) - ref).max() for j in range(R)]
         dfast = np.abs(_voxels(m, P_fa[k]) - ref).reshape(T_ROLL + 1, -1).max(1)
+        nr = int(m.n_robot_points)                  # evogym lists the robot's points first
+        robot = lambda P: np.abs(_voxels(m, P)[..., :nr] - ref[..., :nr]).max()  # noqa: E731
         nudged = max(div[1:1 + n_nudged])
         bound = max(YARDSTICK * nudged, FLOOR)
         errs = substep_errors(m, [x[k] for x in sub_fa], [x[R * k] for x in sub_ex])
@@ -298,6 +324,10 @@ def measure(task: str, bodies, results, n_nudged: int = N_NUDGED, n_state_nudged
             "bound": bound, "passes": bool(dfast.max() <= bound),
             "first_step_over": int(over[0]) if len(over) else None,
             "fast_div_at_50": float(dfast[:51].max()),
+            # the robot's own points alone (the rest: packages, blocks, beams, bridges)
+            "fast_div_robot": float(robot(P_fa[k])),
+            "nudged_div_robot": float(max(robot(P_ex[R * k + j]) for j in range(1, 1 + n_nudged))),
+            "step_div": None if P_one is None else _step_div(m, P_one[k], P_ex[R * k], res),
             "substep_pos": float(errs["pos"].max()), "substep_vel": float(errs["vel"].max()),
             "substep_force": float(errs["force"].max()),
             "substep_worst_step": {q: int(np.argmax(errs[q])) for q in ("pos", "vel", "force")},
@@ -313,4 +343,7 @@ def row_text(r: dict) -> str:
             f"nudged {r['nudged_div']:.2e}{state}"
             f"  ratio {r['ratio']:.3g}  {'ok ' if r['passes'] else 'OVER'}  substep rel: pos "
             f"{r['substep_pos']:.1e} vel {r['substep_vel']:.1e} force {r['substep_force']:.1e}"
-            f"  (contacts in {r['contact_states']}/{r['steps']} states)")
+            f"  (contacts in {r['contact_states']}/{r['steps']} states)"
+            + (f"  robot alone: fast {r['fast_div_robot']:.2e} nudged {r['nudged_div_robot']:.2e}"
+               if "fast_div_robot" in r else "")
+            + (f"  one env step {r['step_div']:.1e}" if r.get("step_div") is not None else ""))
