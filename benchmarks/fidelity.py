@@ -197,10 +197,10 @@ def main(argv=None):
         result["load_average_end"] = os.getloadavg()
         result["seconds"]["total"] = round(time.time() - t_all, 1)
         # each task compiles its own programs; dropping them keeps a 32-task process under the
-        # kernel's limit of memory maps (LLVM gives every compiled section its own: a run of
-        # 16 tasks without this reached 62,795 of 65,530 and died "Unable to allocate section
-        # memory")
-        jax.clear_caches()
+        # kernel's limit of memory maps (LLVM maps every compiled section: two runs of 16 tasks
+        # each without this died "Unable to allocate section memory" in their 16th, one of
+        # them holding 62,795 maps of the 65,530 allowed)
+        F.forget_programs()
         result["memory_maps"] = result.get("memory_maps", []) + [[task, _memory_maps()]]
         tmp = out.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=1))

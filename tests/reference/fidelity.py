@@ -192,6 +192,13 @@ def _fast_one(models):
 _COMPILED: dict = {}
 
 
+def forget_programs() -> None:
+    """Drop every compiled program (ours and JAX's caches): a process that measures many tasks
+    would otherwise keep each task's programs, and their memory maps, to its end."""
+    _COMPILED.clear()
+    jax.clear_caches()
+
+
 def _timed(name, fn, *args, seconds):
     """fn(*args), compiled once per argument shapes; adds the compile and run times (process
     CPU seconds, all threads) to `seconds`."""
