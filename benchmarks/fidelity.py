@@ -26,9 +26,9 @@ per body) as each task finishes and prints the markdown table of docs/tasks.md (
 fidelity"). With `--out` naming a file an earlier run wrote, the tasks it finished are kept and
 skipped (an interrupted run goes on where it stopped; its settings must be the same); two
 processes given disjoint `--tasks` and their own `--out` use both cores, and `--markdown`
-joins their files into one table. Expected run time on the shared 2-core CPU (one process, load 8-10): 5-7 CPU
-min per task with the defaults (two compiled programs per world, 7 exact rollouts of 100
-steps per body), about 3-4 h for all 32 (Traverser-v0's 27 blocks alone ~20 min).
+joins their files into one table. Measured run time (2026-12-24, AMD EPYC, 2 cores, two
+processes of 16 tasks each, without the one-step program): 42 min of wall time for all 32, 19 s
+(HeightMaximizer-v0) to 768 s (Traverser-v0's 27 blocks) per task.
 """
 from __future__ import annotations
 
