@@ -184,7 +184,10 @@ def _fast(models):
     """Fast mode as users run it: with the models' XLA options (`sim.compiler_options`)."""
     return jax.jit(jax.vmap(_fast_program),
                    compiler_options=sim.compiler_options("fast", models[0]))
+
+
 def _fast_one(models):
+    """`_fast_one_steps` for every body, compiled as `_fast` is."""
     return jax.jit(jax.vmap(_fast_one_steps),
                    compiler_options=sim.compiler_options("fast", models[0]))
 
