@@ -53,7 +53,10 @@ def evogym():
 # [Carrier-v0], and CI at stops 23 and 25) an xdist worker died of a segmentation
 # fault inside XLA's native code while JAX compiled a program and serialized it for the
 # persistent cache (`compilation_cache.put_executable_and_time`), in a different test each
-# time; each of those tests passes when run again. The cause is not found yet. xdist reports
+# time; each of those tests passes when run again. A sixth (2026-12-24, a local full run) was
+# an abort while *reading* an entry (`compilation_cache.get_executable_and_time`, in
+# test_train_together_gives_each_run_its_own_bits), on a machine whose test cache was written
+# by an earlier session's runs. The cause is not found yet. xdist reports
 # such a test as failed with no assertion behind it. So a test that crashed its worker is run
 # once more, alone, in a fresh process at the end of the session; the session passes only if
 # every failure was such a crash and every one of them passes there. Assertion failures are
