@@ -39,8 +39,6 @@ import os
 import platform
 import sys
 import time
-import types
-from functools import partial
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -55,7 +53,6 @@ jax.config.update("jax_enable_x64", True)       # the simulator computes in floa
 from tests.reference import cases as C  # noqa: E402
 from tests.reference import fidelity as F  # noqa: E402
 from tests.reference import recorder  # noqa: E402
-from tests.reference.evogym_venv import ensure_venv  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -161,9 +158,7 @@ def main(argv=None):
     unknown = set(tasks) - set(C.ALL_TASKS)
     if unknown:
         sys.exit(f"unknown tasks: {sorted(unknown)}")
-    py = ensure_venv()
-    evogym = types.SimpleNamespace(record=partial(recorder.record, python=py),
-                                   sample_bodies=partial(recorder.sample_bodies, python=py))
+    evogym = recorder.client()
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     backend = jax.default_backend()
     out = Path(args.out) if args.out else RESULTS / f"fidelity-{backend}-{stamp}.json"

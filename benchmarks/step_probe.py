@@ -5,8 +5,8 @@
 For one body of the fidelity protocol (`tests/reference/fidelity.py`: evogym's recording, its
 seeded actions, 100 steps) it prints fast mode's whole env step from each exact state against
 exact mode's next state (voxel units), and at the worst step: the points that differ, 30 chained
-single substeps of both modes (exact's compiled without its no-contraction guard: the same
-arithmetic rounded otherwise) and exact mode's env step from that state with every movable
+single substeps of both modes (exact's compiled without its no-contraction guard and XLA
+options: the same formulas rounded otherwise) and exact mode's env step from that state with every movable
 coordinate moved by one ulp, beside the same at two quiet steps. A difference that exact mode
 itself shows under a one-ulp change is evogym's sensitivity at a threshold (a contact that
 starts or not), not a fast-mode defect.
@@ -14,8 +14,6 @@ starts or not), not a fast-mode defect.
 from __future__ import annotations
 
 import sys
-import types
-from functools import partial
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,7 +29,6 @@ jax.config.update("jax_enable_x64", True)
 import sim  # noqa: E402
 from tests.reference import fidelity as F  # noqa: E402
 from tests.reference import recorder  # noqa: E402
-from tests.reference.evogym_venv import ensure_venv  # noqa: E402
 
 
 def main(argv=None):
@@ -39,9 +36,7 @@ def main(argv=None):
     if len(argv) != 2:
         sys.exit(__doc__.split("\n\n")[1])
     task, name = argv
-    py = ensure_venv()
-    ev = types.SimpleNamespace(record=partial(recorder.record, python=py),
-                               sample_bodies=partial(recorder.sample_bodies, python=py))
+    ev = recorder.client()
     bodies = F.named_bodies(task, ev.sample_bodies(F.sample_seeds(task, 2)))
     names = [n for n, _ in bodies]
     if name not in names:
@@ -52,8 +47,8 @@ def main(argv=None):
     m = F.model_of(task, body, res)
     acts = jnp.asarray(sim.pad_actions(m, F.actions(task, k, body))[:F.T_ROLL])
     exact_opts, fast_opts = sim.EXACT_COMPILER_OPTIONS, sim.compiler_options("fast", m)
-    P_ex, states, _, _ = jax.jit(F._exact_program, compiler_options=exact_opts)(m, acts)
-    one = jax.jit(F._fast_one_steps, compiler_options=fast_opts)(m, acts, states)
+    P_ex, states, _, _ = jax.jit(F.exact_program, compiler_options=exact_opts)(m, acts)
+    one = jax.jit(F.fast_one_steps, compiler_options=fast_opts)(m, acts, states)
     P_ex, one = np.asarray(P_ex), np.asarray(one)
     keep = np.asarray(m.point_mask)
     mov = np.zeros(keep.shape[0], bool)
@@ -73,7 +68,7 @@ def main(argv=None):
     st = jax.tree.map(lambda x: x[t], states)
     goals = sim.actuator_goals(m, acts[t])
     fs = jax.jit(lambda s: sim.substep(m, s, goals, False), compiler_options=fast_opts)
-    es = jax.jit(lambda s: sim.substep(m, s, goals, True))      # no no-contraction guard
+    es = jax.jit(lambda s: sim.substep(m, s, goals, True))      # no guard, XLA defaults
     a = b = st
     for _ in range(sim.constants.SUBSTEPS):
         a, b = fs(a)[0], es(b)[0]

@@ -3,8 +3,6 @@ import os
 import re
 import subprocess
 import sys
-import types
-from functools import partial
 from pathlib import Path
 
 import pytest
@@ -38,14 +36,8 @@ def evogym():
     ``tests/reference/recorder.py``) and ``python`` (the venv's interpreter).
     """
     from tests.reference import recorder
-    from tests.reference.evogym_venv import ensure_venv
 
-    python = ensure_venv()
-    return types.SimpleNamespace(
-        python=python,
-        record=partial(recorder.record, python=python),
-        sample_bodies=partial(recorder.sample_bodies, python=python),
-    )
+    return recorder.client()
 
 
 # --------------------------------------------------------------------------- worker crashes

@@ -127,7 +127,7 @@ def direct_imports(path: Path, mod: str) -> set[str]:
 def unimported_submodules() -> list[str]:
     """Uses of `pkg.sub.name` where neither the module nor pkg/__init__ imports `pkg.sub`: such
     an attribute exists only if some other import happened to load it first."""
-    problems = []
+    problems, inits = [], {pkg: direct_imports(MODULES[pkg], pkg) for pkg in PACKAGES}
     for mod, path in MODULES.items():
         mine = direct_imports(path, mod)
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
@@ -135,7 +135,7 @@ def unimported_submodules() -> list[str]:
                 continue
             pkg, sub = node.value.id, f"{node.value.id}.{node.attr}"
             if pkg in PACKAGES and pkg in mine and sub in MODULES and sub not in mine \
-                    and sub not in direct_imports(MODULES[pkg], pkg) and not mod.startswith(sub):
+                    and sub not in inits[pkg] and not mod.startswith(sub):
                 problems.append(f"{path.relative_to(ROOT)}:{node.lineno}: uses {sub} "
                                 f"without importing it")
     return problems

@@ -137,7 +137,7 @@ _exact_env_step = sim.exactmath.no_contraction(
     _env_step_exact, lambda m, s, a: sim.exactmath.runtime_zero(m.exact_consts))
 
 
-def _exact_program(model, acts):
+def exact_program(model, acts):
     """acts (T_ROLL, A) -> snapshots (T_ROLL + 1, N, 2), the state before every step, exact
     mode's first substep from it (pos, vel, unstable), the contact forces it applies, and the
     overflow flag. After an unstable step the state stays where evogym stops."""
@@ -174,12 +174,12 @@ def _fast_program(model, acts, states):
     return jnp.concatenate([s0.snap_pos[None], P]), sub, last.overflow
 
 
-def _fast_one_steps(model, acts, states):
+def fast_one_steps(model, acts, states):
     """Fast mode's whole env step (30 substeps) from each exact state: (T_ROLL, N, 2)."""
     return jax.vmap(lambda s, a: sim.step(model, s, a, "fast")[0].snap_pos)(states, acts)
 
 
-_EXACT = jax.jit(jax.vmap(_exact_program), compiler_options=sim.EXACT_COMPILER_OPTIONS)
+_EXACT = jax.jit(jax.vmap(exact_program), compiler_options=sim.EXACT_COMPILER_OPTIONS)
 def _fast(models):
     """Fast mode as users run it: with the models' XLA options (`sim.compiler_options`)."""
     return jax.jit(jax.vmap(_fast_program),
@@ -187,8 +187,8 @@ def _fast(models):
 
 
 def _fast_one(models):
-    """`_fast_one_steps` for every body, compiled as `_fast` is."""
-    return jax.jit(jax.vmap(_fast_one_steps),
+    """`fast_one_steps` for every body, compiled as `_fast` is."""
+    return jax.jit(jax.vmap(fast_one_steps),
                    compiler_options=sim.compiler_options("fast", models[0]))
 
 

@@ -39,7 +39,9 @@ import json
 import os
 import subprocess
 import tempfile
+from functools import partial
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -173,6 +175,15 @@ def sample_bodies(seeds: Iterable[int], shape=(5, 5), cache_dir=None, python=Non
     if with_connections:
         return [(b, out[f"connections{i}"]) for i, b in enumerate(bodies)]
     return bodies
+
+
+def client() -> SimpleNamespace:
+    """The real evogym 2.0.0 in its side venv (created on first use): ``python`` (the venv's
+    interpreter), ``record(cases, ...)`` and ``sample_bodies(seeds, ...)`` bound to it."""
+    from .evogym_venv import ensure_venv
+    python = ensure_venv()
+    return SimpleNamespace(python=python, record=partial(record, python=python),
+                           sample_bodies=partial(sample_bodies, python=python))
 
 
 def episode_params(task: str, res: dict) -> dict:
