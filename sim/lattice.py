@@ -12,6 +12,7 @@ only the summation order and tanh differ from exact mode.
 from __future__ import annotations
 
 import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -40,13 +41,30 @@ NEAR_CELLS = 16     # (C) voxels kept per env the same way: boxes within SELF_MA
 NEAR_EVERY = 10     # substeps between two margin tests (`_self_near`), 3 per env step: within a
 #                     whole env step some point of a batch of 20 BridgeWalker-v0 envs moved more
 #                     than half the margin in 56 of 60 random-action steps, so the dense tests ran
-K_CHUNK = 1     # contact records resolved per env and pass; passes repeat until every env's
-#                 records are resolved (Walker-v0, 64 sampled bodies, random actions: at most 3
-#                 robot-point-in-terrain and 4 terrain-vertex records per env, mean 0.2 each;
-#                 1 beat 4 by 1.08-1.11x on Walker-v0 at B = 16-256 and ObstacleTraverser-v1,
-#                 0.99x on Carrier-v0: benchmarks/README.md, session 12)
+K_RECORDS = 4   # contact records resolved per env and kind in the one pass every substep makes
+#                 (Walker-v0, 64 sampled bodies, random actions: at most 3 robot-point-in-terrain
+#                 and 4 terrain-vertex records per env, mean 0.2 each)
+K_MORE = 8      # records per env in each further pass, made only when an env of the batch has
+#                 more than K_RECORDS (each pass under its own gate; a static number of them
+#                 covers every candidate, so no record is dropped and no loop depends on the data)
+# the program's two shapes (docs/engine.md, "On an accelerator"): the same physics and the same
+# bits, one made for XLA's CPU backend, one for a GPU or TPU (no loop that waits on the data,
+# no scatter, no gate that a large batch always opens)
+SHAPES = ("cpu", "accelerator")
+SHAPE_ENV = "JAXVOX_LATTICE_SHAPE"      # overrides the backend's shape, e.g. to read the
+#                                        accelerator program on a CPU (benchmarks/gpu_shape.py)
 # the stages of a substep; benchmarks/step_profile.py switches some off to measure their share
 STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
+
+
+def default_shape() -> str:
+    """The shape for the default backend: "cpu" on a CPU, "accelerator" on a GPU or TPU, or
+    `$JAXVOX_LATTICE_SHAPE`."""
+    shape = os.environ.get(SHAPE_ENV) or ("cpu" if jax.default_backend() == "cpu"
+                                          else "accelerator")
+    if shape not in SHAPES:
+        raise ValueError(f"${SHAPE_ENV} must be one of {SHAPES}, got {shape!r}")
+    return shape
 
 
 # --------------------------------------------------------------------------- lattice helpers
@@ -233,15 +251,33 @@ def _kth(packed, k, S):
     return jnp.minimum(w * 64 + pos, S - 1), k < total[None]
 
 
-def _chunk(i):
-    """Record numbers of pass i: (K_CHUNK, 1)."""
-    return i * K_CHUNK + jnp.arange(K_CHUNK, dtype=jnp.int32)[:, None]
+def _all_records(total, cap, one_pass, F, accel):
+    """Resolve every env's records (`one_pass(k, F)` resolves record numbers k (K, 1) of every
+    env and adds their forces to F; total: (B,) records per env; cap: the candidates' static
+    count, which no env exceeds). Records are added in their order, pass after pass, so both
+    shapes give the same bits.
 
+    CPU shape: one record per pass, as many passes as the batch's largest count (a loop whose
+    trip count is the data's; most envs have no record, and a pass's cost grows with its width).
+    Accelerator shape: records 0..K_RECORDS-1 in one pass, then, only if an env of the batch
+    has more, passes of K_MORE records, each gated on an env having that many: static trip
+    counts, no loop that waits on the data."""
+    if not accel:
+        one = lambda n, F: one_pass(n + jnp.zeros((1, 1), jnp.int32), F)
+        return lax.fori_loop(0, jnp.max(total), one, F)
+    F = one_pass(jnp.arange(K_RECORDS, dtype=jnp.int32)[:, None], F)
+    if cap <= K_RECORDS:
+        return F
+    n_more = -(-(cap - K_RECORDS) // K_MORE)
 
-def _passes(*totals):
-    """Passes of K_CHUNK records that resolve every env's records (the batch's largest count)."""
-    most = functools.reduce(jnp.maximum, [jnp.max(t) for t in totals])
-    return (most + K_CHUNK - 1) // K_CHUNK
+    def more(F):
+        def chunk(n, F):
+            start = K_RECORDS + n * K_MORE
+            k = start + jnp.arange(K_MORE, dtype=jnp.int32)[:, None]
+            return lax.cond(jnp.any(total > start), one_pass, lambda k, F: F, k, F)
+        return lax.fori_loop(0, n_more, chunk, F)
+
+    return lax.cond(jnp.any(total > K_RECORDS), more, lambda F: F, F)
 
 
 def _take(a, idx):
@@ -254,10 +290,23 @@ def _take_rows(a, idx):
     return jnp.take_along_axis(a, jnp.broadcast_to(idx[None], (a.shape[0],) + idx.shape), axis=1)
 
 
-def _scatter_add(acc, idx, val):
-    """acc (S, B) += val (K, B) at rows idx (K, B) of each column."""
-    cols = jnp.broadcast_to(jnp.arange(acc.shape[1])[None, :], idx.shape)
-    return acc.at[idx, cols].add(val)
+def _add_records(F, groups, onehot=False):
+    """F (FX, FY), (S, B) each, plus the records' forces, added record after record in their
+    order (as one record per pass would add them): groups [(slots (G, K, B), fx, fy)], each
+    force 0 where its record or row is unused. `onehot`: as a fixed-order sum of selects
+    against every slot (no scatter: one fused kernel, deterministic on a GPU) instead of a
+    scatter-add; the same additions in the same order."""
+    rec = lambda i: jnp.swapaxes(jnp.concatenate([g[i] for g in groups]), 0, 1)   # (K, G, B)
+    idx, fx, fy = (rec(i).reshape(-1, F[0].shape[-1]) for i in range(3))           # (K G, B)
+    FX, FY = F
+    if not onehot:
+        cols = jnp.broadcast_to(jnp.arange(FX.shape[1])[None, :], idx.shape)
+        return FX.at[idx, cols].add(fx), FY.at[idx, cols].add(fy)
+    rows = jnp.arange(FX.shape[0], dtype=idx.dtype)[:, None]
+    for r in range(idx.shape[0]):
+        hit = idx[r][None] == rows
+        FX, FY = FX + jnp.where(hit, fx[r][None], 0.0), FY + jnp.where(hit, fy[r][None], 0.0)
+    return FX, FY
 
 
 # --------------------------------------------------------------------------- contacts
@@ -471,10 +520,10 @@ def _listed_count(lat, boxes, box, H, W):
     return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
 
 
-def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
+def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=False):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
     `near`: (X, Y at the block's start, then `_self_near`'s gate and `NearLists`), to skip
-    or shorten the dense tests."""
+    or shorten the dense tests. `accel`: the accelerator shape (`SHAPES`)."""
     S, B = X.shape
     Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
     box = minx, maxx, miny, maxy = _boxes(Cx, Cy)                                    # (HW, B)
@@ -498,11 +547,10 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         g = _take_rows(jnp.concatenate([Cx, Cy, Cvx, Cvy]), i)
         return (g[0:4], g[4:8]), (g[8:12], g[12:16])
 
-    def scatter_cell(FX, FY, i, fr, ok):
-        s = _take_rows(lat.corner_slot, i).reshape(-1, B)                 # (4K, B)
-        FX = _scatter_add(FX, s, jnp.where(ok, fr[0], 0.0).reshape(-1, B))
-        FY = _scatter_add(FY, s, jnp.where(ok, fr[1], 0.0).reshape(-1, B))
-        return FX, FY
+    def cell_group(i, fr, ok):
+        """The records' forces on the corners of robot cells i (K, B): an `_add_records` group."""
+        z = lambda f: jnp.where(ok, f, 0.0)
+        return _take_rows(lat.corner_slot, i), z(fr[0]), z(fr[1])
 
     # (A) a point inside a cell of the robot, a free object or a piece that it is not a corner
     # of (evogym resolves a same-object pair in both traversal orders: weight 2; a pair of two
@@ -513,8 +561,8 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
         n_hit = flags.shape[0]
         packed = _set_bits(flags)
 
-        def self_pass(n, F):
-            idx, ok = _kth(packed, _chunk(n), n_hit)
+        def self_pass(k, F):
+            idx, ok = _kth(packed, k, n_hit)
             if len(parts) == 1:
                 j, i = parts[0][1](idx)
             else:
@@ -530,11 +578,11 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
             same = _take(lat.slot_obj, j) == _take(lat.cell_obj, i)
             fp, fr = _resolve(p, vp, q, pc, R, RV, _take(lat.side_code, i),
                               jnp.where(ok, jnp.where(same, 2.0, 1.0), 0.0))
-            FX = _scatter_add(F[0], j, jnp.where(ok, fp[0], 0.0))
-            FY = _scatter_add(F[1], j, jnp.where(ok, fp[1], 0.0))
-            return scatter_cell(FX, FY, i, fr, ok)
+            z = lambda f: jnp.where(ok, f, 0.0)[None]
+            return _add_records(F, [(j[None], z(fp[0]), z(fp[1])), cell_group(i, fr, ok)],
+                                accel)
 
-        return lax.fori_loop(0, _passes(packed[3]), self_pass, F)
+        return _all_records(packed[3], n_hit, self_pass, F, accel)
 
     def group_hits(pieces=False):
         return _self_hits(lat, X, Y, box, surf, has_main, pieces=pieces).reshape(-1, B)
@@ -617,7 +665,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None):
 
     gate = None if near is None else (near[3], moved_little(_bc_slots(lat)))
     FX, FY, wide = _terrain_gated(lat, (FX, FY), gate, X, Y, has_main, box, surf, H, W, stages,
-                                  record_point, record_cell, scatter_cell)
+                                  record_point, record_cell, cell_group, accel)
     overflow |= wide
     return FX, FY, self_count, overflow
 
@@ -635,7 +683,7 @@ def _terrain_gated(lat, F, near, *args):
 
 
 def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_point, record_cell,
-                      scatter_cell, listed=None):
+                      cell_group, accel, listed=None):
     """(B) and (C): one narrow phase over both kinds' records, (B)'s first -> forces F (x, y)
     plus theirs, and the envs with a cell box too wide for (C) (overflow). `listed`: the
     `NearList`s of the only slots that can be inside a terrain cell and of the only voxels that
@@ -652,47 +700,49 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
         if on_v:
             mask_v, feat_v, wide = _terrain_vertex_candidates(lat, *box, surf, H, W, lv)
             packed_v = _set_bits(mask_v)
-        n_pass = _passes(*([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else []))
+        totals = ([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else [])
+        caps = ([mask_p.shape[0]] if on_p else []) + ([mask_v.shape[0]] if on_v else [])
 
-        def terrain_pass(n, F):
-            FX, FY = F
+        def terrain_pass(k, F):
             recs = []
             if on_p:
-                idx, ok = _kth(packed_p, _chunk(n), mask_p.shape[0])
+                idx, ok = _kth(packed_p, k, mask_p.shape[0])
                 recs.append(_terrain_point_records(lat, idx, ok, feat_p, record_point, lp))
             if on_v:
-                idx, ok = _kth(packed_v, _chunk(n), mask_v.shape[0])
+                idx, ok = _kth(packed_v, k, mask_v.shape[0])
                 recs.append(_terrain_vertex_records(lat, idx, ok, feat_v, record_cell, lv))
             cat = lambda *a: jnp.concatenate(a, axis=-2)
             fields = ("p", "vp", "q", "code", "R", "RV", "sides", "weight")
             args = [jax.tree.map(cat, *[r[f] for r in recs]) for f in fields]
-            kp = K_CHUNK if on_p else 0
+            kp = k.shape[0] if on_p else 0
             # with pieces, a terrain vertex may be a pinned piece point: its force counts too
             to_vertex = on_v and lat.window is not None
             fp, fr = _resolve(*args, p_part=slice(0, None if to_vertex else kp),
                               ref_part=slice(0 if lat.window is not None else kp, None))
+            # each record's forces in one pass's order: (B)'s pinned cell corners, its point,
+            # (C)'s cell corners, (C)'s pinned vertex
+            groups = []
             if lat.window is not None:
                 if on_p:            # (B)'s terrain cell corners that are pinned piece points
                     cs, ok = recs[0]["cslots"], recs[0]["ok"]
                     use = (cs >= 0) & ok[None]
-                    cs = jnp.maximum(cs, 0).reshape(-1, B)
-                    FX = _scatter_add(FX, cs, jnp.where(use, fr[0][:, :kp], 0.0).reshape(-1, B))
-                    FY = _scatter_add(FY, cs, jnp.where(use, fr[1][:, :kp], 0.0).reshape(-1, B))
+                    groups.append((jnp.maximum(cs, 0), jnp.where(use, fr[0][:, :kp], 0.0),
+                                   jnp.where(use, fr[1][:, :kp], 0.0)))
                 fr = (fr[0][:, kp:], fr[1][:, kp:])
             if on_p:
                 j, ok = recs[0]["j"], recs[0]["ok"]
-                FX = _scatter_add(FX, j, jnp.where(ok, fp[0][:kp], 0.0))
-                FY = _scatter_add(FY, j, jnp.where(ok, fp[1][:kp], 0.0))
+                groups.append((j[None], jnp.where(ok, fp[0][:kp], 0.0)[None],
+                               jnp.where(ok, fp[1][:kp], 0.0)[None]))
             if on_v:
-                FX, FY = scatter_cell(FX, FY, recs[-1]["i"], fr, recs[-1]["ok"])
+                groups.append(cell_group(recs[-1]["i"], fr, recs[-1]["ok"]))
             if to_vertex:
                 vs, ok = recs[-1]["vslot"], recs[-1]["ok"] & (recs[-1]["vslot"] >= 0)
-                vs = jnp.maximum(vs, 0)
-                FX = _scatter_add(FX, vs, jnp.where(ok, fp[0][kp:], 0.0))
-                FY = _scatter_add(FY, vs, jnp.where(ok, fp[1][kp:], 0.0))
-            return FX, FY
+                groups.append((jnp.maximum(vs, 0)[None], jnp.where(ok, fp[0][kp:], 0.0)[None],
+                               jnp.where(ok, fp[1][kp:], 0.0)[None]))
+            return _add_records(F, groups, accel)
 
-        FX, FY = lax.fori_loop(0, n_pass, terrain_pass, (FX, FY))
+        FX, FY = _all_records(functools.reduce(jnp.maximum, totals), max(caps), terrain_pass,
+                              (FX, FY), accel)
     return FX, FY, wide
 
 
@@ -916,7 +966,17 @@ def _lengths(lat, X4, Y4, H, W):
     return qx, qy, jnp.sqrt(qx * qx + qy * qy)
 
 
-def _slope(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
+def _gate(accel, pred, fn, skip, *args):
+    """`fn(*args)` where `pred` holds, else `skip(*args)` (the same values where `fn` would
+    change nothing). CPU shape: a `cond` that skips the work; accelerator shape: `fn` always,
+    in line with its neighbours (a branch taken in nearly every substep of a large batch only
+    splits the program's kernels)."""
+    if accel:
+        return fn(*args)
+    return lax.cond(pred, fn, skip, *args)
+
+
+def _slope(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
     fx, fy = _spring_forces(lat, X4, Y4, rest_eq, H, W)
     fx = fx + VX4 * (-C.DRAG) + CFX
     fy = fy + VY4 * (-C.DRAG) + (-C.GRAVITY) + CFY
@@ -931,10 +991,10 @@ def _slope(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
     # update is dropped), which made the test pass in every substep; on a real point above
     # the ground the branch adds exactly zero, so skipping it changes no bit
     real = lat.slot_mask.reshape(Y4.shape)
-    return lax.cond(jnp.any((Y4 < 0) & real), ground, lambda a, b: (a, b), fx, fy)
+    return _gate(accel, jnp.any((Y4 < 0) & real), ground, lambda a, b: (a, b), fx, fy)
 
 
-def _project_edges(lat, X4, Y4, H, W):
+def _project_edges(lat, X4, Y4, H, W, accel=False):
     qx, qy, d = _lengths(lat, X4, Y4, H, W)
     L0 = lat.rest
     safe = jnp.where(lat.spring_mask, d, 1.0)
@@ -958,7 +1018,7 @@ def _project_edges(lat, X4, Y4, H, W):
     # the correction is zero unless a spring of the batch is outside its range (a NaN spring
     # runs it too, for simplicity; it adds nothing there)
     off = lat.spring_mask & ~((r <= C.EDGE_HI) & (r >= C.EDGE_LO))
-    return lax.cond(jnp.any(off), correct, lambda XY: XY, (X4, Y4))
+    return _gate(accel, jnp.any(off), correct, lambda XY: XY, (X4, Y4))
 
 
 def _rigid_violated(d, L):
@@ -995,7 +1055,7 @@ def _rigid_tables(lat, H, W):
                  for r, c, _, _ in _gs_waves(lat.gs_cells, H, W))
 
 
-def _project_rigid(lat, X4, Y4, H, W, tables=None):
+def _project_rigid(lat, X4, Y4, H, W, tables=None, accel=False):
     """evogym's Gauss-Seidel pass over RIGID voxels in scan order (top, right, bottom, left),
     run only when some RIGID side of the batch is outside +-3 % (otherwise it changes nothing).
     It visits `lat.gs_cells` only (objects share no point, so their order does not matter),
@@ -1048,17 +1108,18 @@ def _project_rigid(lat, X4, Y4, H, W, tables=None):
             P = P.at[:, rows].set(new.reshape(2, 8 * n, B))
         return P[0].reshape(X4.shape), P[1].reshape(Y4.shape)
 
-    return lax.cond(jnp.any(bad), run, lambda XY: XY, (X4, Y4))
+    return _gate(accel, jnp.any(bad), run, lambda XY: XY, (X4, Y4))
 
 
 _RK4_C = (0.0, 0.5, 0.5, 1.0)     # where each stage evaluates (fraction of the previous one)
 _RK4_W = (1.0, 2.0, 2.0, 1.0)     # its weight in the sum
 
 
-def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
-    """Classic RK4 over the slots as a 4-stage loop (one slope evaluation in the program):
-    stage i evaluates at (X + k_{i-1} c_i, V + a_{i-1} c_i) and adds w_i (k_i, a_i); the sum
-    is ((k1 + 2 k2) + 2 k3) + k4, as in exact mode. Padding slots keep their values."""
+def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
+    """Classic RK4 over the slots: stage i evaluates at (X + k_{i-1} c_i, V + a_{i-1} c_i) and
+    adds w_i (k_i, a_i); the sum is ((k1 + 2 k2) + 2 k3) + k4, as in exact mode. Padding slots
+    keep their values. CPU shape: a 4-stage loop (one slope evaluation in the program, a small
+    program); accelerator shape: the four stages in line, so that XLA can fuse across them."""
     h = C.DT
     cs, ws = jnp.asarray(_RK4_C), jnp.asarray(_RK4_W)
 
@@ -1067,13 +1128,19 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
         ci = cs[i]
         ux, uy = VX4 + ax * ci, VY4 + ay * ci
         nkx, nky = ux * h, uy * h
-        fx, fy = _slope(lat, X4 + kx * ci, Y4 + ky * ci, ux, uy, rest_eq, CFX, CFY, H, W)
+        fx, fy = _slope(lat, X4 + kx * ci, Y4 + ky * ci, ux, uy, rest_eq, CFX, CFY, H, W, accel)
         nax, nay = fx * h, fy * h
         w = ws[i]
         return (nkx, nky, nax, nay, sx + nkx * w, sy + nky * w, svx + nax * w, svy + nay * w)
 
     z = jnp.zeros_like(X4)
-    out = lax.fori_loop(0, 4, stage, (z,) * 8)
+    if accel:
+        cs, ws = _RK4_C, _RK4_W
+        out = (z,) * 8
+        for i in range(4):
+            out = stage(i, out)
+    else:
+        out = lax.fori_loop(0, 4, stage, (z,) * 8)
     m = lat.slot_mask.reshape(X4.shape)
     if lat.window is not None:                   # pinned points never move
         m = m & ~lat.pinned.reshape(X4.shape)
@@ -1081,23 +1148,23 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W):
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
 
 
-def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=None):
+def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=None, accel=False):
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     S, B = X.shape
     shape4 = (2, H + 1, W + 1, B)
-    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, stages, near)
+    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, stages, near, accel)
     X4, Y4 = X.reshape(shape4), Y.reshape(shape4)
     VX4, VY4 = VX.reshape(shape4), VY.reshape(shape4)
     CFX, CFY = CFX.reshape(shape4), CFY.reshape(shape4)
     _, _, d = _lengths(lat, X4, Y4, H, W)
     rest_eq = d + (goals - d) * C.ACT_RATE
-    NX, NY, NVX, NVY = _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W)
+    NX, NY, NVX, NVY = _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel)
     m = lat.slot_mask.reshape(shape4)
     PX, PY = NX, NY
     if "edges" in stages:
-        PX, PY = _project_edges(lat, PX, PY, H, W)
+        PX, PY = _project_edges(lat, PX, PY, H, W, accel)
     if "rigid" in stages:
-        PX, PY = _project_rigid(lat, PX, PY, H, W, rigid_tables)
+        PX, PY = _project_rigid(lat, PX, PY, H, W, rigid_tables, accel)
     PX, PY = jnp.where(m, PX, NX), jnp.where(m, PY, NY)
     flat = lambda a: a.reshape(S, B)
     PX, PY, NVX, NVY = flat(PX), flat(PY), flat(NVX), flat(NVY)
@@ -1108,9 +1175,10 @@ def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=Non
     return out + (bad | now_bad, overflow | (over & ~bad))
 
 
-def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
+def _run(lat: Lattice, P, V, VT, goals, n_sub, stages, shape):
     """The batched core: blocks P, V, VT (M, 2, B) of the moving points (`Lattice.block_point`),
     goals (6, H, W, B) -> new P, V, VT, unstable (B,), overflow (B,)."""
+    accel = shape == "accelerator"
     H, W = lat.sel.shape[1:3]
     B = P.shape[-1]
     valid = lat.slot_mask
@@ -1123,7 +1191,7 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages):
     def block(carry, n):
         """n substeps with the margin tests and lists (`_self_near`) made at their start."""
         near = (carry[0], carry[1]) + _self_near(lat, carry[0], carry[1], H, W)
-        body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables), None)
+        body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables, accel), None)
         return lax.scan(body, carry, None, length=n)[0]
 
     blocks, rest = divmod(n_sub, NEAR_EVERY)
@@ -1158,14 +1226,14 @@ def _unfold(y, n):
 # and a program holds several env steps (rollout, evaluation), so many of these traces repeat
 # one already made; a repeated shape is a cache hit here (docs/engine.md, "Tracing"). XLA
 # inlines the call: the compiled program computes the same bits.
-_run_jit = jax.jit(_run, static_argnums=(5, 6))
+_run_jit = jax.jit(_run, static_argnums=(5, 6, 7))
 
 
 @functools.lru_cache(maxsize=None)
-def _core(n_sub: int, stages: tuple):
+def _core(n_sub: int, stages: tuple, shape: str):
     @custom_vmap
     def core(lat, P, V, VT, goals):
-        return _run_jit(lat, P, V, VT, goals, n_sub, stages)
+        return _run_jit(lat, P, V, VT, goals, n_sub, stages, shape)
 
     @core.def_vmap
     def _core_vmap(axis_size, in_batched, lat, P, V, VT, goals):
@@ -1183,14 +1251,18 @@ def lattice_goals(model, goals):
     return jnp.where(lat.spring_mask, goals[lat.spring_edge], lat.rest)
 
 
-def advance(model, state, goals, n_sub, stages=STAGES):
+def advance(model, state, goals, n_sub, stages=STAGES, shape=None):
     """`n_sub` substeps from `state` (goals in spring order) -> (pos, vel, vel_true, unstable,
     overflow) of the whole point set in evogym's order. `stages`: a subset of STAGES (all by
-    default; fewer only to measure what a stage costs)."""
+    default; fewer only to measure what a stage costs). `shape`: the program's shape (`SHAPES`;
+    None: `default_shape()`)."""
+    shape = default_shape() if shape is None else shape
+    if shape not in SHAPES:
+        raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
     idx = model.lattice.block_point
     ex = lambda a: a[idx][..., None]
     lat = jax.tree.map(lambda a: a[..., None], model.lattice)
-    P, V, VT, bad, over = _core(n_sub, tuple(stages))(lat, ex(state.pos), ex(state.vel),
+    P, V, VT, bad, over = _core(n_sub, tuple(stages), shape)(lat, ex(state.pos), ex(state.vel),
                                                       ex(state.vel_true),
                                                       lattice_goals(model, goals)[..., None])
     put = lambda full, blk: full.at[idx].set(blk[..., 0])

@@ -1,0 +1,284 @@
+"""Fast mode's env step read as an accelerator would run it, from its compiled program.
+
+    python benchmarks/gpu_shape.py                                   # Walker-v0, BridgeWalker-v0, Carrier-v0
+    python benchmarks/gpu_shape.py --tasks Walker-v0 --batch-sizes 1024,4096 --shape cpu
+
+Compiles `jax.jit(jax.vmap(sim.step))` (fast mode, the world's `sim.compiler_options`) for a
+batch of B sampled bodies on this CPU and walks the optimized HLO:
+
+* **data-dependent loops**: `while` instructions whose trip count XLA could not prove (no
+  `known_trip_count` in their backend config). On a GPU each iteration of such a loop reads its
+  predicate back to the host.
+* **kernels per env step**: every top-level instruction of a computation that does work (a
+  fusion, a custom call, an unfused op; not parameters, constants, tuples, bitcasts), a `while`
+  body counted `known_trip_count` times, a `call` as its callee. A `conditional` is counted
+  twice: by its largest branch (`kernels_max`, what the program costs when every gate opens)
+  and its smallest (`kernels_min`). A data-dependent loop is counted once per iteration and
+  marked, since its trip count is the data's.
+* **bytes moved per env step**: the operand and result bytes of those kernels, summed the same
+  way (upper bound: every kernel reads its operands from and writes its result to memory).
+* **memory per env**: XLA's temp + argument + output allocation for the batch, over B.
+
+CPU fusion is a proxy for GPU fusion (XLA's GPU backend fuses with its own heuristics), so
+these are facts about the program's shape, not timings. The H100 model that turns them into a
+predicted env steps/s is in docs/engine.md, "On an accelerator"; it is evaluated here too.
+Results go to benchmarks/results/gpu_shape-<time>.json.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# --- the H100 model (docs/engine.md, "On an accelerator") ------------------------------------
+LAUNCH_S = 3e-6          # seconds per dependent kernel (1.5-5 us measured in the field; mid)
+HBM_BYTES_S = 3.0e12     # H100 SXM HBM3, about 90 % of its 3.35 TB/s peak
+FP64_FLOPS_S = 3.0e13    # H100 SXM float64 (non-tensor) about 34 TFLOP/s; ~90 %
+
+_SKIP = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all",
+         "partition-id", "replica-id", "iota"}
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2,
+                "s32": 4, "u32": 4, "f32": 4, "s64": 8, "u64": 8, "f64": 8, "c64": 8,
+                "c128": 16}
+
+
+def _shape_bytes(text: str) -> int:
+    """Bytes of every array shape written in `text` (e.g. 'f64[36,1024]{1,0}')."""
+    total = 0
+    for dt, dims in re.findall(r"\b(pred|[suf]\d+|bf16|c64|c128)\[([\d,]*)\]", text):
+        n = 1
+        for d in filter(None, dims.split(",")):
+            n *= int(d)
+        total += n * _DTYPE_BYTES.get(dt, 8)
+    return total
+
+
+def parse_hlo(hlo: str) -> dict:
+    """Optimized HLO text -> {computation name: [instruction dicts]} and the entry's name."""
+    comps, entry, cur = {}, None, None
+    for line in hlo.split("\n"):
+        m = re.match(r"^(ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line)
+        if m and not line.startswith(" "):
+            cur = m.group(2)
+            comps[cur] = []
+            if m.group(1):
+                entry = cur
+            continue
+        if cur is None or not line.startswith("  "):
+            continue
+        m = re.match(r"^\s*(ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*?)\s([\w\-]+)\((.*)$", line)
+        if not m:
+            continue
+        result, op, rest = m.group(3), m.group(4), m.group(5)
+        ins = {"name": m.group(2), "op": op, "result_bytes": _shape_bytes(result),
+               "operand_bytes": _shape_bytes(rest.split("),")[0] if ")," in rest else rest)}
+        for key in ("body", "condition", "to_apply", "calls"):
+            mm = re.search(key + r"=%?([\w.\-]+)", rest)
+            if mm:
+                ins[key] = mm.group(1)
+        mm = re.search(r"branch_computations=\{([^}]*)\}", rest)
+        if mm:
+            ins["branches"] = [b.strip().lstrip("%") for b in mm.group(1).split(",")]
+        mm = re.search(r"true_computation=%?([\w.\-]+), false_computation=%?([\w.\-]+)", rest)
+        if mm:
+            ins["branches"] = [mm.group(1), mm.group(2)]
+        mm = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', rest)
+        if mm:
+            ins["trip"] = int(mm.group(1))
+        comps[cur].append(ins)
+    return {"computations": comps, "entry": entry}
+
+
+def count(prog: dict, name: str | None = None, memo=None, where=None) -> dict:
+    """Kernels (min, max), bytes (min, max) and data-dependent loops of one computation run
+    once, control flow expanded (module docstring); `by_fn`: the kernels of the min path per
+    engine function (`where`: instruction name -> function)."""
+    comps = prog["computations"]
+    name = name or prog["entry"]
+    memo = {} if memo is None else memo
+    where = where or {}
+    if name in memo:
+        return memo[name]
+    out = {"kmin": 0, "kmax": 0, "bmin": 0, "bmax": 0, "dependent": 0, "whiles": 0, "conds": 0,
+           "by_fn": collections.Counter()}
+
+    def add(sub, times=1):
+        for k in ("kmin", "kmax", "bmin", "bmax"):
+            out[k] += times * sub[k]
+        for k in ("dependent", "whiles", "conds"):
+            out[k] += sub[k]
+        for k, v in sub["by_fn"].items():
+            out["by_fn"][k] += times * v
+
+    for ins in comps[name]:
+        op = ins["op"]
+        if op == "while":
+            body = count(prog, ins["body"], memo, where)
+            cond = count(prog, ins["condition"], memo, where)
+            n = ins.get("trip", 1)
+            out["whiles"] += 1
+            out["dependent"] += "trip" not in ins
+            add(body, n)
+            add(cond, n + 1)
+        elif op == "conditional":
+            subs = [count(prog, b, memo, where) for b in ins["branches"]]
+            out["conds"] += 1
+            out["by_fn"] += min(subs, key=lambda s: s["kmin"])["by_fn"]
+            out["kmin"] += 1 + min(s["kmin"] for s in subs)
+            out["kmax"] += 1 + max(s["kmax"] for s in subs)
+            out["bmin"] += min(s["bmin"] for s in subs)
+            out["bmax"] += max(s["bmax"] for s in subs)
+            for k in ("dependent", "whiles", "conds"):
+                out[k] += sum(s[k] for s in subs)
+        elif op == "call" and "to_apply" in ins:
+            add(count(prog, ins["to_apply"], memo, where))
+        elif op not in _SKIP:
+            b = ins["result_bytes"] + ins["operand_bytes"]
+            out["kmin"] += 1
+            out["kmax"] += 1
+            out["bmin"] += b
+            out["bmax"] += b
+            out["by_fn"][where.get(ins["name"], "?")] += 1
+    memo[name] = out
+    return out
+
+
+def scatter_adds(prog: dict) -> int:
+    """Scatter instructions that add (their combiner adds): atomics on a GPU, so their sums
+    depend on the thread order there."""
+    comps = prog["computations"]
+    n = 0
+    for instrs in comps.values():
+        for ins in instrs:
+            if ins["op"] == "scatter" and "to_apply" in ins:
+                n += any(i["op"] == "add" for i in comps.get(ins["to_apply"], []))
+    return n
+
+
+def predict(kernels: int, bytes_: float, flops: float, B: int) -> float:
+    """Env steps/s on one H100 by the model (docs/engine.md): a step takes the longest of its
+    kernel-launch chain, its memory traffic and its float64 arithmetic."""
+    t = max(kernels * LAUNCH_S, bytes_ / HBM_BYTES_S, flops / FP64_FLOPS_S)
+    return B / t
+
+
+def executed_kernels(compiled, args, names: dict, calls: int = 2):
+    """(kernels, bytes) the program runs per call, counted in a profiler trace of `calls` calls
+    on this CPU (`names`: the HLO instructions that do work -> their operand and result bytes;
+    needs xprof, else (None, None)): the trip counts and the gates the data opened, measured."""
+    try:
+        from xprof.convert import raw_to_tool_data
+    except ImportError:
+        return None, None
+    import glob
+    import tempfile
+
+    import jax
+    jax.block_until_ready(compiled(*args))
+    out = tempfile.mkdtemp(prefix="gpu_shape-")
+    jax.profiler.start_trace(out)
+    for _ in range(calls):
+        jax.block_until_ready(compiled(*args))
+    jax.profiler.stop_trace()
+    pb = glob.glob(out + "/plugins/profile/*/*.xplane.pb")[0]
+    data, _ = raw_to_tool_data.xspace_to_tool_data([pb], "trace_viewer", {})
+    ev = json.loads(data if isinstance(data, str) else data.decode())["traceEvents"]
+    run = [names[e["name"]] for e in ev if e.get("ph") == "X" and e.get("name") in names]
+    return len(run) / calls, sum(run) / calls
+
+
+def measure(task: str, B: int, shape: str | None) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from lattice_ab import warm_batch
+
+    import sim
+    from sim import lattice as L
+
+    if shape:
+        os.environ[L.SHAPE_ENV] = shape
+    shape_now = L.default_shape()
+    batch, st, goals, opts = warm_batch(task, min(B, 64))
+    # the program of a batch of B: the warm batch's first bodies repeated (the shape is B's)
+    rep = lambda a: jnp.concatenate([a] * (B // a.shape[0]) + [a[:B % a.shape[0]]])
+    batch, st = jax.tree.map(rep, batch), jax.tree.map(rep, st)
+    act = jnp.full((B, batch.action_capacity), 1.3)
+    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
+    t0 = time.perf_counter()
+    compiled = step.lower(batch, st, act).compile()
+    t_compile = time.perf_counter() - t0
+    hlo = compiled.as_text()
+    prog = parse_hlo(hlo)
+    from kernel_profile import _stacks
+    where = {k: next((f for f, _ in v if f not in ("<lambda>",)), "?") for k, v in
+             _stacks(hlo).items()}
+    c = count(prog, where=where)
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    work = {i["name"]: i["result_bytes"] + i["operand_bytes"]
+            for instrs in prog["computations"].values() for i in instrs
+            if i["op"] not in _SKIP and i["op"] not in ("while", "conditional", "call")}
+    executed, moved = executed_kernels(compiled, (batch, st, act), work)
+    mem = compiled.memory_analysis()
+    per_env = None
+    if mem is not None:
+        per_env = (mem.temp_size_in_bytes + mem.argument_size_in_bytes
+                   + mem.output_size_in_bytes) / B
+    return {"task": task, "batch": B, "shape": shape_now, "compile_s": round(t_compile, 1),
+            "data_dependent_loops": c["dependent"], "while_loops": c["whiles"],
+            "conditionals": c["conds"], "scatter_adds": scatter_adds(prog),
+            "kernels_executed": executed, "bytes_executed_per_env_step": moved, "kernels_min": c["kmin"], "kernels_max": c["kmax"],
+            "bytes_max_per_env_step": c["bmax"], "bytes_min_per_env_step": c["bmin"],
+            "flops_per_env_step": flops, "memory_per_env_bytes": per_env,
+            "predicted_h100_env_steps_s": predict(executed or c["kmax"], moved or c["bmax"],
+                                                  flops, B),
+            "kernels_min_by_function": dict(c["by_fn"].most_common())}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--tasks", default="Walker-v0,BridgeWalker-v0,Carrier-v0")
+    p.add_argument("--batch-sizes", default="1024,4096")
+    p.add_argument("--shape", default=None, help="the lattice engine's shape (cpu, accelerator; "
+                   "default: the backend's)")
+    p.add_argument("--out", default=None, help="result file (default benchmarks/results/...)")
+    a = p.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    rows = []
+    for task in a.tasks.split(","):
+        for B in map(int, a.batch_sizes.split(",")):
+            r = measure(task, B, a.shape)
+            rows.append(r)
+            print(f"{task:16s} B={B:6d} shape={r['shape']:11s} loops {r['data_dependent_loops']}"
+                  f" dependent / {r['while_loops']} while, {r['conditionals']} cond; kernels "
+                  f"{r['kernels_min']}-{r['kernels_max']}, run {r['kernels_executed']}; {(r['bytes_executed_per_env_step'] or 0) / 1e6:.1f}"
+                  f" MB/env step run; {r['flops_per_env_step'] / B / 1e6:.2f} MFLOP/env; "
+                  f"{(r['memory_per_env_bytes'] or 0) / 1e3:.1f} kB/env; "
+                  f"H100 model {r['predicted_h100_env_steps_s']:,.0f} env steps/s "
+                  f"(compile {r['compile_s']} s)", flush=True)
+    import jax as _jax
+    res = {"benchmark": "gpu_shape", "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+           "jax_version": _jax.__version__, "backend": _jax.default_backend(),
+           "model": {"launch_s": LAUNCH_S, "hbm_bytes_s": HBM_BYTES_S,
+                     "fp64_flops_s": FP64_FLOPS_S}, "rows": rows}
+    path = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / (
+        f"gpu_shape-{time.strftime('%Y%m%d-%H%M%S')}.json")
+    path.write_text(json.dumps(res, indent=1) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""Fast mode's two program shapes (sim/lattice.py `SHAPES`, docs/engine.md "On an accelerator"):
+the accelerator shape resolves a fixed number of contact records per env in one pass (more in
+gated passes of static count), sums forces without scatters and opens no batch-wide gate. It
+must find the same contacts as the CPU shape, to the bit, and its program must hold no loop
+whose trip count depends on the data."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sim
+from jaxvox.codesign.structure import sample_body
+from jaxvox.envs.tasks import TASKS
+from sim import constants as C
+from sim import lattice as L
+
+ROOT = Path(__file__).resolve().parents[2]
+N_BODIES, N_STEPS = 8, 15
+
+
+def _gpu_shape():
+    spec = importlib.util.spec_from_file_location("gpu_shape", ROOT / "benchmarks" / "gpu_shape.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _batch(task, seed=11):
+    rng = np.random.default_rng(seed)
+    models = [sim.build(task, sample_body(rng), TASKS[task].robot_pos) for _ in range(N_BODIES)]
+    assert models[0].lattice is not None
+    return jax.tree.map(lambda *x: jnp.stack(x), *models)
+
+
+def _forces(model, state, accel, listed):
+    """One env's contact forces, instability count and record counts, by one shape, through
+    the lists made at this state or the dense tests."""
+    lat = jax.tree.map(lambda a: a[..., None], model.lattice)
+    H, W = lat.sel.shape[1:3]
+    idx = model.lattice.block_point
+
+    def to_lat(A):
+        return jnp.where(lat.slot_mask, jnp.take_along_axis(A[idx][:, None], lat.point_of_slot, 0),
+                         0.0)
+
+    X, Y = to_lat(state.pos[:, 0]), to_lat(state.pos[:, 1])
+    VX, VY = to_lat(state.vel_true[:, 0]), to_lat(state.vel_true[:, 1])
+    near = (X, Y) + L._self_near(lat, X, Y, H, W) if listed else None
+    fx, fy, count, _ = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near, accel)
+    # the (B) and (C) candidates of the dense tests: the records the passes resolve
+    has_main = (lat.point_code >> 8) != 0
+    box = L._boxes(L._cell_corners(lat, X, H, W), L._cell_corners(lat, Y, H, W))
+    n_b = jnp.sum(L._terrain_point_candidates(lat, X, Y, has_main)[0])
+    n_c = jnp.sum(L._terrain_vertex_candidates(lat, *box, lat.surface.reshape(H * W, 1), H, W)[0])
+    return fx, fy, count, jnp.maximum(n_b, n_c)
+
+
+@pytest.mark.parametrize("task", ["Walker-v0", "BridgeWalker-v0", "Carrier-v0"])
+def test_accelerator_shape_finds_the_same_contacts(task, monkeypatch):
+    """Sampled bodies under extreme random actions; at every third step the contact forces of
+    both shapes, listed and dense, are the same bits. K_RECORDS = 1 and K_MORE = 1 here, so
+    that the gated passes beyond the first resolve records too (checked: some env had two
+    records of a kind or more in some state)."""
+    monkeypatch.setattr(L, "K_RECORDS", 1)
+    monkeypatch.setattr(L, "K_MORE", 1)
+    batch = _batch(task)
+    state = jax.vmap(sim.init)(batch)
+    step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", task))
+    check = jax.jit(jax.vmap(lambda m, s: [_forces(m, s, a, lst) for a in (False, True)
+                                           for lst in (False, True)]),
+                    compiler_options=sim.compiler_options("fast", task))
+    acts = jnp.where(jax.random.bernoulli(jax.random.key(4), 0.5,
+                                          (N_STEPS, N_BODIES, batch.action_capacity)), 0.6, 1.6)
+    most = 0
+    for t in range(N_STEPS):
+        state, _ = step(batch, state, acts[t])
+        if t % 3:
+            continue
+        (cd, cl, ad, al) = check(batch, state)
+        for a, b, what in ((cd, ad, "dense"), (cl, al, "listed")):
+            for x, y in zip(a[:3], b[:3]):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y),
+                                              err_msg=f"{task} step {t} {what}")
+        most = max(most, int(np.max(np.asarray(cd[3]))))
+    assert most >= 2, most
+
+
+def test_accelerator_program_has_no_data_dependent_loop():
+    """The accelerator shape's compiled env step: no `while` without a known trip count, no
+    scatter that adds (atomics on a GPU); the CPU shape's has both (the check can fail). On
+    BridgeWalker-v0, whose program has every record loop (robot, pieces, terrain)."""
+    task = "BridgeWalker-v0"
+    gs = _gpu_shape()
+    batch = _batch(task)
+    state = jax.vmap(sim.init)(batch)
+    goals = jax.vmap(sim.dynamics.actuator_goals)(batch, jnp.full((N_BODIES, batch.action_capacity),
+                                                                  1.3))
+    found = {}
+    for shape in L.SHAPES:
+        f = jax.jit(jax.vmap(lambda m, s, g: L.advance(m, s, g, C.SUBSTEPS, shape=shape)[0]),
+                    compiler_options=sim.compiler_options("fast", task))
+        hlo = f.lower(batch, state, goals).compile().as_text()
+        prog = gs.parse_hlo(hlo)
+        found[shape] = (gs.count(prog)["dependent"], gs.scatter_adds(prog))
+    assert found["accelerator"] == (0, 0), found
+    assert found["cpu"][0] > 0 and found["cpu"][1] > 0, found
+
+
+def test_shapes_agree_over_an_env_step():
+    """From states along a rollout, one env step of each shape: positions within 1e-12 m
+    (the shapes differ only where XLA contracts a multiply-add differently)."""
+    task = "Walker-v0"
+    batch = _batch(task, seed=3)
+    state = jax.vmap(sim.init)(batch)
+    opts = sim.compiler_options("fast", task)
+    goals = jax.vmap(sim.dynamics.actuator_goals)(batch, jnp.full((N_BODIES, batch.action_capacity),
+                                                                  1.4))
+    run = {shape: jax.jit(jax.vmap(lambda m, s, g, shape=shape: L.advance(
+        m, s, g, C.SUBSTEPS, shape=shape)[0]), compiler_options=opts) for shape in L.SHAPES}
+    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
+    acts = jax.random.uniform(jax.random.key(1), (12, N_BODIES, batch.action_capacity),
+                              minval=0.6, maxval=1.6)
+    worst = 0.0
+    for t in range(12):
+        state, _ = step(batch, state, acts[t])
+        a, b = run["cpu"](batch, state, goals), run["accelerator"](batch, state, goals)
+        worst = max(worst, float(jnp.max(jnp.abs(a - b))))
+    assert worst <= 1e-12, worst
+
+
+def test_default_shape_follows_the_backend_and_the_switch(monkeypatch):
+    monkeypatch.delenv(L.SHAPE_ENV, raising=False)
+    assert L.default_shape() == ("cpu" if jax.default_backend() == "cpu" else "accelerator")
+    monkeypatch.setenv(L.SHAPE_ENV, "accelerator")
+    assert L.default_shape() == "accelerator"
+    monkeypatch.setenv(L.SHAPE_ENV, "gpu")
+    with pytest.raises(ValueError, match="JAXVOX_LATTICE_SHAPE"):
+        L.default_shape()
