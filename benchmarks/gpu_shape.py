@@ -169,14 +169,15 @@ def predict(kernels: int, bytes_: float, flops: float, B: int) -> float:
     return B / t
 
 
-def executed_kernels(compiled, args, names: dict, calls: int = 2):
-    """(kernels, bytes) the program runs per call, counted in a profiler trace of `calls` calls
-    on this CPU (`names`: the HLO instructions that do work -> their operand and result bytes;
-    needs xprof, else (None, None)): the trip counts and the gates the data opened, measured."""
+def executed_kernels(compiled, args, names: dict, where: dict, calls: int = 2):
+    """(kernels, bytes, {function: (kernels, bytes)}) the program runs per call, counted in a
+    profiler trace of `calls` calls on this CPU (`names`: the HLO instructions that do work ->
+    their operand and result bytes; `where`: instruction -> engine function; needs xprof, else
+    Nones): the trip counts and the gates the data opened, measured."""
     try:
         from xprof.convert import raw_to_tool_data
     except ImportError:
-        return None, None
+        return None, None, None
     import glob
     import tempfile
 
@@ -190,8 +191,14 @@ def executed_kernels(compiled, args, names: dict, calls: int = 2):
     pb = glob.glob(out + "/plugins/profile/*/*.xplane.pb")[0]
     data, _ = raw_to_tool_data.xspace_to_tool_data([pb], "trace_viewer", {})
     ev = json.loads(data if isinstance(data, str) else data.decode())["traceEvents"]
-    run = [names[e["name"]] for e in ev if e.get("ph") == "X" and e.get("name") in names]
-    return len(run) / calls, sum(run) / calls
+    run = [e["name"] for e in ev if e.get("ph") == "X" and e.get("name") in names]
+    by_fn = collections.defaultdict(lambda: [0.0, 0.0])
+    for n in run:
+        f = by_fn[where.get(n, "?")]
+        f[0] += 1 / calls
+        f[1] += names[n] / calls
+    by_fn = dict(sorted(by_fn.items(), key=lambda kv: -kv[1][0]))
+    return len(run) / calls, sum(names[n] for n in run) / calls, by_fn
 
 
 def measure(task: str, B: int, shape: str | None) -> dict:
@@ -227,7 +234,7 @@ def measure(task: str, B: int, shape: str | None) -> dict:
     work = {i["name"]: i["result_bytes"] + i["operand_bytes"]
             for instrs in prog["computations"].values() for i in instrs
             if i["op"] not in _SKIP and i["op"] not in ("while", "conditional", "call")}
-    executed, moved = executed_kernels(compiled, (batch, st, act), work)
+    executed, moved, run_by_fn = executed_kernels(compiled, (batch, st, act), work, where)
     mem = compiled.memory_analysis()
     per_env = None
     if mem is not None:
@@ -241,7 +248,17 @@ def measure(task: str, B: int, shape: str | None) -> dict:
             "flops_per_env_step": flops, "memory_per_env_bytes": per_env,
             "predicted_h100_env_steps_s": predict(executed or c["kmax"], moved or c["bmax"],
                                                   flops, B),
-            "kernels_min_by_function": dict(c["by_fn"].most_common())}
+            "kernels_min_by_function": dict(c["by_fn"].most_common()),
+            "executed_by_function": run_by_fn}
+
+
+def extrapolate(row: dict, B: int) -> float:
+    """The model's env steps/s at batch B from a row measured at a smaller batch: the same
+    kernels (their count does not depend on the batch), bytes and FLOPs scaled by the batch."""
+    f = B / row["batch"]
+    moved = row["bytes_executed_per_env_step"] or row["bytes_max_per_env_step"]
+    kernels = row["kernels_executed"] or row["kernels_max"]
+    return predict(kernels, moved * f, row["flops_per_env_step"] * f, B)
 
 
 def main(argv=None) -> int:
@@ -250,6 +267,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch-sizes", default="1024,4096")
     p.add_argument("--shape", default=None, help="the lattice engine's shape (cpu, accelerator; "
                    "default: the backend's)")
+    p.add_argument("--predict-batch", type=int, default=65536,
+                   help="also predict this batch from the largest measured one")
     p.add_argument("--out", default=None, help="result file (default benchmarks/results/...)")
     a = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -260,13 +279,15 @@ def main(argv=None) -> int:
     for task in a.tasks.split(","):
         for B in map(int, a.batch_sizes.split(",")):
             r = measure(task, B, a.shape)
+            r[f"predicted_h100_env_steps_s_at_{a.predict_batch}"] = extrapolate(r, a.predict_batch)
             rows.append(r)
             print(f"{task:16s} B={B:6d} shape={r['shape']:11s} loops {r['data_dependent_loops']}"
                   f" dependent / {r['while_loops']} while, {r['conditionals']} cond; kernels "
                   f"{r['kernels_min']}-{r['kernels_max']}, run {r['kernels_executed']}; {(r['bytes_executed_per_env_step'] or 0) / 1e6:.1f}"
                   f" MB/env step run; {r['flops_per_env_step'] / B / 1e6:.2f} MFLOP/env; "
                   f"{(r['memory_per_env_bytes'] or 0) / 1e3:.1f} kB/env; "
-                  f"H100 model {r['predicted_h100_env_steps_s']:,.0f} env steps/s "
+                  f"H100 model {r['predicted_h100_env_steps_s']:,.0f} env steps/s, at "
+                  f"B={a.predict_batch}: {r[f'predicted_h100_env_steps_s_at_{a.predict_batch}']:,.0f} "
                   f"(compile {r['compile_s']} s)", flush=True)
     import jax as _jax
     res = {"benchmark": "gpu_shape", "time": time.strftime("%Y-%m-%d %H:%M:%S"),

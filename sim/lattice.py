@@ -1,13 +1,14 @@
 """Fast mode's lattice engine: the substep loop on the capacity lattice, batch on the minor axis.
 
-    state, unstable = lattice.step(model, state, action)     # one env, or vmapped
+    pos, vel, vel_true, unstable, overflow = lattice.advance(model, state, goals, n_sub)
 
-`step` reads and writes `State` in evogym's point order; inside, a batch of bodies is a set of
-(..., B) arrays on the lattice of `lattice_build` and every spring, projection and corner test
-is a static slice of it. Under `jax.vmap` the batch axis is folded into that minor axis
-(`jax.custom_batching.custom_vmap`), also through nested vmaps. Contacts are per-env records
-resolved a few per pass until every env's are done. The physics is evogym's (docs/engine.md);
-only the summation order and tanh differ from exact mode.
+`advance` reads and writes `State` in evogym's point order; inside, a batch of bodies is a set
+of (..., B) arrays on the lattice of `lattice_build` and every spring, projection and corner
+test is a static slice of it. Under `jax.vmap` the batch axis is folded into that minor axis
+(`jax.custom_batching.custom_vmap`), also through nested vmaps. Contacts are per-env records,
+resolved in passes whose shape depends on the backend (`SHAPES`: a CPU shape and an
+accelerator shape without loops that wait on the data). The physics is evogym's
+(docs/engine.md); only the summation order and tanh differ from exact mode.
 """
 from __future__ import annotations
 

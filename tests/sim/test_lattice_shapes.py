@@ -5,6 +5,7 @@ must find the same contacts as the CPU shape, to the bit, and its program must h
 whose trip count depends on the data."""
 from __future__ import annotations
 
+import functools
 import importlib.util
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from sim import constants as C
 from sim import lattice as L
 
 ROOT = Path(__file__).resolve().parents[2]
-N_BODIES, N_STEPS = 8, 15
+N_BODIES, N_STEPS = 8, 24
 
 
 def _gpu_shape():
@@ -52,12 +53,17 @@ def _forces(model, state, accel, listed):
     VX, VY = to_lat(state.vel_true[:, 0]), to_lat(state.vel_true[:, 1])
     near = (X, Y) + L._self_near(lat, X, Y, H, W) if listed else None
     fx, fy, count, _ = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near, accel)
-    # the (B) and (C) candidates of the dense tests: the records the passes resolve
+    # the candidates of the dense tests, the records the passes resolve: (A) of the robot's
+    # group (and of the pieces'), (B) and (C)
     has_main = (lat.point_code >> 8) != 0
     box = L._boxes(L._cell_corners(lat, X, H, W), L._cell_corners(lat, Y, H, W))
-    n_b = jnp.sum(L._terrain_point_candidates(lat, X, Y, has_main)[0])
-    n_c = jnp.sum(L._terrain_vertex_candidates(lat, *box, lat.surface.reshape(H * W, 1), H, W)[0])
-    return fx, fy, count, jnp.maximum(n_b, n_c)
+    surf = lat.surface.reshape(H * W, 1)
+    n = [jnp.sum(L._self_hits(lat, X, Y, box, surf, has_main)),
+         jnp.sum(L._terrain_point_candidates(lat, X, Y, has_main)[0]),
+         jnp.sum(L._terrain_vertex_candidates(lat, *box, surf, H, W)[0])]
+    if lat.window is not None:
+        n.append(jnp.sum(L._self_hits(lat, X, Y, box, surf, has_main, pieces=True)))
+    return fx, fy, count, functools.reduce(jnp.maximum, n)
 
 
 @pytest.mark.parametrize("task", ["Walker-v0", "BridgeWalker-v0", "Carrier-v0"])
