@@ -201,7 +201,7 @@ def executed_kernels(compiled, args, names: dict, where: dict, calls: int = 2):
     return len(run) / calls, sum(names[n] for n in run) / calls, by_fn
 
 
-def measure(task: str, B: int, shape: str | None) -> dict:
+def measure(task: str, B: int, shape: str | None, xla_defaults: bool = False) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -218,7 +218,7 @@ def measure(task: str, B: int, shape: str | None) -> dict:
     rep = lambda a: jnp.concatenate([a] * (B // a.shape[0]) + [a[:B % a.shape[0]]])
     batch, st = jax.tree.map(rep, batch), jax.tree.map(rep, st)
     act = jnp.full((B, batch.action_capacity), 1.3)
-    step = jax.jit(jax.vmap(sim.step), compiler_options=opts)
+    step = jax.jit(jax.vmap(sim.step), compiler_options=None if xla_defaults else opts)
     t0 = time.perf_counter()
     compiled = step.lower(batch, st, act).compile()
     t_compile = time.perf_counter() - t0
@@ -241,6 +241,7 @@ def measure(task: str, B: int, shape: str | None) -> dict:
         per_env = (mem.temp_size_in_bytes + mem.argument_size_in_bytes
                    + mem.output_size_in_bytes) / B
     return {"task": task, "batch": B, "shape": shape_now, "compile_s": round(t_compile, 1),
+            "compiler_options": None if xla_defaults else opts,
             "data_dependent_loops": c["dependent"], "while_loops": c["whiles"],
             "conditionals": c["conds"], "scatter_adds": scatter_adds(prog),
             "kernels_executed": executed, "bytes_executed_per_env_step": moved, "kernels_min": c["kmin"], "kernels_max": c["kmax"],
@@ -267,6 +268,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch-sizes", default="1024,4096")
     p.add_argument("--shape", default=None, help="the lattice engine's shape (cpu, accelerator; "
                    "default: the backend's)")
+    p.add_argument("--xla-defaults", action="store_true",
+                   help="compile with XLA's default options, not sim.compiler_options")
     p.add_argument("--predict-batch", type=int, default=65536,
                    help="also predict this batch from the largest measured one")
     p.add_argument("--out", default=None, help="result file (default benchmarks/results/...)")
@@ -278,7 +281,7 @@ def main(argv=None) -> int:
     rows = []
     for task in a.tasks.split(","):
         for B in map(int, a.batch_sizes.split(",")):
-            r = measure(task, B, a.shape)
+            r = measure(task, B, a.shape, a.xla_defaults)
             r[f"predicted_h100_env_steps_s_at_{a.predict_batch}"] = extrapolate(r, a.predict_batch)
             rows.append(r)
             print(f"{task:16s} B={B:6d} shape={r['shape']:11s} loops {r['data_dependent_loops']}"

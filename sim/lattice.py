@@ -45,9 +45,11 @@ NEAR_EVERY = 10     # substeps between two margin tests (`_self_near`), 3 per en
 K_RECORDS = 4   # contact records resolved per env and kind in the one pass every substep makes
 #                 (Walker-v0, 64 sampled bodies, random actions: at most 3 robot-point-in-terrain
 #                 and 4 terrain-vertex records per env, mean 0.2 each)
-K_MORE = 8      # records per env in each further pass, made only when an env of the batch has
-#                 more than K_RECORDS (each pass under its own gate; a static number of them
-#                 covers every candidate, so no record is dropped and no loop depends on the data)
+K_MORE = 8      # width of the first further pass, made only when an env of the batch has more
+#                 than K_RECORDS; each further pass doubles it up to K_WIDEST, then passes of
+#                 K_WIDEST cover every candidate (each pass under its own gate, their number
+#                 static: no record is dropped and no loop depends on the data)
+K_WIDEST = 64
 # the program's two shapes (docs/engine.md, "On an accelerator"): the same physics and the same
 # bits, one made for XLA's CPU backend, one for a GPU or TPU (no loop that waits on the data,
 # no scatter, no gate that a large batch always opens)
@@ -260,25 +262,32 @@ def _all_records(total, cap, one_pass, F, accel):
 
     CPU shape: one record per pass, as many passes as the batch's largest count (a loop whose
     trip count is the data's; most envs have no record, and a pass's cost grows with its width).
-    Accelerator shape: records 0..K_RECORDS-1 in one pass, then, only if an env of the batch
-    has more, passes of K_MORE records, each gated on an env having that many: static trip
-    counts, no loop that waits on the data."""
+    Accelerator shape: records 0..K_RECORDS-1 in one pass, then, each gated on some env of the
+    batch having more records than the passes before, passes of K_MORE, 2 K_MORE, ... records
+    up to K_WIDEST, then passes of K_WIDEST: static trip counts, no loop that waits on the
+    data, and a pass's width grows with the records there are (a candidate count of 18,096,
+    BridgeWalker-v0's pieces, has 3 doubling passes, then up to 282 of K_WIDEST under one gate)."""
     if not accel:
         one = lambda n, F: one_pass(n + jnp.zeros((1, 1), jnp.int32), F)
         return lax.fori_loop(0, jnp.max(total), one, F)
-    F = one_pass(jnp.arange(K_RECORDS, dtype=jnp.int32)[:, None], F)
-    if cap <= K_RECORDS:
+    skip = lambda k, F: F
+    records = lambda start, width: start + jnp.arange(width, dtype=jnp.int32)[:, None]
+    F = one_pass(records(0, K_RECORDS), F)
+    start, width = K_RECORDS, K_MORE
+    while start < cap and width < K_WIDEST:       # gated passes of doubling width
+        F = lax.cond(jnp.any(total > start), one_pass, skip, records(start, width), F)
+        start, width = start + width, 2 * width
+    if start >= cap:
         return F
-    n_more = -(-(cap - K_RECORDS) // K_MORE)
+    n_wide = -(-(cap - start) // K_WIDEST)
 
-    def more(F):
+    def wide(F):        # the rest (an env with more records than all the passes above)
         def chunk(n, F):
-            start = K_RECORDS + n * K_MORE
-            k = start + jnp.arange(K_MORE, dtype=jnp.int32)[:, None]
-            return lax.cond(jnp.any(total > start), one_pass, lambda k, F: F, k, F)
-        return lax.fori_loop(0, n_more, chunk, F)
+            s = start + n * K_WIDEST
+            return lax.cond(jnp.any(total > s), one_pass, skip, records(s, K_WIDEST), F)
+        return lax.fori_loop(0, n_wide, chunk, F)
 
-    return lax.cond(jnp.any(total > K_RECORDS), more, lambda F: F, F)
+    return lax.cond(jnp.any(total > start), wide, lambda F: F, F)
 
 
 def _take(a, idx):

@@ -66,14 +66,17 @@ def _forces(model, state, accel, listed):
     return fx, fy, count, functools.reduce(jnp.maximum, n)
 
 
-@pytest.mark.parametrize("task", ["Walker-v0", "BridgeWalker-v0", "Carrier-v0"])
-def test_accelerator_shape_finds_the_same_contacts(task, monkeypatch):
+@pytest.mark.parametrize("task, least", [("Walker-v0", 2), ("BridgeWalker-v0", 3),
+                                         ("Carrier-v0", 3)])
+def test_accelerator_shape_finds_the_same_contacts(task, least, monkeypatch):
     """Sampled bodies under extreme random actions; at every third step the contact forces of
-    both shapes, listed and dense, are the same bits. K_RECORDS = 1 and K_MORE = 1 here, so
-    that the gated passes beyond the first resolve records too (checked: some env had two
-    records of a kind or more in some state)."""
+    both shapes, listed and dense, are the same bits. K_RECORDS = 1, K_MORE = 1 and K_WIDEST
+    = 2 here, so that every kind of gated pass beyond the first resolves records too (record 1
+    in a doubling pass, records 2.. in the widest passes; checked: some env had `least` records
+    of a kind in some state: 2 on Walker-v0, 3 on the others, so they reach the widest)."""
     monkeypatch.setattr(L, "K_RECORDS", 1)
     monkeypatch.setattr(L, "K_MORE", 1)
+    monkeypatch.setattr(L, "K_WIDEST", 2)
     batch = _batch(task)
     state = jax.vmap(sim.init)(batch)
     step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", task))
@@ -93,7 +96,7 @@ def test_accelerator_shape_finds_the_same_contacts(task, monkeypatch):
                 np.testing.assert_array_equal(np.asarray(x), np.asarray(y),
                                               err_msg=f"{task} step {t} {what}")
         most = max(most, int(np.max(np.asarray(cd[3]))))
-    assert most >= 2, most
+    assert most >= least, most
 
 
 def test_accelerator_program_has_no_data_dependent_loop():
