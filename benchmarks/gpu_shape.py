@@ -292,9 +292,8 @@ def main(argv=None) -> int:
                   f"H100 model {r['predicted_h100_env_steps_s']:,.0f} env steps/s, at "
                   f"B={a.predict_batch}: {r[f'predicted_h100_env_steps_s_at_{a.predict_batch}']:,.0f} "
                   f"(compile {r['compile_s']} s)", flush=True)
-    import jax as _jax
     res = {"benchmark": "gpu_shape", "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-           "jax_version": _jax.__version__, "backend": _jax.default_backend(),
+           "jax_version": jax.__version__, "backend": jax.default_backend(),
            "model": {"launch_s": LAUNCH_S, "hbm_bytes_s": HBM_BYTES_S,
                      "fp64_flops_s": FP64_FLOPS_S}, "rows": rows}
     path = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / (

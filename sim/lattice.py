@@ -1145,7 +1145,6 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
 
     z = jnp.zeros_like(X4)
     if accel:
-        cs, ws = _RK4_C, _RK4_W
         out = (z,) * 8
         for i in range(4):
             out = stage(i, out)
@@ -1279,16 +1278,22 @@ def advance(model, state, goals, n_sub, stages=STAGES, shape=None):
     return put(state.pos, P), put(state.vel, V), put(state.vel_true, VT), bad[0], over[0]
 
 
+def one_env(model, state):
+    """One env on the lattice as a batch of one: its `Lattice` with a minor batch axis and the
+    slot arrays X, Y (positions) and VX, VY (vel_true), (S, 1) each, 0 on unused slots."""
+    lat = model.lattice
+    slot = lat.block_point[lat.point_of_slot]             # the point of each slot
+    to_lat = lambda A: jnp.where(lat.slot_mask, A[slot], 0.0)[:, None]
+    XY = (to_lat(state.pos[:, 0]), to_lat(state.pos[:, 1]),
+          to_lat(state.vel_true[:, 0]), to_lat(state.vel_true[:, 1]))
+    return jax.tree.map(lambda a: a[..., None], lat), XY
+
+
 def contact_forces(model, state):
     """(N, 2) fast mode's contact forces from `state` (zero on pinned terrain points)."""
     lat = model.lattice
     H, W = lat.sel.shape[1:]
-    valid = lat.slot_mask[:, None]
-    blk = lambda A: A[lat.block_point]
-    to_lat = lambda A: jnp.where(valid, A[lat.point_of_slot][:, None], 0.0)
-    P, VT = blk(state.pos), blk(state.vel_true)
-    X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(VT[:, 0]), to_lat(VT[:, 1])
-    lat1 = jax.tree.map(lambda a: a[..., None], lat)
+    lat1, (X, Y, VX, VY) = one_env(model, state)
     FX, FY, _, _ = _contacts(lat1, X, Y, VX, VY, H, W)
     f = jnp.stack([FX[lat.slot_of_point, 0], FY[lat.slot_of_point, 0]], axis=-1)
     f = jnp.where(lat.block_mask[:, None], f, 0.0)

@@ -22,16 +22,8 @@ def _listed_and_dense(model, state):
     at this very state, so every point is within the margin's half) and through the dense
     tests, how many (A) and box pairs and how many (B) slots and (C) voxels were listed, and
     whether the terrain lists held every candidate."""
-    lat = jax.tree.map(lambda a: a[..., None], model.lattice)
+    lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
-    idx = model.lattice.block_point
-
-    def to_lat(A):
-        return jnp.where(lat.slot_mask, jnp.take_along_axis(A[idx][:, None], lat.point_of_slot, 0),
-                         0.0)
-
-    X, Y = to_lat(state.pos[:, 0]), to_lat(state.pos[:, 1])
-    VX, VY = to_lat(state.vel_true[:, 0]), to_lat(state.vel_true[:, 1])
     near = (X, Y) + L._self_near(lat, X, Y, H, W)
     listed = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near)
     dense = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, None)

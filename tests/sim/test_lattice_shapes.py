@@ -41,16 +41,8 @@ def _batch(task, seed=11):
 def _forces(model, state, accel, listed):
     """One env's contact forces, instability count and record counts, by one shape, through
     the lists made at this state or the dense tests."""
-    lat = jax.tree.map(lambda a: a[..., None], model.lattice)
+    lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
-    idx = model.lattice.block_point
-
-    def to_lat(A):
-        return jnp.where(lat.slot_mask, jnp.take_along_axis(A[idx][:, None], lat.point_of_slot, 0),
-                         0.0)
-
-    X, Y = to_lat(state.pos[:, 0]), to_lat(state.pos[:, 1])
-    VX, VY = to_lat(state.vel_true[:, 0]), to_lat(state.vel_true[:, 1])
     near = (X, Y) + L._self_near(lat, X, Y, H, W) if listed else None
     fx, fy, count, _ = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near, accel)
     # the candidates of the dense tests, the records the passes resolve: (A) of the robot's
