@@ -137,6 +137,14 @@ PROTOCOLS = {
         "seeds 0-2; 42,000 robot-updates",
         population=10, budgets=(), budget=16, ppo_updates=500, eval_interval=25,
         seeds=(0, 1, 2), tasks=("BridgeWalker-v0",)),
+    "ga-cpu": Protocol(
+        "ga-cpu", "the paper's three claims on Carrier-v0 in ~17 h of the 2-core CPU at the "
+        "rate measured on 2026-12-24 (0.47-0.53 s per robot-update with 10 bodies): "
+        "population 10, 40 robots per run (generation 0 shared by the arms, then 5 "
+        "generations of 5, 6, 7, 8 and 4 children), 300 PPO updates of 4 envs x 128 steps, "
+        "the task's episodes, evaluation every 25 updates, seeds 0-4; 150,000 robot-updates",
+        population=10, budgets=(), budget=40, ppo_updates=300, eval_interval=25,
+        seeds=(0, 1, 2, 3, 4), tasks=("Carrier-v0",)),
     "paper": Protocol(
         "paper", "the paper's (section 4.2): population 25, its budget per task "
         "(BridgeWalker-v0 250, Carrier-v0 500, Carrier-v1 330, BidirectionalWalker-v0, "
