@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxvox import stats
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.runfolder import RunFolderError
@@ -40,7 +41,10 @@ from jaxvox.codesign.runfolder import RunFolderError
 #: the paper's claims (abstract, section 5); fewer robots to reach the baseline's best
 PAPER_REDUCTION = {"lamarck": 42.0, "lamarck-cx": 37.0}
 PAPER_FINAL_GAIN = 11.0
-MIN_UPDATES = 500              # fewer PPO updates per robot: controllers barely learn
+#: fewer PPO updates per robot: controllers barely learn. At 300 the best evaluation ranks
+#: robots much as at 500 does (Spearman 0.75 over the cpu10h grid's 144 robots,
+#: benchmarks/results/ga_power-bridgewalker-cpu10h-20261224.json)
+MIN_UPDATES = 300
 MIN_CHILD_GENERATIONS = 3      # fewer generations after generation 0: selection barely acts
 #: tasks the paper reports as solved by the baseline (only the robots-to-reach claim applies)
 SOLVED_BY_BASELINE = ("BridgeWalker-v0",)
@@ -237,8 +241,10 @@ def jumpstart_contrast(inh: dict, fresh: dict) -> dict:
     out = {}
     for measure in ("first_eval", "curve_mean"):
         c = contrast(a[measure], b[measure])
-        c["paired"] = paired_contrast([a[measure][i] - b[measure][j] for i, j in pairs]) \
-            if len(pairs) >= 2 else None
+        twins = [a[measure][i] - b[measure][j] for i, j in pairs]
+        c["paired"] = paired_contrast(twins) if len(pairs) >= 2 else None
+        if c["paired"] is not None:
+            c["paired"]["diffs"] = twins
         by_seed = {}
         for sd in sorted({r[0] for r in a["robot"]} & {r[0] for r in b["robot"]}):
             va = [v for r, v in zip(a["robot"], a[measure]) if r[0] == sd]
@@ -285,8 +291,12 @@ def analyse_setting(runs: list[Run]) -> dict:
                 t = float(b.best[-1])
                 nb = first_reach(b.x, b.best, t)
                 na = first_reach(r.x, r.best, t)
+                # an arm that never reaches the target counts as reaching it with its last
+                # robot: an upper bound of its reduction (<= 0) for the verdict's test
                 per_seed[r.cfg["seed"]] = {"target": t, "n_baseline": nb, "n_arm": na,
-                                           "reduction_pct": reduction(na, nb)}
+                                           "reduction_pct": reduction(na, nb),
+                                           "reduction_bound_pct": reduction(
+                                               na if na is not None else int(r.x[-1]), nb)}
             reds = [v["reduction_pct"] for v in per_seed.values()]
             d["reach"] = {"target": target, "n_baseline": n_base, "n_arm": n,
                           "budget": int(d["curve"]["x"][-1]),
@@ -341,9 +351,13 @@ def claims(res: dict) -> list[dict]:
             if r["n_baseline"] is not None and r["n_baseline"] <= s["population"]:
                 why.append("generation 0 (shared by the arms) already reaches the baseline's "
                            "final best, so every arm needs the same robots")
-        out.append({"claim": f"{a}: fewer robots trained to reach the baseline's final best",
-                    "paper": f"{PAPER_REDUCTION[a]:.0f}% fewer", "measured": measured,
-                    "testable": not why, "why_not": "; ".join(why)})
+        out.append(_judged({"claim": f"{a}: fewer robots trained to reach the baseline's "
+                                     f"final best",
+                            "paper": f"{PAPER_REDUCTION[a]:.0f}% fewer", "measured": measured,
+                            "testable": not why, "why_not": "; ".join(why)},
+                           None if d is None or base is None else
+                           [v["reduction_bound_pct"] for v in d["reach"]["per_seed"].values()],
+                           PAPER_REDUCTION[a], "percent points of reduction, per seed"))
     for a in ("lamarck", "lamarck-cx"):
         d = arms.get(a)
         why = list(ga)
@@ -355,9 +369,16 @@ def claims(res: dict) -> list[dict]:
             why.append(f"no {'baseline' if base is None else a} arm")
         elif d.get("final_gain_pct") is not None:
             measured = f"{d['final_gain_pct']:+.1f}%"
-        out.append({"claim": f"{a}: higher final best fitness than the baseline",
-                    "paper": f"+{PAPER_FINAL_GAIN:.0f}%", "measured": measured,
-                    "testable": not why, "why_not": "; ".join(why)})
+        diffs = None
+        if d is not None and base is not None and base["final"]["mean"] != 0:
+            fb = base["final_by_seed"]
+            diffs = [100.0 * (v - fb[sd]) / abs(base["final"]["mean"])
+                     for sd, v in d["final_by_seed"].items() if sd in fb]
+        out.append(_judged({"claim": f"{a}: higher final best fitness than the baseline",
+                            "paper": f"+{PAPER_FINAL_GAIN:.0f}%", "measured": measured,
+                            "testable": not why, "why_not": "; ".join(why)},
+                           diffs, PAPER_FINAL_GAIN,
+                           "percent of the baseline's mean final best, per seed"))
     inh = [d["jumpstart"].get("inherited") for d in arms.values()]
     inh = [j for j in inh if j]
     fresh = base["jumpstart"].get("fresh") if base else None
@@ -385,10 +406,32 @@ def claims(res: dict) -> list[dict]:
         if first > 0.1 * s["ppo_updates"]:
             why.append(f"the first evaluation comes at update {first}, late in "
                        f"{s['ppo_updates']} updates")
-    out.append({"claim": "inherited children start ahead of fresh ones (Figure 7)",
-                "paper": "higher returns from the first evaluation on", "measured": measured,
-                "testable": not why, "why_not": "; ".join(why)})
+    fe = (arms.get("lamarck") or {}).get("jumpstart_contrast", {}).get("first_eval", {})
+    if (fe.get("paired") or {}).get("diffs"):
+        diffs, unit = fe["paired"]["diffs"], ("first evaluation, lamarck child minus its fresh "
+                                              "twin (the baseline's child of the same body "
+                                              "and PPO keys)")
+    else:
+        diffs, unit = list(fe.get("by_seed", {}).values()), (
+            "first evaluation, mean of lamarck's children minus the baseline's, per seed")
+    out.append(_judged({"claim": "inherited children start ahead of fresh ones (Figure 7)",
+                        "paper": "higher returns from the first evaluation on",
+                        "measured": measured, "testable": not why, "why_not": "; ".join(why)},
+                       diffs, 0.0, unit))
     return out
+
+
+def _judged(row: dict, diffs, effect: float, unit: str) -> dict:
+    """`row` with its verdict (`jaxvox.stats.verdict` of the paired differences `diffs`
+    against the paper's `effect`); "not testable" where the protocol cannot test the claim."""
+    if not row["testable"] or not diffs:
+        row["verdict"] = "not testable"
+        row["test"] = None
+    else:
+        v = stats.verdict(diffs, effect)
+        v["unit"] = unit
+        row["verdict"], row["test"] = v["verdict"], v
+    return row
 
 
 def group(runs: list[Run]) -> dict[tuple, list[Run]]:
@@ -507,9 +550,16 @@ def tables(results: list[tuple[str, dict]]) -> dict[str, tuple[list, list]]:
                      pc.get("pairs"), pc.get("diff"), pc.get("ci95", [None])[0],
                      pc.get("ci95", [None, None])[1], pc.get("p_one_sided")])
         for c in res["claims"]:
-            put("claims", ["setting", "claim", "paper", "measured", "testable", "why_not"],
-                [name, c["claim"], c["paper"], c["measured"], "yes" if c["testable"] else "no",
-                 c["why_not"] or "-"])
+            v = c["test"] or {}
+            ci = v.get("ci95") or [None, None]
+            put("claims", ["setting", "claim", "paper", "measured", "verdict", "pairs",
+                           "mean_difference", "ci95_low", "ci95_high", "p_one_sided",
+                           "detectable_at_80pct_power", "pairs_for_paper_effect", "unit",
+                           "testable", "why_not"],
+                [name, c["claim"], c["paper"], c["measured"], c["verdict"], v.get("n"),
+                 v.get("mean"), ci[0], ci[1], v.get("p_one_sided"), v.get("min_detectable"),
+                 v.get("pairs_for_paper_effect"), v.get("unit"),
+                 "yes" if c["testable"] else "no", c["why_not"] or "-"])
     return t
 
 

@@ -69,6 +69,13 @@ ARMS = {
     "lamarck": ("lamarck", 0.0),
     "baseline": ("baseline", 0.0),
 }
+#: measured seconds per robot-update (task -> (seconds, how)): the dry run's cost estimate
+RATES = {
+    "Carrier-v0": (0.50, "2026-12-24, 2-core AMD EPYC, 10 bodies: 40 and 80 updates, 236 s "
+                         "and 423 s"),
+    "BridgeWalker-v0": (0.50, "2026-12-24, 2-core AMD EPYC, the cpu10h grid's seed 2"),
+    "Walker-v0": (0.091, "2026-12-24, 2-core AMD EPYC, a paper-size generation of 25 bodies"),
+}
 #: The paper's tasks (its section 4.2), in the order the issue asks for them.
 PAPER_TASKS = ("BridgeWalker-v0", "Carrier-v0", "Carrier-v1", "BidirectionalWalker-v0",
                "ObstacleTraverser-v1", "Pusher-v0")
@@ -138,8 +145,9 @@ PROTOCOLS = {
         population=10, budgets=(), budget=16, ppo_updates=500, eval_interval=25,
         seeds=(0, 1, 2), tasks=("BridgeWalker-v0",)),
     "ga-cpu": Protocol(
-        "ga-cpu", "the paper's three claims on Carrier-v0 in ~17 h of the 2-core CPU at the "
-        "rate measured on 2026-12-24 (0.47-0.53 s per robot-update with 10 bodies): "
+        "ga-cpu", "the paper's three claims on Carrier-v0 in 17-21 h of the 2-core CPU "
+        "(0.47-0.53 s per robot-update measured on 2026-12-24 with 10 bodies; the rounds of "
+        "15-24 children train side by side, which was faster per robot on BridgeWalker-v0): "
         "population 10, 40 robots per run (generation 0 shared by the arms, then 5 "
         "generations of 5, 6, 7, 8 and 4 children), 300 PPO updates of 4 envs x 128 steps, "
         "the task's episodes, evaluation every 25 updates, seeds 0-4; 150,000 robot-updates",
@@ -174,7 +182,7 @@ def customise(p: Protocol, tasks=None, seeds=None, population=None, budget=None,
     if named:
         changes["name"] = f"{p.name}+{','.join(named)}"
         changes["about"] = p.about + f" (changed: {', '.join(named)})"
-        if (ppo_updates or p.ppo_updates) < 500:
+        if (ppo_updates or p.ppo_updates) < analysis.MIN_UPDATES:
             changes["for_results"] = False
     return dataclasses.replace(p, **changes)
 
@@ -660,8 +668,14 @@ def describe(p: Protocol, arms, share_gen0: bool) -> str:
         lines.append(f"  {t}: {p.budget_of(t)} robots per run, {ru:,} robot-updates "
                      f"({ru * p.ppo_envs * p.ppo_steps:,} env steps)")
     lines.append(f"total {total:,} robot-updates"
-                 + ("" if p.for_results else "; not meant for results (fewer than 500 PPO "
-                                              "updates per robot)"))
+                 + ("" if p.for_results else f"; not meant for results (fewer than "
+                                              f"{analysis.MIN_UPDATES} PPO updates per robot)"))
+    hours = [(t, p.robot_updates(t, len(arms), share_gen0) * len(p.seeds) * RATES[t][0] / 3600)
+             for t in p.tasks if t in RATES]
+    for t, h in hours:
+        lines.append(f"  {t}: ~{h:.1f} h at {RATES[t][0]} s per robot-update ({RATES[t][1]})")
+    if hours and len(hours) == len(p.tasks):
+        lines.append(f"cost: ~{sum(h for _, h in hours):.1f} h of this kind of machine")
     return "\n".join(lines)
 
 

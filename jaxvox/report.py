@@ -41,8 +41,9 @@ _NAMES = {0: "empty", 1: "rigid", 2: "soft", 3: "horizontal actuator", 4: "verti
 CSS = """
 body { font-family: system-ui, sans-serif; margin: 1.5em; color: #222; max-width: 1200px; }
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; }
-table { border-collapse: collapse; font-size: 0.85em; }
-td, th { border: 1px solid #ccc; padding: 2px 6px; text-align: left; vertical-align: middle; }
+table { border-collapse: collapse; font-size: 0.85em; max-width: 100%; }
+td, th { border: 1px solid #ccc; padding: 2px 6px; text-align: left; vertical-align: middle;
+         overflow-wrap: anywhere; }
 th { background: #f2efe6; }
 .num { text-align: right; font-variant-numeric: tabular-nums; }
 .inherited { color: #1b6d2f; } .fresh { color: #7a4a00; }
@@ -60,6 +61,11 @@ window.addEventListener('load', function () {
       console.error('report image failed to load: ' + (im.alt || im.id || '?'));
     }
   });
+  var page = document.documentElement;
+  if (page.scrollWidth > page.clientWidth + 1) {
+    console.error('report overflows the page width: ' + page.scrollWidth + ' > ' +
+                  page.clientWidth + ' px');
+  }
 });
 """
 

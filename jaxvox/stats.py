@@ -57,14 +57,16 @@ def bootstrap_ci(d, resamples: int = 10_000, seed: int = 0) -> tuple[float, floa
 
 def power(effect: float, sd: float, n: int, alpha: float = ALPHA, sims: int = 4000,
           seed: int = 0) -> float:
-    """Chance that `sign_flip_p` <= alpha when n paired differences are normal(effect, sd)."""
+    """Chance that `sign_flip_p` <= alpha when n paired differences are normal(effect, sd)
+    (its p from every sign pattern up to 12 pairs, from 4096 of them beyond)."""
     if n < 1 or sd < 0:
         raise ValueError(f"power needs n >= 1 and sd >= 0, got n={n}, sd={sd}")
-    if n > EXACT_MAX:
-        raise ValueError(f"power is enumerated exactly up to {EXACT_MAX} seeds, got {n}")
     rng = np.random.default_rng(seed)
     d = effect + sd * rng.standard_normal((sims, n))                  # (sims, n)
-    signs, hits = _signs(n).T / n, 0
+    # every sign pattern up to 12 pairs; beyond, 4095 drawn ones and the identity
+    signs = _signs(n) if n <= 12 else np.concatenate(
+        [np.ones((1, n)), rng.integers(0, 2, (4095, n)) * 2.0 - 1])
+    signs, hits = signs.T / n, 0
     step = max(1, 2 ** 22 // 2 ** n)                                  # sims per block
     for i in range(0, sims, step):
         b = d[i:i + step]
@@ -101,34 +103,31 @@ def seeds_needed(effect: float, sd: float, alpha: float = ALPHA, target: float =
     return None
 
 
-def verdict(diffs, paper: float, alpha: float = ALPHA, scale: float = 1.0) -> dict:
-    """The verdict on a claim that the paired differences `diffs` (one per seed, the claim's
-    direction positive) have mean `paper` / `scale` or more:
+def verdict(diffs, effect: float, alpha: float = ALPHA) -> dict:
+    """The verdict on a claim that paired differences `diffs` (one per pair, the claim's
+    direction positive) have a mean of `effect` (the paper's size, in the units of `diffs`):
 
-    * "reproduced": the sign-flip p <= alpha (the effect is there, in the claim's direction);
-    * "not reproduced": the 95 % bootstrap interval lies wholly below the paper's effect (an
-      effect as large as the paper's is ruled out);
+    * "reproduced": the one-sided sign-flip p <= alpha (an effect in the claim's direction);
+    * "not reproduced": the 95 % bootstrap interval lies wholly below `effect` (an effect as
+      large as the paper's is ruled out);
     * "undecided at this power": neither.
 
-    `scale` converts the paper's effect into the units of `diffs` (e.g. a percent gain of the
-    baseline's mean). The result carries the mean, interval, p, the seed-to-seed sd and the
-    smallest effect this many seeds would detect at 80 % power."""
+    With the mean, interval, p, the pairs' sd, the smallest effect this many pairs detect at
+    80 % power and the pairs the paper's effect would need."""
     d = np.asarray(diffs, np.float64)
     n = len(d)
     if n < 2:
-        return {"verdict": "undecided at this power", "n": n, "why": "fewer than 2 seeds"}
+        return {"verdict": "undecided at this power", "n": n, "mean": None, "ci95": None,
+                "p_one_sided": None, "sd": None, "paper_effect": effect,
+                "min_detectable": None, "pairs_for_paper_effect": None}
     p = sign_flip_p(d)
     lo, hi = bootstrap_ci(d)
     sd = float(d.std(ddof=1))
-    effect = paper / scale if scale else float("inf")
-    if p <= alpha:
-        v = "reproduced"
-    elif hi < effect:
-        v = "not reproduced"
-    else:
-        v = "undecided at this power"
-    mde = min_detectable(sd, n, alpha) if n <= EXACT_MAX else None
+    v = ("reproduced" if p <= alpha else "not reproduced" if hi < effect
+         else "undecided at this power")
+    small = n <= 32
     return {"verdict": v, "n": n, "mean": float(d.mean()), "ci95": [lo, hi],
             "p_one_sided": p, "sd": sd, "paper_effect": effect,
-            "min_detectable": mde, "seeds_for_paper_effect": seeds_needed(effect, sd)
-            if sd > 0 and np.isfinite(effect) else None}
+            "min_detectable": min_detectable(sd, n, alpha) if small else None,
+            "pairs_for_paper_effect": seeds_needed(effect, sd, alpha)
+            if small and sd > 0 and effect > 0 else None}

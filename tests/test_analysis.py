@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -226,3 +227,45 @@ def test_paired_contrast_sign_flips():
     assert c["p_one_sided"] == pytest.approx(1 / 256, abs=0.003)
     assert c["ci95"][0] > 0
     assert an.paired_contrast(d * np.array([1, -1] * 4))["p_one_sided"] > 0.1
+
+
+def test_verdicts_are_computed_from_the_seeds(tmp_path):
+    # 5 seeds: lamarck reaches the baseline's final best at 6 robots in every seed (40 %
+    # fewer) and ends 1.0 higher; lamarck-cx never reaches it and ends 1.0 lower
+    best = {"baseline": {}, "lamarck": {}, "lamarck-cx": {}}
+    for sd in range(5):
+        top = 3.0 + 0.1 * sd
+        best["baseline"][sd] = [1.0, 1.0, 2.0, top]
+        best["lamarck"][sd] = [1.0, top, top + 0.5, top + 1.0]
+        best["lamarck-cx"][sd] = [1.0, 1.0, 1.5, top - 1.0]
+    make_grid(tmp_path, best=best)
+    out = tmp_path / "analysis"
+    res = an.analyse(sorted(tmp_path.glob("Carrier-v0-*")), out, figures=False)
+    claims = {c["claim"].split(":")[0] + (" reach" if "reach" in c["claim"] else " final"
+                                          if "final" in c["claim"] else ""): c
+              for c in res["settings"][0][1]["claims"]}
+    reach, final = claims["lamarck reach"], claims["lamarck final"]
+    assert reach["verdict"] == "reproduced" and reach["test"]["mean"] == pytest.approx(40.0)
+    assert reach["test"]["p_one_sided"] == 1 / 32 and reach["test"]["n"] == 5
+    gain = [100 * 1.0 / np.mean([3.0 + 0.1 * s for s in range(5)])] * 5
+    assert final["verdict"] == "reproduced"
+    assert final["test"]["mean"] == pytest.approx(np.mean(gain))
+    # never reached: counted as reaching with the last robot (0 %); 37 % is ruled out
+    cx_reach, cx_final = claims["lamarck-cx reach"], claims["lamarck-cx final"]
+    assert cx_reach["verdict"] == "not reproduced" and cx_reach["test"]["ci95"] == [0.0, 0.0]
+    assert cx_final["verdict"] == "not reproduced" and cx_final["test"]["mean"] < 0
+    table = rows(out / "claims.csv")
+    assert [r["verdict"] for r in table[:4]] == ["reproduced", "not reproduced",
+                                                  "reproduced", "not reproduced"]
+    assert all(r["pairs"] == "5" for r in table[:4])
+    # 4 seeds: no sign pattern can reach p <= 0.05, so nothing is reproduced
+    for arm in best:
+        shutil.rmtree(tmp_path / f"Carrier-v0-{arm}-s4")
+    res4 = an.analyse(sorted(tmp_path.glob("Carrier-v0-*")), figures=False)
+    lam4 = [c for c in res4["settings"][0][1]["claims"] if c["claim"].startswith("lamarck:")]
+    # the final gain (~31 %, every seed) is not significant; nor is +11 % ruled out
+    assert lam4[1]["verdict"] == "undecided at this power"
+    assert lam4[1]["test"]["p_one_sided"] == 1 / 16
+    assert all(c["test"]["min_detectable"] == float("inf") for c in lam4)
+    # 40 % in every seed: an interval of one point, below the paper's 42 %
+    assert lam4[0]["verdict"] == "not reproduced"

@@ -20,6 +20,7 @@ import pytest
 
 from handmade import curve_rows
 from jaxvox import evolve
+from jaxvox import analysis as an
 from jaxvox import experiment as ex
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
@@ -108,8 +109,17 @@ def test_protocols_are_the_papers_and_stated():
         assert (cfg.method, cfg.crossover_rate) == ex.ARMS[s.arm]
     assert {s.seed for s in specs} == {0, 1, 2}
     assert ex.config_of(specs[0]).crossover_rate == 0.5 and specs[0].arm == "lamarck-cx"
-    for name in ("paper", "cpu10h"):
-        assert ex.PROTOCOLS[name].for_results and ex.PROTOCOLS[name].ppo_updates >= 500
+    for name in ("paper", "cpu10h", "ga-cpu"):
+        assert ex.PROTOCOLS[name].for_results
+        assert ex.PROTOCOLS[name].ppo_updates >= an.MIN_UPDATES
+    # ga-cpu tests the GA's claims: >= 5 generations of children, >= 5 seeds (with 4 no sign
+    # pattern of the paired test reaches p <= 0.05), population >= 10, >= 300 updates
+    ga = ex.PROTOCOLS["ga-cpu"]
+    kids = S.generation_schedule(ga.budget, ga.population).children
+    assert len(kids) >= 5 and len(ga.seeds) >= 5 and ga.population >= 10
+    assert ga.tasks == ("Carrier-v0",) and ga.robot_updates("Carrier-v0", 3) * 5 == 150_000
+    dry = ex.describe(ga, list(ex.ARMS), True)
+    assert "Carrier-v0: ~20.8 h at 0.5 s per robot-update" in dry and "cost: ~20.8 h" in dry
     assert not ex.PROTOCOLS["tiny"].for_results
     short = ex.customise(ex.PROTOCOLS["cpu10h"], ppo_updates=100)
     assert short.name == "cpu10h+ppo_updates=100" and not short.for_results

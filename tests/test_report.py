@@ -146,3 +146,26 @@ def test_page_in_headless_chromium(run, tmp_path):
     console, im2 = chromium_shot(exe, bad, tmp_path / "shot2.png", tmp_path / "profile")
     assert any("report image failed to load: fitness plot" in ln for ln in console), console
     assert count(im2, PLOT_BLUE) < 10
+
+
+def test_wide_tables_wrap_inside_the_page(tmp_path):
+    # the claims table is the widest the report shows (15 columns, sentences, long tokens)
+    exe = _chromium()
+    header = ["setting", "claim", "paper", "measured", "verdict", "pairs", "mean_difference",
+              "ci95_low", "ci95_high", "p_one_sided", "detectable_at_80pct_power",
+              "pairs_for_paper_effect", "unit", "testable", "why_not"]
+    row = ["Carrier-v0-population10-budget40", "lamarck: fewer robots trained to reach the "
+           "baseline's final best", "42% fewer", "first evaluation 1.141 (inherited) vs 0.029 "
+           "(fresh); lamarck +1.112 over 18 twins (same bodies), 95% CI [+0.761, +1.462]",
+           "undecided at this power", 5, 12.3456789, -3.21, 40.5, 0.15625, 35.9,
+           13, "percent of the baseline's mean final best, per seed", "yes",
+           "benchmarks/results/codesign/carrier-ga-cpu/Carrier-v0-lamarck-cx-s0/gen_01"]
+    ok = tmp_path / "wide.html"
+    ok.write_text(rp.page("wide", rp.html_table(header, [row] * 4, "claims")))
+    console, _ = chromium_shot(exe, ok, tmp_path / "wide.png", tmp_path / "profile")
+    assert console == [], console
+    # the check can fail: an element wider than the window is reported on the console
+    bad = tmp_path / "too-wide.html"
+    bad.write_text(rp.page("too wide", '<div style="width: 3000px">x</div>'))
+    console, _ = chromium_shot(exe, bad, tmp_path / "bad.png", tmp_path / "profile")
+    assert any("report overflows the page width" in ln for ln in console), console
