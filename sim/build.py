@@ -5,10 +5,12 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import constants as C
+from . import precision as P
 from .bbtree import build_tree, leaf_paths
 from .dynamics import EXACT_COMPILER_OPTIONS
 from .exactmath import CONSTANT_VALUES
@@ -624,13 +626,25 @@ def _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice,
         tree_depth=int(max(paths.depth_cap)), **caps._asdict())
 
 
-def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE) -> Model:
+def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE,
+          precision: str = "float64") -> Model:
     """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
 
     `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
-    always give Models of identical shapes, dtypes and static fields.
+    always give Models of identical shapes, dtypes and static fields. `precision`: "float64"
+    (evogym's, in metres; needs JAX's x64 mode) or "float32" (fast mode only, in voxels, with
+    or without x64: `sim.precision`).
     """
+    P.check(precision)
+    if precision == "float32":
+        with jax.enable_x64(True):
+            m64 = _build(world, body, robot_pos, connections, robot_size)
+        return P.to_float32(m64)
     require_x64()
+    return _build(world, body, robot_pos, connections, robot_size)
+
+
+def _build(world, body, robot_pos, connections, robot_size) -> Model:
     pl = place(world, body, robot_pos, connections, robot_size)
     rp_cap, re_cap = robot_capacities(robot_size)
     rc_cap = robot_size[0] * robot_size[1]

@@ -230,9 +230,15 @@ def step(model: Model, state: State, action: jax.Array, mode: str = "fast"):
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    f32 = model.pos0.dtype == jnp.float32
+    if f32 and mode == "exact":
+        raise ValueError("exact mode computes in float64: build the model with "
+                         "precision='float64' (a float32 model runs in fast mode only)")
     if mode == "exact":
         return no_contraction(_step_exact, lambda m, s, a: runtime_zero(m.exact_consts))(
             model, state, action)
+    if f32:
+        action = jnp.asarray(action, jnp.float32)      # no float64 in a float32 program
     return _step(model, state, action, False)
 
 

@@ -60,6 +60,42 @@ SHAPE_ENV = "JAXVOX_LATTICE_SHAPE"      # overrides the backend's shape, e.g. to
 STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
 
 
+class Units(NamedTuple):
+    """The engine's lengths in its length unit (`Lattice.scale` units per metre: 1 for
+    float64 models in metres, 10 for float32 models in voxels, docs/engine.md "float32")."""
+    cell: float            # voxel edge
+    margin: float          # SELF_MARGIN
+    base_offset: float     # contact penalty offset
+    gravity: float         # acceleration
+    det_min: float         # smallest segment-test determinant (an area)
+    short: float           # a side shorter than this has no line
+    ground_mu: float       # friction coefficient inside the ground's tanh (its argument is
+    #                        velocity x force: length squared)
+
+
+@functools.lru_cache(maxsize=None)
+def units(scale: float) -> Units:
+    """The engine's lengths for `scale` length units per metre; at 1.0 evogym's constants
+    exactly (the same literals, so the float64 program is unchanged)."""
+    s = scale
+    return Units(cell=C.CELL * s, margin=SELF_MARGIN * s, base_offset=C.BASE_OFFSET * s,
+                 gravity=C.GRAVITY * s, det_min=0.0001 * s * s, short=0.000001 * s,
+                 ground_mu=C.MU_D / (s * s))
+
+
+def _c(like, v: float):
+    """The constant v for arrays of `like`'s dtype: the Python float on float64 (the program
+    stays as it was), a float32 scalar on float32 (an array made of Python scalars alone, as in
+    `where(c, 2.0, 1.0)`, would be float64 under x64)."""
+    return v if like.dtype == jnp.float64 else like.dtype.type(v)
+
+
+def _word(lat) -> int:
+    """Bits per word of the record masks: 64 on a float64 lattice, 32 on a float32 one (no
+    64-bit integer where JAX runs without x64, nor on a TPU)."""
+    return 64 if lat.stiff.dtype == jnp.float64 else 32
+
+
 def default_shape() -> str:
     """The shape for the default backend: "cpu" on a CPU, "accelerator" on a GPU or TPU, or
     `$JAXVOX_LATTICE_SHAPE`."""
@@ -138,14 +174,16 @@ def _bit(code, k):
     return (code[None] >> k) & 1 == 1
 
 
-def _resolve(p, vp, q, code, R, RV, sides, weight, p_part=slice(None), ref_part=slice(None)):
+def _resolve(u, p, vp, q, code, R, RV, sides, weight, p_part=slice(None),
+             ref_part=slice(None)):
     """evogym's resolve_point for a point p and every main cell around it, against one ref cell.
 
     Records are (K, B) arrays. p, vp: (x, y); q: far ends (qx, qy) of the point's side edges,
     (4 directions (DIRS), K, B) each; code: point bits (Lattice.point_code layout: a-end flags
     of the edges, main cells around the point); R, RV: (x, y) of the ref cell's corners TL, TR,
     BL, BR and their vel_true, (4, K, B) each; sides: bit s = ref side s (top right bottom left)
-    is a surface edge; weight: how often evogym resolves the record (0 = not at all).
+    is a surface edge; weight: how often evogym resolves the record (0 = not at all);
+    u: the engine's `Units`.
     Returns the force on p (x, y) of the records `p_part` and on the ref corners
     ((4, k, B) x, y) of the records `ref_part` (slices of K), weighted; None for an empty part.
     """
@@ -164,13 +202,13 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, p_part=slice(None), ref_part=
     xd, yd = ax[None] - a1x[:, None], ay[None] - a1y[:, None]
     nt = -d2y * xd + d2x * yd
     ns = -d1y * xd + d1x * yd
-    sg = jnp.where(det < 0, -1.0, 1.0)
+    sg = jnp.where(det < 0, _c(det, -1.0), _c(det, 1.0))
     nt, ns, ad = nt * sg, ns * sg, det * sg
-    cross = (ad >= 0.0001) & (nt >= 0) & (nt <= ad) & (ns >= 0) & (ns <= ad)
+    cross = (ad >= u.det_min) & (nt >= 0) & (nt <= ad) & (ns >= 0) & (ns <= ad)
     # distance of p to each side's line
     ex, ey = bx - ax, by - ay
     L = jnp.sqrt(ex * ex + ey * ey)
-    short = L < 0.000001
+    short = L < u.short
     dist = jnp.where(short, 1000.0,
                      jnp.abs(ex * (py - ay) - (px - ax) * ey) / jnp.where(short, 1.0, L))
     # each main cell picks the nearest crossed surface side (first in side order on ties)
@@ -183,8 +221,8 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, p_part=slice(None), ref_part=
                               weight[None, None], 0.0), axis=0)         # (4 sides, K, B)
     # the contact of each side (evogym's penalty, damping and friction), weighted by count
     nx, ny = _normalized(-ey, ex)
-    fnx = nx * C.K_CONTACT * (C.BASE_OFFSET + dist)
-    fny = ny * C.K_CONTACT * (C.BASE_OFFSET + dist)
+    fnx = nx * C.K_CONTACT * (u.base_offset + dist)
+    fny = ny * C.K_CONTACT * (u.base_offset + dist)
     ux, uy = _normalized(nx, ny)
     tx, ty = -uy, ux
     proj = tx * vp[0] + ty * vp[1]
@@ -221,14 +259,16 @@ def _resolve(p, vp, q, code, R, RV, sides, weight, p_part=slice(None), ref_part=
 
 # --------------------------------------------------------------------------- compaction
 
-def _set_bits(mask):
-    """mask (S, B) -> its rows packed 64 to a word: the words, their set-bit counts, the set
-    bits in earlier words ((nw, B) each) and the number of set rows per column (B,)."""
+def _set_bits(mask, word=64):
+    """mask (S, B) -> its rows packed `word` (64 or 32) to a word: the words, their set-bit
+    counts, the set bits in earlier words ((nw, B) each) and the number of set rows per
+    column (B,)."""
     S, B = mask.shape
-    nw = -(-S // 64)
-    m = jnp.pad(mask, ((0, nw * 64 - S), (0, 0))).reshape(nw, 64, B)
-    bits = jnp.left_shift(jnp.uint64(1), jnp.arange(64, dtype=jnp.uint64))[None, :, None]
-    words = jnp.sum(jnp.where(m, bits, jnp.uint64(0)), axis=1, dtype=jnp.uint64)   # (nw, B)
+    ut = jnp.uint64 if word == 64 else jnp.uint32
+    nw = -(-S // word)
+    m = jnp.pad(mask, ((0, nw * word - S), (0, 0))).reshape(nw, word, B)
+    bits = jnp.left_shift(ut(1), jnp.arange(word, dtype=ut))[None, :, None]
+    words = jnp.sum(jnp.where(m, bits, ut(0)), axis=1, dtype=ut)                   # (nw, B)
     pc = lax.population_count(words).astype(jnp.int32)
     before = jnp.cumsum(pc, axis=0) - pc
     return words, pc, before, jnp.sum(pc, axis=0)
@@ -237,21 +277,23 @@ def _set_bits(mask):
 def _kth(packed, k, S):
     """Row of the k-th set bit of each column (k: (K, 1) int32) -> (K, B) indices (clamped to
     S - 1 where there is none) and whether it exists. Found by counting bits: a few (K, words)
-    operations and a 6-step search inside the word, no pass per record."""
+    operations and a 6-step (5 for 32-bit words) search inside the word, no pass per record."""
     words, pc, before, total = packed
     nw = words.shape[0]
+    word = 64 if words.dtype == jnp.uint64 else 32
+    ut = jnp.uint64 if word == 64 else jnp.uint32
     w = jnp.sum((before + pc)[None] <= k[:, None], axis=1).astype(jnp.int32)   # (K, B)
     w = jnp.minimum(w, nw - 1)
-    word = jnp.take_along_axis(words, w, axis=0)
+    bits = jnp.take_along_axis(words, w, axis=0)
     r = k - jnp.take_along_axis(before, w, axis=0)                        # rank inside the word
     pos = jnp.zeros_like(w)
-    for width in (32, 16, 8, 4, 2, 1):                                    # r-th set bit of word
-        low = (word >> pos.astype(jnp.uint64)) & jnp.uint64((1 << width) - 1)
+    for width in (32, 16, 8, 4, 2, 1)[word == 32:]:                      # r-th set bit of word
+        low = (bits >> pos.astype(ut)) & ut((1 << width) - 1)
         c = lax.population_count(low).astype(jnp.int32)
         up = r >= c
         pos = jnp.where(up, pos + width, pos)
         r = jnp.where(up, r - c, r)
-    return jnp.minimum(w * 64 + pos, S - 1), k < total[None]
+    return jnp.minimum(w * word + pos, S - 1), k < total[None]
 
 
 def _all_records(total, cap, one_pass, F, accel):
@@ -365,13 +407,14 @@ def _window(lat, X, Y, box, surf, has_main):
     slots, cells, _ = _group(lat)
     real = _rows(lat.slot_mask, slots)
     Xr = _rows(X, slots)
-    xmin = jnp.min(jnp.where(real, Xr, jnp.inf), axis=0) / C.CELL
-    xmax = jnp.max(jnp.where(real, Xr, -jnp.inf), axis=0) / C.CELL
+    cell = units(lat.scale).cell
+    xmin = jnp.min(jnp.where(real, Xr, jnp.inf), axis=0) / cell
+    xmax = jnp.max(jnp.where(real, Xr, -jnp.inf), axis=0) / cell
     w0 = jnp.clip(jnp.floor(xmin).astype(jnp.int32) - 2 - gx0, 0, ncc - Kc)          # (B,)
     right = jnp.minimum(jnp.floor(xmax + WINDOW_SLACK).astype(jnp.int32) - gx0, ncc - 1)
     over = (w0 + Kc <= right) | jnp.isnan(xmin) | jnp.isnan(xmax)
     # every piece point within WINDOW_SLACK of its rest column
-    dx = jnp.abs(_rows(X, lat.piece_slots) / C.CELL - jnp.asarray(T.piece_col)[:, None])
+    dx = jnp.abs(_rows(X, lat.piece_slots) / cell - jnp.asarray(T.piece_col)[:, None])
     over |= ~jnp.all(dx <= WINDOW_SLACK, axis=0)
     B = X.shape[-1]
     flat = lambda t: jnp.transpose(t, (0, 2, 1)).reshape(-1, B)        # (K, B, R) -> (K R, B)
@@ -426,19 +469,22 @@ def _self_near(lat, X, Y, H, W):
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
     box = _boxes(_cell_corners(lat, X, H, W), _cell_corners(lat, Y, H, W))
-    flags = _self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN).reshape(-1, B)
+    margin = units(lat.scale).margin
+    flags = _self_hits(lat, X, Y, box, surf, has_main, margin).reshape(-1, B)
     hit = jnp.any(flags)
-    ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), SELF_MARGIN)
+    ovf = _overlaps(_robot(lat, box), _pair_mask(lat, surf, H, W), margin)
     ov = jnp.any(ovf)
-    near_b = _terrain_point_candidates(lat, X, Y, has_main, SELF_MARGIN)[0]
+    near_b = _terrain_point_candidates(lat, X, Y, has_main, margin)[0]
     near_b = functools.reduce(jnp.logical_or, jnp.split(near_b, 4))          # (Sa, B)
-    lists = NearLists(_near_list(flags), _near_list(ovf.reshape(-1, B), NEAR_BOXES),
-                      _near_list(near_b, NEAR_POINTS),
-                      _near_list(_terrain_vertex_near(lat, box, surf, H, W), NEAR_CELLS))
+    wd = _word(lat)
+    lists = NearLists(_near_list(flags, NEAR_PAIRS, wd),
+                      _near_list(ovf.reshape(-1, B), NEAR_BOXES, wd),
+                      _near_list(near_b, NEAR_POINTS, wd),
+                      _near_list(_terrain_vertex_near(lat, box, surf, H, W), NEAR_CELLS, wd))
     if lat.window is None:
         return hit | ov, lists
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
-    return jnp.stack([hit | ov, jnp.any(_self_hits(lat, X, Y, box, surf, has_main, SELF_MARGIN,
+    return jnp.stack([hit | ov, jnp.any(_self_hits(lat, X, Y, box, surf, has_main, margin,
                                                    True))]), lists
 
 
@@ -456,9 +502,9 @@ class NearLists(NamedTuple):
     cells: NearList     # (C) voxels (positions in `_bc_cells`)
 
 
-def _near_list(flags, K=NEAR_PAIRS):
+def _near_list(flags, K=NEAR_PAIRS, word=64):
     """Candidate flags (n, B) -> their `NearList` of K entries per column."""
-    packed = _set_bits(flags)
+    packed = _set_bits(flags, word)
     idx, ok = _kth(packed, jnp.arange(K, dtype=jnp.int32)[:, None], flags.shape[0])
     return NearList(idx, ok, jnp.all(packed[3] <= K))
 
@@ -499,7 +545,7 @@ def _moved_little(lat, near, X, Y, slots):
     """No real point of the slots `slots` (a static table; None: all) has moved more than
     half the self-contact margin since the block's start (false where NaN)."""
     d = jnp.maximum(jnp.abs(X - near[0]), jnp.abs(Y - near[1]))
-    return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * SELF_MARGIN, True), slots))
+    return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * units(lat.scale).margin, True), slots))
 
 
 def _listed_part(lat, pairs, X, Y, box, H, W):
@@ -569,7 +615,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=
         masks = [m for m, _ in parts]
         flags = masks[0] if len(masks) == 1 else jnp.concatenate(masks)
         n_hit = flags.shape[0]
-        packed = _set_bits(flags)
+        packed = _set_bits(flags, _word(lat))
 
         def self_pass(k, F):
             idx, ok = _kth(packed, k, n_hit)
@@ -586,8 +632,9 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=
             R, RV = record_cell(i)
             ok = ok & _inside(p[0], p[1], R)
             same = _take(lat.slot_obj, j) == _take(lat.cell_obj, i)
-            fp, fr = _resolve(p, vp, q, pc, R, RV, _take(lat.side_code, i),
-                              jnp.where(ok, jnp.where(same, 2.0, 1.0), 0.0))
+            fp, fr = _resolve(units(lat.scale), p, vp, q, pc, R, RV, _take(lat.side_code, i),
+                              jnp.where(ok, jnp.where(same, _c(lat.stiff, 2.0),
+                                                      _c(lat.stiff, 1.0)), _c(lat.stiff, 0.0)))
             z = lambda f: jnp.where(ok, f, 0.0)[None]
             return _add_records(F, [(j[None], z(fp[0]), z(fp[1])), cell_group(i, fr, ok)],
                                 accel)
@@ -706,10 +753,10 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
     if on_p or on_v:
         if on_p:
             mask_p, feat_p = _terrain_point_candidates(lat, X, Y, has_main, listed=lp)
-            packed_p = _set_bits(mask_p)
+            packed_p = _set_bits(mask_p, _word(lat))
         if on_v:
             mask_v, feat_v, wide = _terrain_vertex_candidates(lat, *box, surf, H, W, lv)
-            packed_v = _set_bits(mask_v)
+            packed_v = _set_bits(mask_v, _word(lat))
         totals = ([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else [])
         caps = ([mask_p.shape[0]] if on_p else []) + ([mask_v.shape[0]] if on_v else [])
 
@@ -727,7 +774,8 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
             kp = k.shape[0] if on_p else 0
             # with pieces, a terrain vertex may be a pinned piece point: its force counts too
             to_vertex = on_v and lat.window is not None
-            fp, fr = _resolve(*args, p_part=slice(0, None if to_vertex else kp),
+            fp, fr = _resolve(units(lat.scale), *args,
+                              p_part=slice(0, None if to_vertex else kp),
                               ref_part=slice(0 if lat.window is not None else kp, None))
             # each record's forces in one pass's order: (B)'s pinned cell corners, its point,
             # (C)'s cell corners, (C)'s pinned vertex
@@ -777,8 +825,9 @@ def _terrain_point_candidates(lat, X, Y, has_main, pad=0.0, listed=None):
     Gh, Gw = T.cell.shape
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     cell_tab = jnp.asarray(T.cell.reshape(-1))
-    vx = jnp.clip(jnp.floor(X / C.CELL + 0.5).astype(jnp.int32) - ox, 1, Gw - 1)     # nearest vertex
-    vy = jnp.clip(jnp.floor(Y / C.CELL + 0.5).astype(jnp.int32) - oy, 1, Gh - 1)
+    cell = units(lat.scale).cell
+    vx = jnp.clip(jnp.floor(X / cell + 0.5).astype(jnp.int32) - ox, 1, Gw - 1)      # nearest vertex
+    vy = jnp.clip(jnp.floor(Y / cell + 0.5).astype(jnp.int32) - oy, 1, Gh - 1)
     gxs = (xs[vx - 1], xs[vx], xs[vx + 1])
     gys = (ys[vy - 1], ys[vy], ys[vy + 1])
     cands, feats = [], []
@@ -813,8 +862,8 @@ def _same_object(lat, owner, obj):
     of the lattice point or cell (an object with pinned and free points: evogym resolves a
     same-object pair in both orders), 1 elsewhere."""
     if lat.window is None:
-        return 1.0
-    return jnp.where((owner != 0) & (owner == obj), 2.0, 1.0)
+        return _c(lat.stiff, 1.0)
+    return jnp.where((owner != 0) & (owner == obj), _c(lat.stiff, 2.0), _c(lat.stiff, 1.0))
 
 
 def _terrain_point_records(lat, idx, ok, feats, record_point, listed=None):
@@ -837,7 +886,7 @@ def _terrain_point_records(lat, idx, ok, feats, record_point, listed=None):
         cslots = jnp.asarray(lat.window.vert_slot, jnp.int32)[jnp.stack([v + Vw, v + Vw + 1, v,
                                                                          v + 1])]
     return dict(p=p, vp=vp, q=q, code=pc, R=R, RV=(zero, zero), sides=sides,
-                weight=jnp.where(ok, w, 0.0), j=j, ok=ok, cslots=cslots)
+                weight=jnp.where(ok, w, _c(lat.stiff, 0.0)), j=j, ok=ok, cslots=cslots)
 
 
 def _own_corners(lat, cells, H, W):
@@ -864,14 +913,15 @@ def _terrain_vertex_near(lat, box, surf, H, W):
     cells = _bc_cells(lat)
     minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (*box, surf))
     own = _own_corners(lat, cells, H, W)
-    pad = SELF_MARGIN
+    u = units(lat.scale)
+    pad = u.margin
     T = lat.terrain
     ox, oy = T.origin
     Gh, Gw = T.cell.shape
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     vert_tab = jnp.asarray(T.vert.reshape(-1))
-    gx0 = jnp.ceil((minx - pad) / C.CELL - 1e-6).astype(jnp.int32) - ox
-    gy0 = jnp.ceil((miny - pad) / C.CELL - 1e-6).astype(jnp.int32) - oy
+    gx0 = jnp.ceil((minx - pad) / u.cell - 1e-6).astype(jnp.int32) - ox
+    gy0 = jnp.ceil((miny - pad) / u.cell - 1e-6).astype(jnp.int32) - oy
     hit = jnp.zeros_like(surf)
     for di in range(3):
         for dj in range(3):
@@ -890,7 +940,8 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W, listed=N
     and the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
     cells = _bc_cells(lat)
     minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (minx, maxx, miny, maxy, surf))
-    span = 2 * C.CELL - 1e-6      # a box this wide or wider could hold a third grid line
+    cell = units(lat.scale).cell
+    span = 2 * cell - 1e-6        # a box this wide or wider could hold a third grid line
     wide = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
     own = _own_corners(lat, cells, H, W)
     if listed is not None:        # the listed voxels only, in the list's (ascending) order
@@ -904,8 +955,8 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W, listed=N
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     vert_tab = jnp.asarray(T.vert.reshape(-1))
     Vw = Gw + 1
-    ux0 = jnp.clip(jnp.ceil(minx / C.CELL - 1e-6).astype(jnp.int32) - ox, 1, Gw - 2)
-    uy0 = jnp.clip(jnp.ceil(miny / C.CELL - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
+    ux0 = jnp.clip(jnp.ceil(minx / cell - 1e-6).astype(jnp.int32) - ox, 1, Gw - 2)
+    uy0 = jnp.clip(jnp.ceil(miny / cell - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
     # a pinned corner of a piece cell (`own`) is that terrain vertex's point: evogym skips a
     # cell's own points
     vmask, vfeat = [], []
@@ -943,7 +994,7 @@ def _terrain_vertex_records(lat, idx, ok, feats, record_cell, listed=None):
     vslot = (None if lat.window is None
              else jnp.asarray(lat.window.vert_slot, jnp.int32)[gy * (T.vert.shape[1]) + gx])
     return dict(p=p, vp=(zero, zero), q=q, code=pcode, R=R, RV=RV, sides=_take(lat.side_code, i),
-                weight=jnp.where(ok, w, 0.0), i=i, ok=ok, vslot=vslot)
+                weight=jnp.where(ok, w, _c(lat.stiff, 0.0)), i=i, ok=ok, vslot=vslot)
 
 
 @functools.lru_cache(maxsize=None)
@@ -989,12 +1040,13 @@ def _gate(accel, pred, fn, skip, *args):
 def _slope(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
     fx, fy = _spring_forces(lat, X4, Y4, rest_eq, H, W)
     fx = fx + VX4 * (-C.DRAG) + CFX
-    fy = fy + VY4 * (-C.DRAG) + (-C.GRAVITY) + CFY
+    u = units(lat.scale)
+    fy = fy + VY4 * (-C.DRAG) + (-u.gravity) + CFY
 
     def ground(fx, fy):
         below = Y4 < 0
         Ng = jnp.where(below, Y4, 0.0) * -C.K_GROUND
-        ft = jnp.tanh((VX4 * Ng) * C.MU_D)
+        ft = jnp.tanh((VX4 * Ng) * u.ground_mu)
         return fx + (-10 * C.MU_D) * (Ng * jnp.where(below, ft, 0.0)), fy + Ng
 
     # over real points only: the padding slots fall under gravity inside RK4's stages (their
@@ -1131,7 +1183,7 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
     keep their values. CPU shape: a 4-stage loop (one slope evaluation in the program, a small
     program); accelerator shape: the four stages in line, so that XLA can fuse across them."""
     h = C.DT
-    cs, ws = jnp.asarray(_RK4_C), jnp.asarray(_RK4_W)
+    cs, ws = jnp.asarray(_RK4_C, X4.dtype), jnp.asarray(_RK4_W, X4.dtype)
 
     def stage(i, c):
         kx, ky, ax, ay, sx, sy, svx, svy = c

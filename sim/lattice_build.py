@@ -111,6 +111,9 @@ class Lattice:
     piece_slots: tuple | None = struct.field(pytree_node=False, default=None)
     piece_cells: tuple | None = struct.field(pytree_node=False, default=None)
     window: Static | None = struct.field(pytree_node=False, default=None)
+    # the engine's length unit: this many per metre (1.0: metres, float64; 10.0: voxels,
+    # float32, `sim.precision`)
+    scale: float = struct.field(pytree_node=False, default=1.0)
 
 
 def _fail(msg):
