@@ -3,6 +3,7 @@
     python benchmarks/sim_throughput.py                 # defaults: ~10 min on 2 CPU cores
     python benchmarks/sim_throughput.py --quick         # smoke test, about a minute
     python benchmarks/sim_throughput.py --device gpu --batch-sizes 1,16,64,256,1024,4096
+    python benchmarks/sim_throughput.py --precision float64,float32   # both, interleaved
 
 Same bodies, same actions, same tasks on both sides:
 
@@ -21,6 +22,9 @@ Same bodies, same actions, same tasks on both sides:
   call takes longer than ``--max-warmup-s`` the warm-up is skipped and the first call of the
   already compiled executable is timed (marked ``timed_call: "first"`` in the JSON).
 * exact mode (``mode="exact"``, ``sim.EXACT_COMPILER_OPTIONS``) at batch 1 is reported too.
+* ``--precision``: fast mode's precisions to measure (``sim.build(..., precision=...)``); with
+  several, each batch size runs them one after the other (interleaved), float32 results under
+  ``jaxvox_fast_float32`` with their speed-up over float64 at the same batch.
 
 Output: a table on stdout, ``benchmarks/results/sim_throughput-<backend>-<date>.json`` (device,
 JAX version, backend, CPU model, load average, every number) and a log-log PNG next to it.
@@ -149,7 +153,8 @@ def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None, chu
         a = tab[idx][:, rows, :A]                      # (B, S, A)
         if A > tab.shape[2]:
             a = np.concatenate([a, np.ones(a.shape[:2] + (A - tab.shape[2],))], axis=2)
-        return jnp.asarray(np.ascontiguousarray(a.transpose(1, 0, 2)))
+        return jnp.asarray(np.ascontiguousarray(a.transpose(1, 0, 2)),   # the model's float
+                           models_all.pos0.dtype)
 
     f = _make_runner(mode, sim.compiler_options(mode, models_all), mesh, chunk)
     sharded = mesh is not None and mesh.devices.size > 1
@@ -184,6 +189,11 @@ def bench_jaxvox(models_all, tab, B, n_steps, mode, max_warmup_s, mesh=None, chu
             "unstable_resets": resets, "overflow": int(np.sum(np.asarray(state.overflow)))}
 
 
+def _key(precision):
+    """The results' key of fast mode at `precision` (float64 keeps the historical name)."""
+    return "jaxvox_fast" if precision == "float64" else f"jaxvox_fast_{precision}"
+
+
 def steps_for(B, max_steps, work):
     return int(max(1, min(max_steps, work // B)))
 
@@ -209,14 +219,23 @@ def print_table(results, batches):
         e1 = r["evogym_1proc"]["steps_per_s"]
         en = r["evogym_all_cores"]["steps_per_s"]
         ex = r["jaxvox_exact_b1"]["steps_per_s"] if r.get("jaxvox_exact_b1") else float("nan")
-        fast = {x["batch"]: x["steps_per_s"] for x in r["jaxvox_fast"]}
+        fast = {x["batch"]: x["steps_per_s"] for x in r.get("jaxvox_fast", [])}
         lines.append(f"{task:<22}{e1:>11.1f}{en:>11.1f}{ex:>11.1f}"
                      + "".join(f"{fast.get(b, float('nan')):>11.1f}" for b in batches))
         lines.append(f"{'  ratio vs evogym ' + str(results['n_cores']) + 'p':<22}{'':>11}{'':>11}"
                      f"{ex / en:>11.3f}"
                      + "".join(f"{fast.get(b, float('nan')) / en:>11.3f}" for b in batches))
+        if r.get("jaxvox_fast_float32"):
+            f32 = {x["batch"]: x for x in r["jaxvox_fast_float32"]}
+            nan = {"steps_per_s": float("nan"), "speedup_vs_float64": float("nan")}
+            lines.append(f"{'  float32':<22}{'':>11}{'':>11}{'':>11}" + "".join(
+                f"{f32.get(b, nan)['steps_per_s']:>11.1f}" for b in batches))
+            lines.append(f"{'  float32 / float64':<22}{'':>11}{'':>11}{'':>11}" + "".join(
+                f"{f32.get(b, nan).get('speedup_vs_float64', float('nan')):>11.3f}"
+                for b in batches))
     comp = ["compile s (excluded): " + ", ".join(
-        f"{t}: " + " ".join(f"B{x['batch']}={x['compile_s']:.1f}" for x in r["jaxvox_fast"])
+        f"{t}: " + " ".join(f"B{x['batch']}={x['compile_s']:.1f}" for x in r.get("jaxvox_fast", [])
+                            + r.get("jaxvox_fast_float32", []))
         + (f" exact={r['jaxvox_exact_b1']['compile_s']:.1f}" if r.get("jaxvox_exact_b1") else "")
         for t, r in results["tasks"].items())]
     return "\n".join(lines + comp)
@@ -231,9 +250,11 @@ def plot(results, path):
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         r = results["tasks"][task]
-        bs = [x["batch"] for x in r["jaxvox_fast"]]
-        sp = [x["steps_per_s"] for x in r["jaxvox_fast"]]
-        ax.plot(bs, sp, "o-", label="jaxvox fast")
+        for key, label in (("jaxvox_fast", "jaxvox fast"),
+                           ("jaxvox_fast_float32", "jaxvox fast float32")):
+            if r.get(key):
+                ax.plot([x["batch"] for x in r[key]], [x["steps_per_s"] for x in r[key]], "o-",
+                        label=label)
         if r.get("jaxvox_exact_b1"):
             ax.plot([1], [r["jaxvox_exact_b1"]["steps_per_s"]], "s", label="jaxvox exact")
         ax.axhline(r["evogym_1proc"]["steps_per_s"], color="gray", ls="--", label="evogym 1 proc")
@@ -286,6 +307,8 @@ def main(argv=None):
     p.add_argument("--procs", type=int, default=None, help="evogym 'all cores' procs (os.cpu_count())")
     p.add_argument("--max-warmup-s", type=float, default=4.0,
                    help="skip the warm-up call when one call is slower than this")
+    p.add_argument("--precision", default="float64",
+                   help="comma list of fast mode's precisions (float64, float32), interleaved")
     p.add_argument("--note", default="", help="free text stored in the JSON")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
     a = p.parse_args(argv)
@@ -302,6 +325,9 @@ def main(argv=None):
     n_bodies = a.n_bodies or (32 if q else 256)
     ev_s = a.evogym_seconds or (1.0 if q else 3.0)
     n_cores = a.procs or os.cpu_count()
+    precisions = a.precision.split(",")
+    if any(x not in ("float64", "float32") for x in precisions) or not precisions:
+        p.error(f"--precision: a comma list of float64 and float32, got {a.precision!r}")
     unknown = [t for t in tasks if t not in ROBOT_POS]
     if unknown:
         p.error(f"no robot start cell known for {unknown}; known: {sorted(ROBOT_POS)}")
@@ -342,7 +368,8 @@ def main(argv=None):
                    "work_per_call": work, "exact_steps": exact_steps, "n_bodies": n_bodies,
                    "action_seed": a.seed, "action_table_len": ACTION_LEN,
                    "evogym_seconds": ev_s, "envs_per_proc": a.envs_per_proc,
-                   "max_warmup_s": a.max_warmup_s, "devices": a.devices, "chunk": a.chunk, "robot_pos": {t: ROBOT_POS[t] for t in tasks}},
+                   "max_warmup_s": a.max_warmup_s, "devices": a.devices, "chunk": a.chunk,
+                   "precisions": precisions, "robot_pos": {t: ROBOT_POS[t] for t in tasks}},
         "definitions": {
             "env_step": "30 substeps",
             "evogym": "task-level gym.make(task, body=...).step, reset on terminated/truncated, "
@@ -371,20 +398,32 @@ def main(argv=None):
                   f"{n_cores}p {r['evogym_all_cores']['steps_per_s']:.1f} steps/s",
                   file=sys.stderr, flush=True)
             t0 = time.perf_counter()
-            models = [sim.build(task, b, ROBOT_POS[task]) for b in bodies]
-            models_all = jax.tree.map(lambda *x: jnp.stack(x), *models)
+            stacked = {}
+            for prec in precisions + ([] if "float64" in precisions or a.no_exact
+                                      else ["float64"]):
+                models = [sim.build(task, b, ROBOT_POS[task], precision=prec) for b in bodies]
+                stacked[prec] = jax.tree.map(lambda *x: jnp.stack(x), *models)
+                del models
+            models_all = stacked.get("float64")
             r["build_s"] = time.perf_counter() - t0
-            del models
-            r["jaxvox_fast"] = []
+            for prec in precisions:
+                r[_key(prec)] = []
             for B in batches:
                 m = mesh if mesh is not None and B % a.devices == 0 else None
-                x = bench_jaxvox(models_all, tab, B, steps_for(B, max_steps, work), "fast",
-                                 a.max_warmup_s, m, chunk)
-                x["devices"] = 1 if m is None else a.devices
-                r["jaxvox_fast"].append(x)
-                print(f"  fast B={B:<5} {x['steps_per_s']:9.1f} steps/s  ({x['devices']} dev, compile "
-                      f"{x['compile_s']:.1f}s, {x['steps_per_call']} steps, {x['timed_call']} "
-                      f"call {x['timed_s']:.2f}s)", file=sys.stderr, flush=True)
+                for prec in precisions:                          # interleaved per batch
+                    x = bench_jaxvox(stacked[prec], tab, B, steps_for(B, max_steps, work),
+                                     "fast", a.max_warmup_s, m, chunk)
+                    x["devices"] = 1 if m is None else a.devices
+                    x["precision"] = prec
+                    r[_key(prec)].append(x)
+                    print(f"  fast {prec} B={B:<5} {x['steps_per_s']:9.1f} steps/s  "
+                          f"({x['devices']} dev, compile {x['compile_s']:.1f}s, "
+                          f"{x['steps_per_call']} steps, {x['timed_call']} call "
+                          f"{x['timed_s']:.2f}s)", file=sys.stderr, flush=True)
+            if "float32" in precisions and "float64" in precisions:
+                base = {x["batch"]: x["steps_per_s"] for x in r["jaxvox_fast"]}
+                for x in r["jaxvox_fast_float32"]:
+                    x["speedup_vs_float64"] = x["steps_per_s"] / base[x["batch"]]
             if not a.no_exact:
                 x = bench_jaxvox(models_all, tab, 1, exact_steps, "exact", a.max_warmup_s)
                 r["jaxvox_exact_b1"] = x
@@ -393,10 +432,11 @@ def main(argv=None):
             else:
                 r["jaxvox_exact_b1"] = None
             en = r["evogym_all_cores"]["steps_per_s"]
-            for x in r["jaxvox_fast"]:
-                x["ratio_vs_evogym_all_cores"] = x["steps_per_s"] / en
+            for prec in precisions:
+                for x in r[_key(prec)]:
+                    x["ratio_vs_evogym_all_cores"] = x["steps_per_s"] / en
             results["tasks"][task] = r
-            del models_all
+            del models_all, stacked
     results["load_average_end"] = os.getloadavg()
     busy = max(results["load_average_start"][0], results["load_average_end"][0])
     results["cpu_contention"] = (

@@ -57,12 +57,15 @@ def _host(x):
     return np.asarray(x) if hasattr(x, "dtype") else x
 
 
-def _narrow(a, length: bool = False):
-    """numpy leaf -> the float32 model's device array: lengths in voxels, float64 -> float32,
-    int64 -> int32 (every index of a world fits), bool unchanged."""
+def _narrow(a, length: bool = False, dtype=np.float32):
+    """numpy leaf -> the voxel model's device array: lengths in voxels, float64 -> `dtype`,
+    int64 -> int32 (every index of a world fits; float64 voxel models keep int64), bool
+    unchanged."""
     a = np.asarray(a)
     if a.dtype == np.float64:
-        return jnp.asarray((a * VOXELS_PER_METRE if length else a).astype(np.float32))
+        return jnp.asarray((a * VOXELS_PER_METRE if length else a).astype(dtype))
+    if a.dtype == np.int64 and dtype == np.float64:
+        return jnp.asarray(a)
     if a.dtype == np.int64:
         if a.size and (a.max() > np.iinfo(np.int32).max or a.min() < np.iinfo(np.int32).min):
             raise PrecisionError("an index table does not fit int32")
@@ -70,15 +73,16 @@ def _narrow(a, length: bool = False):
     return jnp.asarray(a)
 
 
-def _static32(st: Static | None, lengths=()) -> Static | None:
-    """A `Static` table with float64 -> float32 (lengths `lengths` in voxels), int64 -> int32."""
+def _static32(st: Static | None, lengths=(), dtype=np.float32) -> Static | None:
+    """A `Static` table with float64 -> `dtype` (lengths `lengths` in voxels), int64 -> int32
+    (kept with float64)."""
     if st is None:
         return None
     out = {}
     for k, v in st.arrays.items():
         if v.dtype == np.float64:
-            v = (v * VOXELS_PER_METRE if k in lengths else v).astype(np.float32)
-        elif v.dtype == np.int64:
+            v = (v * VOXELS_PER_METRE if k in lengths else v).astype(dtype)
+        elif v.dtype == np.int64 and dtype != np.float64:
             v = v.astype(np.int32)
         out[k] = v
     return Static(**out)
@@ -92,35 +96,49 @@ LATTICE_LENGTHS = ("rest", "gs_rest")
 def to_float32(model64):
     """The float32 form of a float64 Model (built under x64): lengths in voxels, every float
     float32 and every integer int32, the lattice's `scale` set. Works with x64 off."""
+    return _to_voxels(model64, np.float32)
+
+
+def to_voxels64(model64):
+    """The float64 Model in voxel units: float32's formulas at float64's precision. Against
+    the model in metres it changes only roundings, by float64 ulps: how much a quantity moves
+    under that change is the problem's own sensitivity to last bits, the yardstick float32's
+    errors are read against (docs/engine.md, "float32"). Needs x64."""
+    return _to_voxels(model64, np.float64)
+
+
+def _to_voxels(model64, dtype):
     if model64.lattice is None:
         raise PrecisionError("float32 runs on fast mode's lattice engine only, and this "
                              "world's objects are off the lattice (sim.on_lattice); use "
                              "precision='float64'")
     h = jax.tree.map(_host, model64)
     lat = h.lattice
-    lat32 = lat.replace(**{f: _narrow(getattr(lat, f), f in LATTICE_LENGTHS)
+    nar = lambda a, length=False: _narrow(a, length, dtype)
+    lat32 = lat.replace(**{f: nar(getattr(lat, f), f in LATTICE_LENGTHS)
                            for f in lat.__dataclass_fields__
                            if lat.__dataclass_fields__[f].metadata.get("pytree_node", True)},
-                        terrain=_static32(lat.terrain, ("xs", "ys")),
-                        window=_static32(lat.window), scale=VOXELS_PER_METRE)
-    windows = tuple(w.replace(field_cells=_narrow(w.field_cells),
-                              field_minx=_narrow(w.field_minx, True)) for w in h.windows)
-    blocks = tuple(b.replace(main=_narrow(b.main), ref=_narrow(b.ref), weight=_narrow(b.weight))
+                        terrain=_static32(lat.terrain, ("xs", "ys"), dtype),
+                        window=_static32(lat.window, (), dtype), scale=VOXELS_PER_METRE)
+    windows = tuple(w.replace(field_cells=nar(w.field_cells),
+                              field_minx=nar(w.field_minx, True)) for w in h.windows)
+    blocks = tuple(b.replace(main=nar(b.main), ref=nar(b.ref), weight=nar(b.weight))
                    for b in h.fast_blocks)
     skip = {"lattice", "windows", "fast_blocks"}
-    fields = {f: _narrow(getattr(h, f), f in MODEL_LENGTHS)
+    fields = {f: nar(getattr(h, f), f in MODEL_LENGTHS)
               for f, spec in h.__dataclass_fields__.items()
               if f not in skip and spec.metadata.get("pytree_node", True)}
     return h.replace(lattice=lat32, windows=windows, fast_blocks=blocks, **fields)
 
 
-def state_to_float32(state64):
-    """A float64 `State` (metres) as the float32 model's state (voxels): for comparing one
-    substep of both precisions from the same state."""
+def state_to_float32(state64, dtype=np.float32):
+    """A float64 `State` (metres) as the float32 model's state (voxels; `dtype` float64 for
+    `to_voxels64`'s model): for comparing one substep of the precisions from one state."""
     s = VOXELS_PER_METRE
-    f = lambda a: jnp.asarray((np.asarray(a) * s).astype(np.float32))
+    f = lambda a: jnp.asarray((np.asarray(a) * s).astype(dtype))
     return state64.replace(pos=f(state64.pos), vel=f(state64.vel), pos_last=f(state64.pos_last),
                            vel_true=f(state64.vel_true), snap_pos=f(state64.snap_pos),
                            snap_vel=f(state64.snap_vel),
-                           time=jnp.asarray(np.asarray(state64.time).astype(np.int32)),
+                           time=jnp.asarray(np.asarray(state64.time).astype(
+                               np.int32 if dtype == np.float32 else np.asarray(state64.time).dtype)),
                            overflow=jnp.asarray(np.asarray(state64.overflow)))

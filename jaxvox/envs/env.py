@@ -27,6 +27,7 @@ from flax import struct
 
 import sim
 import sim.shard
+from sim import precision as P
 from jaxvox.envs import tasks as T
 from jaxvox.envs.tasks.base import Ctx
 from jaxvox.envs.tasks.common import VOXEL, Consts
@@ -53,10 +54,18 @@ class EnvState:
 class Env:
     task: T.Task
     mode: str = "fast"
+    precision: str = "float64"     # fast mode's precision (sim.precision; exact: float64 only)
 
     def __post_init__(self):
         if self.mode not in sim.MODES:
             raise ValueError(f"mode must be one of {sim.MODES}, got {self.mode!r}")
+        P.check(self.precision)
+        if self.precision == "float32" and self.mode == "exact":
+            raise P.PrecisionError("exact mode computes in float64: use mode='fast' with "
+                                   "precision='float32'")
+        if self.precision == "float32" and not sim.on_lattice(self.task.world):
+            raise P.PrecisionError(f"{self.task.name}: float32 runs on the lattice engine "
+                                   f"only, and this world is off it (sim.on_lattice)")
 
     # --- static facts ---------------------------------------------------------------------
     @property
@@ -93,16 +102,19 @@ class Env:
         `episode`: other randomised episode data to replay instead of drawing it at reset
         (Catcher-v0: `offset=(dx, dy)`, evogym's package and peg offset).
         """
-        model = sim.build(self.task.world, body, self.task.robot_pos, connections, C.ROBOT_SIZE)
+        model = sim.build(self.task.world, body, self.task.robot_pos, connections, C.ROBOT_SIZE,
+                          precision=self.precision)
         R = model.robot_point_capacity
         assert R == self.robot_point_capacity and model.action_capacity == self.action_size
         n = int(model.n_robot_points)
         N = model.pos0.shape[0]
+        f, i = (jnp.float32, jnp.int32) if self.precision == "float32" else (None, jnp.int64)
         consts = Consts(
-            tenth=jnp.full((N, 2), VOXEL),
-            n_robot=jnp.full((2,), float(n)),
-            n_objects=jnp.asarray([[float(c)] * 2 for _, _, c in model.objects]).reshape(-1, 2),
-            zero=jnp.zeros((), jnp.int64))
+            tenth=jnp.full((N, 2), VOXEL * P.length_scale(model), f),   # 1.0 in voxels
+            n_robot=jnp.full((2,), float(n), f),
+            n_objects=jnp.asarray([[float(c)] * 2 for _, _, c in model.objects],
+                                  f).reshape(-1, 2),
+            zero=jnp.zeros((), i))
         return EnvParams(
             model=model, consts=consts,
             obs_mask=jnp.asarray(self.task.obs_mask(R, n)),
@@ -119,11 +131,12 @@ class Env:
 
     def pad_action(self, action, params: EnvParams) -> np.ndarray:
         """(n_actuators,) evogym action -> (action_size,) padded with 1.0 (ignored)."""
-        a = np.asarray(action, dtype=np.float64)
+        dt = np.float32 if self.precision == "float32" else np.float64
+        a = np.asarray(action, dtype=dt)
         n = int(np.asarray(params.action_mask).sum())
         if a.shape[-1] != n:
             raise ValueError(f"this body has {n} actuators, got an action of shape {a.shape}")
-        out = np.ones(a.shape[:-1] + (self.action_size,))
+        out = np.ones(a.shape[:-1] + (self.action_size,), dt)
         out[..., :n] = a
         return out
 
@@ -133,7 +146,8 @@ class Env:
         # physics differs between fast and exact (the orientation at rest, for one, jumps by
         # ~1e-4 when a rounding pushes a cosine past 1)
         return Ctx(model=self.model(params, tstate), consts=params.consts, task=params.task,
-                   zero=params.consts.zero, exact=self.mode == "exact")
+                   zero=params.consts.zero, exact=self.mode == "exact",
+                   unit=P.VOXELS_PER_METRE if self.precision == "float32" else 1.0)
 
     def model(self, params: EnvParams, tstate=None) -> sim.Model:
         """The simulator model of an episode (objects some tasks place at reset, e.g. Catcher-v0)."""
@@ -169,9 +183,10 @@ class Env:
         return obs, EnvState(sim=st, task=ts), reward, terminated, jnp.zeros((), bool), info
 
 
-def make(name: str, mode: str = "fast") -> Env:
-    """The functional env of a paper task (`jaxvox.tasks.TASK_NAMES`), without time limit."""
-    return Env(T.get(name), mode)
+def make(name: str, mode: str = "fast", precision: str = "float64") -> Env:
+    """The functional env of a paper task (`jaxvox.tasks.TASK_NAMES`), without time limit.
+    `precision="float32"`: fast mode in float32 (sim.precision; runs without x64)."""
+    return Env(T.get(name), mode, precision)
 
 
 def stack_params(params_list) -> EnvParams:

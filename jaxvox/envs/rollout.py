@@ -25,8 +25,8 @@ from jaxvox.envs.env import Env, EnvParams, make, stack_params
 
 @dataclasses.dataclass(frozen=True)
 class Rollout:
-    observations: np.ndarray   # (T'+1, obs_dim) float64, evogym's observation vectors
-    rewards: np.ndarray        # (T',) float64
+    observations: np.ndarray   # (T'+1, obs_dim) evogym's observation vectors (env's float)
+    rewards: np.ndarray        # (T',) (env's float)
     terminated: np.ndarray     # (T',) bool; only the last entry can be True
     unstable: np.ndarray       # (T',) bool evogym's instability flag per step
     goals: np.ndarray | None   # BidirectionalWalker-v0: the episode's goal x's, else None
@@ -70,22 +70,22 @@ def _finish(env: Env, params: EnvParams, out) -> Rollout:
 
 def _inputs(env: Env, body, actions, goals, connections, episode=None):
     params = env.params(body, connections, goals, **(episode or {}))
-    acts = np.asarray(actions, dtype=np.float64)
+    acts = np.asarray(actions, dtype=np.float64)      # pad_action gives the env's precision
     if acts.ndim != 2 or not np.all(np.isfinite(acts)):
         raise ValueError(f"actions must be a finite (T, n_actuators) array, got {acts.shape}")
     return params, env.pad_action(acts, params)
 
 
 def rollout(task: str, body, actions, mode: str = "fast", goals=None, key=None,
-            connections=None, episode=None) -> Rollout:
+            connections=None, episode=None, precision: str = "float64") -> Rollout:
     """One episode of `task` for `body` under `actions` (T, n_actuators), evogym order.
 
     `goals` (BidirectionalWalker-v0): replay these goal x's, else they are drawn from `key`
     (default PRNGKey(0)). `episode`: other episode data to replay (`Env.params` keywords, e.g.
     Catcher-v0's `{"offset": (dx, dy)}`). Exact mode is bit-identical to evogym on an x86-64
-    CPU (slow).
+    CPU (slow). `precision="float32"`: fast mode in float32 (sim.precision).
     """
-    env = make(task, mode)
+    env = make(task, mode, precision)
     params, acts = _inputs(env, body, actions, goals, connections, episode)
     key = jax.random.PRNGKey(0) if key is None else key
     out = jax.device_get(_compiled(env, False)(params, key, jnp.asarray(acts)))
@@ -93,13 +93,13 @@ def rollout(task: str, body, actions, mode: str = "fast", goals=None, key=None,
 
 
 def rollouts(task: str, bodies, actions, mode: str = "fast", goals=None, keys=None,
-             connections=None, episodes=None) -> list[Rollout]:
+             connections=None, episodes=None, precision: str = "float64") -> list[Rollout]:
     """`rollout` for several bodies of one task at once (one vmapped, jitted program).
 
     `actions`: one (T, n_actuators_i) array per body, the same T for all. `goals`, `keys`,
     `connections` and `episodes`: None or one entry per body.
     """
-    env = make(task, mode)
+    env = make(task, mode, precision)
     B = len(bodies)
     goals = [None] * B if goals is None else list(goals)
     connections = [None] * B if connections is None else list(connections)

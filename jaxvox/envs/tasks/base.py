@@ -36,6 +36,8 @@ class Ctx:
     task: Any                  # the task's own params pytree (None for most tasks)
     zero: Any = None           # () int64 runtime zero for `common.mul` (None: plain products)
     exact: bool = struct.field(pytree_node=False, default=False)   # glibc's acos (exact mode)
+    unit: float = struct.field(pytree_node=False, default=1.0)     # length units per metre of
+    #                              the model (sim.precision.length_scale: 10 for float32's voxels)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +123,8 @@ class Task:
     def ort_obs(self, ctx: Ctx, pos: jax.Array) -> jax.Array:
         return cm.orientation(self.robot(ctx, pos), self.robot(ctx, ctx.model.pos0),
                               ctx.consts.n_robot, ctx.model.n_robot_points, ctx.zero,
-                              acos=cm.glibc_acos if ctx.exact else jnp.arccos)[None]
+                              acos=cm.glibc_acos if ctx.exact else jnp.arccos,
+                              tiny=cm.ORIENT_TINY * ctx.unit ** 2)[None]
 
     # --- other objects (packages, beams, terrain) ------------------------------------------------
     def object_vox(self, ctx: Ctx, x: jax.Array, name: str) -> jax.Array:
@@ -138,7 +141,8 @@ class Task:
         """`get_ort_obs(name)` of a non-robot object, (1,)."""
         k, s, c = self.object_slice(ctx, name)
         return cm.orientation(pos[s:s + c], ctx.model.pos0[s:s + c], ctx.consts.n_objects[k],
-                              c, ctx.zero, acos=cm.glibc_acos if ctx.exact else jnp.arccos)[None]
+                              c, ctx.zero, acos=cm.glibc_acos if ctx.exact else jnp.arccos,
+                              tiny=cm.ORIENT_TINY * ctx.unit ** 2)[None]
 
     def terrain_vox(self, ctx: Ctx, pos: jax.Array, names) -> jax.Array:
         """The points of the objects `names`, voxel units, concatenated in list order."""

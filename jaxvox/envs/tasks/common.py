@@ -32,12 +32,14 @@ from sim.exactmath import opaque
 
 PI_TRUNC = 3.1415926          # evogym's C++ `double pi = 3.1415926`
 VOXEL = 0.1                   # BenchmarkBase.VOXEL_SIZE
+ORIENT_TINY = 0.0000001       # `object_orientation_at_time`'s degenerate-length test (metres^2)
 
 
 @struct.dataclass
 class Consts:
     """Runtime copies of the constants that appear as divisors (a body-independent pytree)."""
-    tenth: jax.Array           # (N, 2) float64 of 0.1: evogym's `/ VOXEL_SIZE`
+    tenth: jax.Array           # (N, 2) of 0.1: evogym's `/ VOXEL_SIZE` (float32 models, already
+    #                            in voxels: 1.0, so `to_voxels` keeps them and `round_trip` gives metres)
     n_robot: jax.Array         # (2,) float64 number of real robot points (the mean's divisor)
     n_objects: jax.Array       # (K, 2) float64 point count of each non-robot object
     zero: jax.Array            # () int64 0, the FMA-contraction barrier of `mul` (see `opaque`)
@@ -149,10 +151,11 @@ def glibc_acos(c: jax.Array) -> jax.Array:
 
 
 def orientation(p_now: jax.Array, p_init: jax.Array, count, n, zero=None,
-                acos=jnp.arccos) -> jax.Array:
+                acos=jnp.arccos, tiny: float = ORIENT_TINY) -> jax.Array:
     """C++ `object_orientation_at_time` (docs/physics.md §5) of the first n points of (R, 2) arrays;
     `count` is (2,) float n (a runtime divisor). `acos`: XLA's (default, ~1 ulp from glibc) or
-    `glibc_acos` (bit-identical to evogym)."""
+    `glibc_acos` (bit-identical to evogym). `tiny`: the degenerate-length threshold in the
+    positions' unit squared (evogym's 1e-7 m^2; x100 for voxels)."""
     cn = eigen_rowwise_sum(p_now, n) / count
     co = eigen_rowwise_sum(p_init, n) / count
     dn = p_now - cn[None, :]
@@ -164,7 +167,7 @@ def orientation(p_now: jax.Array, p_init: jax.Array, count, n, zero=None,
     un = jnp.stack([dn[:, 0] / mn, dn[:, 1] / mn], axis=-1)
     uo = jnp.stack([do[:, 0] / mo, do[:, 1] / mo], axis=-1)
     c = m(un[:, 0], uo[:, 0]) + m(un[:, 1], uo[:, 1])
-    c = jnp.where(mn * mo < 0.0000001, 0.99999, c)
+    c = jnp.where(mn * mo < tiny, 0.99999, c)
     c = jnp.where(c > 1.0, 0.99999, c)
     c = jnp.where(c < -1.0, -0.99999, c)
     real = jnp.arange(p_now.shape[0]) < n
