@@ -50,7 +50,9 @@ MIN_CHILD_GENERATIONS = 3      # fewer generations after generation 0: selection
 SOLVED_BY_BASELINE = ("BridgeWalker-v0",)
 SETTING_FIELDS = ("task", "population", "budget", "ppo_updates", "ppo_envs", "ppo_steps",
                   "eval_interval", "episode_steps", "mode", "elite_rate_low",
-                  "elite_rate_high", "mutation_rate")
+                  "elite_rate_high", "mutation_rate", "precision")
+#: a setting's value in run folders written before the field existed
+SETTING_DEFAULTS = {"precision": "float64"}
 
 
 def arm_name(cfg: dict) -> str:
@@ -121,7 +123,7 @@ def read_curve(path: Path) -> list[tuple[int, float]]:
 
 
 def setting_key(cfg: dict) -> tuple:
-    return tuple(cfg.get(k) for k in SETTING_FIELDS)
+    return tuple(cfg.get(k, SETTING_DEFAULTS.get(k)) for k in SETTING_FIELDS)
 
 
 def _stats(v) -> dict:
@@ -262,7 +264,8 @@ def analyse_setting(runs: list[Run]) -> dict:
     for r in runs:
         arms.setdefault(r.arm, []).append(r)
     order = sorted(arms, key=lambda a: (a != "lamarck-cx", a != "lamarck", a != "baseline", a))
-    res = {"setting": {k: cfg0.get(k) for k in SETTING_FIELDS}, "arms": {}}
+    res = {"setting": {k: cfg0.get(k, SETTING_DEFAULTS.get(k)) for k in SETTING_FIELDS},
+           "arms": {}}
     for a in order:
         rs = sorted(arms[a], key=lambda r: r.cfg["seed"])
         seeds = [r.cfg["seed"] for r in rs]

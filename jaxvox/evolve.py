@@ -96,6 +96,9 @@ def parser() -> argparse.ArgumentParser:
       help="children also inherit the observation normaliser statistics")
     a("--mode", default=d.mode, choices=("fast", "exact"),
       help="simulator mode: exact is bit-identical to evogym and slower")
+    a("--precision", default=d.precision, choices=("float64", "float32"),
+      help="fast mode's precision: float64 (evogym's) or float32 (faster, what TPUs and most "
+           "GPUs run; docs/engine.md, 'float32')")
     a("--preset", choices=("demo", "paper"), default="demo",
       help="defaults for budget, PPO updates and evaluation interval")
     a("--seed", type=int, default=d.seed, help="seed of the whole run (reproducible on CPU)")
@@ -128,14 +131,26 @@ def config_from_args(ns) -> EvolveConfig:
         ppo_envs=ns.ppo_envs, ppo_steps=ns.ppo_steps,
         eval_interval=ns.eval_interval if ns.eval_interval is not None else (50 if paper
                                                                             else d.eval_interval),
-        episode_steps=ns.episode_steps, mode=ns.mode, share_hv=not ns.no_share_hv,
+        episode_steps=ns.episode_steps, mode=ns.mode, precision=ns.precision, share_hv=not ns.no_share_hv,
         inherit_obs_stats=ns.inherit_obs_stats,
         seed=ns.seed)
 
 
+def _precision_of(ns) -> str:
+    """The run's precision: the saved config's on --resume (float64 for runs older than the
+    field), else the flag's."""
+    if ns.resume is None:
+        return ns.precision
+    try:
+        return rf.read_json(Path(ns.resume) / rf.CONFIG).get("precision", "float64")
+    except (OSError, ValueError, AttributeError, RunFolderError):
+        return "float64"                           # the resume below names the problem
+
+
 def main(argv=None) -> int:
-    sim.enable_x64()
     ns = parser().parse_args(argv)
+    if _precision_of(ns) == "float64":
+        sim.enable_x64()               # evogym's float64; a float32 run leaves x64 off
     if hasattr(sys.stdout, "reconfigure"):
         sys.stdout.reconfigure(line_buffering=True)   # log lines reach a pipe as they happen
     try:

@@ -101,6 +101,7 @@ class Protocol:
     episode_steps: int | None = None
     elite_rate_low: float = 0.0
     for_results: bool = True   # False: a plumbing test, not a test of any claim
+    precision: str = "float64" # the simulator's (float32: fast mode, docs/engine.md "float32")
 
     def budget_of(self, task: str) -> int:
         return dict(self.budgets).get(task, self.budget)
@@ -164,7 +165,7 @@ PROTOCOLS = {
 
 
 def customise(p: Protocol, tasks=None, seeds=None, population=None, budget=None,
-              ppo_updates=None, eval_interval=None) -> Protocol:
+              ppo_updates=None, eval_interval=None, precision=None) -> Protocol:
     """`p` with a sub-grid (tasks, seeds) or changed sizes; sizes change the name."""
     changes, named = {}, []
     if tasks:
@@ -172,7 +173,7 @@ def customise(p: Protocol, tasks=None, seeds=None, population=None, budget=None,
     if seeds:
         changes["seeds"] = tuple(int(s) for s in seeds)
     for field, v in (("population", population), ("ppo_updates", ppo_updates),
-                     ("eval_interval", eval_interval)):
+                     ("eval_interval", eval_interval), ("precision", precision)):
         if v is not None and v != getattr(p, field):
             changes[field] = v
             named.append(f"{field}={v}")
@@ -218,6 +219,8 @@ def evolve_args(p: Protocol, task: str, arm: str, seed: int) -> list[str]:
          "--elite-rate-low", repr(p.elite_rate_low), "--seed", str(seed)]
     if p.episode_steps is not None:
         a += ["--episode-steps", str(p.episode_steps)]
+    if p.precision != "float64":
+        a += ["--precision", p.precision]
     return a
 
 
@@ -700,6 +703,8 @@ def parser() -> argparse.ArgumentParser:
     a("--budget", type=int, default=None, help="robots per run, every task (changes it)")
     a("--ppo-updates", type=int, default=None, help="change the PPO updates per robot")
     a("--eval-interval", type=int, default=None, help="change the evaluation interval")
+    a("--precision", choices=("float64", "float32"), default=None,
+      help="change the simulator's precision (float32: fast mode, faster; changes the name)")
     a("--no-share-gen0", action="store_true",
       help="every run trains its own generation 0 (default: the arms share it)")
     a("--one-by-one", dest="lockstep", action="store_false", default=None,
@@ -720,7 +725,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    sim.enable_x64()
     argv = list(sys.argv[1:] if argv is None else argv)
     ns = parser().parse_args(argv)
     try:
@@ -731,7 +735,7 @@ def main(argv=None) -> int:
             arms = list(m["arms"])
         else:
             p = customise(PROTOCOLS[ns.protocol], ns.tasks, ns.seeds, ns.population,
-                          ns.budget, ns.ppo_updates, ns.eval_interval)
+                          ns.budget, ns.ppo_updates, ns.eval_interval, ns.precision)
             arms = ns.arms or list(ARMS)
             bad = [t for t in p.tasks if t not in TASK_NAMES]
             if bad:
@@ -744,12 +748,15 @@ def main(argv=None) -> int:
                 config_of(s)                     # evolve refuses bad settings here
             if (exp / MANIFEST).exists():
                 old = read_manifest(exp)
-                if old["protocol"] != m["protocol"] or old["arms"] != m["arms"] or \
+                if Protocol.from_json(old["protocol"]).to_json() != m["protocol"] or \
+                        old["arms"] != m["arms"] or \
                         old["share_gen0"] != m["share_gen0"]:
                     print(f"error: {exp} holds another experiment; continue it with --resume "
                           f"{exp} or choose another --out", file=sys.stderr)
                     return 2
                 m = old
+        if p.precision == "float64":
+            sim.enable_x64()           # evogym's float64; a float32 grid leaves x64 off
         if ns.resume is not None and ns.lockstep is not None:
             m["lockstep"] = ns.lockstep
         print(describe(p, arms, m["share_gen0"]))

@@ -467,3 +467,28 @@ def test_the_heartbeat_beats(tmp_path):
     assert last["pid"] == os.getpid() and last["start"] == first["start"]
     assert last["alive"] - first["alive"] >= 0.2
     assert not heart._thread.is_alive()
+
+
+def test_precision_reaches_every_run():
+    """--precision float32 renames the protocol, reaches each run's evolve arguments and its
+    config (PPO's too); float64 protocols keep their arguments (old grids resume unchanged);
+    float32 with exact mode or a world off the lattice is refused by name."""
+    from jaxvox.codesign.config import ConfigError, EvolveConfig
+    p = ex.customise(ex.PROTOCOLS["ga-cpu"], precision="float32")
+    assert p.precision == "float32" and "precision=float32" in p.name
+    for s in ex.grid(p, list(ex.ARMS)):
+        assert s.evolve_args[-2:] == ("--precision", "float32")
+        cfg = ex.config_of(s)
+        assert cfg.precision == "float32" and cfg.ppo_config().precision == "float32"
+    assert all("--precision" not in s.evolve_args
+               for s in ex.grid(ex.PROTOCOLS["ga-cpu"], list(ex.ARMS)))
+    # a manifest written before the field existed reads as float64
+    old = ex.PROTOCOLS["ga-cpu"].to_json()
+    del old["precision"]
+    assert ex.Protocol.from_json(old) == ex.PROTOCOLS["ga-cpu"]
+    with pytest.raises(ConfigError, match="fast mode only"):
+        EvolveConfig(precision="float32", mode="exact").validate()
+    with pytest.raises(ConfigError, match="Catcher-v0 is off it"):
+        EvolveConfig(task="Catcher-v0", precision="float32").validate()
+    with pytest.raises(ConfigError, match="precision must be"):
+        EvolveConfig(precision="float16").validate()

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import sim
+
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.runfolder import RunFolderError
 from jaxvox.envs.tasks import TASK_NAMES
@@ -45,6 +47,7 @@ class EvolveConfig:
     eval_interval: int = 4
     episode_steps: int | None = None   # time limit of training/evaluation episodes; None: task's
     mode: str = "fast"
+    precision: str = "float64"         # the simulator's; "float32": fast mode (sim.precision)
     share_hv: bool = True              # H and V actuators at one cell inherit from each other
     inherit_obs_stats: bool = False    # the reference discards the normaliser statistics
     seed: int = 0
@@ -75,6 +78,15 @@ class EvolveConfig:
             raise ConfigError("ppo-envs x ppo-steps must be divisible by 4 (minibatches)")
         if self.mode not in ("fast", "exact"):
             raise ConfigError(f"mode must be 'fast' or 'exact', got {self.mode!r}")
+        if self.precision not in ("float64", "float32"):
+            raise ConfigError(f"precision must be 'float64' or 'float32', got "
+                              f"{self.precision!r}")
+        if self.precision == "float32" and self.mode == "exact":
+            raise ConfigError("precision float32 runs fast mode only (exact mode is evogym's "
+                              "float64)")
+        if self.precision == "float32" and not sim.on_lattice(self.task):
+            raise ConfigError(f"precision float32 runs on the lattice engine, and "
+                              f"{self.task} is off it (sim.on_lattice); use float64")
         try:
             S.generation_schedule(self.budget, self.population, self.elite_rate_high,
                                   self.elite_rate_low)
@@ -82,7 +94,8 @@ class EvolveConfig:
             raise ConfigError(str(e)) from None
 
     def ppo_config(self):
-        return PPOConfig(task=self.task, mode=self.mode, num_envs=self.ppo_envs,
+        return PPOConfig(task=self.task, mode=self.mode, precision=self.precision,
+                         num_envs=self.ppo_envs,
                          num_steps=self.ppo_steps, num_updates=self.ppo_updates,
                          eval_interval=self.eval_interval,
                          max_episode_steps=self.episode_steps)

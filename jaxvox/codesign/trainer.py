@@ -41,7 +41,7 @@ def bucket(n: int, population: int, parts: int = 4) -> int:
 
 def fresh_controller(cfg: EvolveConfig, body):
     """Fresh (params, obs_stats) of `body` (the network PPO would start it with, key 0)."""
-    layout = pol.body_layout(make(cfg.task, cfg.mode), body)
+    layout = pol.body_layout(make(cfg.task, cfg.mode, cfg.precision), body)
     params = pol.init_params(ppo.network(cfg.ppo_config()), jax.random.key(0), layout)
     return params, core.stats_init(int(layout.in_mask.shape[0]))
 

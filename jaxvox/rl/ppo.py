@@ -41,6 +41,7 @@ from jaxvox.envs.wrappers import AutoReset, TimeLimit
 class PPOConfig:
     task: str = "Walker-v0"
     mode: str = "fast"                     # env mode ("fast" or "exact")
+    precision: str = "float64"             # the simulator's ("float32": fast mode, sim.precision)
     max_episode_steps: int | None = None   # None: the task's (500 / 1000)
     # rollout
     num_envs: int = 4
@@ -103,7 +104,7 @@ class Bodies:
 
 def make_bodies(cfg: PPOConfig, bodies) -> Bodies:
     """Host side: padded env params and policy slot layouts of `bodies`, stacked."""
-    env = make(cfg.task, cfg.mode)
+    env = make(cfg.task, cfg.mode, cfg.precision)
     return Bodies(env=stack_params([env.params(b) for b in bodies]),
                   layout=pol.stack_layouts([pol.body_layout(env, b) for b in bodies]))
 
@@ -206,7 +207,7 @@ class Setup:
 def compiler_options(cfg: PPOConfig) -> dict | None:
     """XLA options for jitting `make_train(cfg)` or a stage (`sim.compiler_options` of the
     task): the lattice engine's worlds run faster with XLA's algebraic simplifier off."""
-    return make(cfg.task, cfg.mode).compiler_options
+    return make(cfg.task, cfg.mode, cfg.precision).compiler_options
 
 
 def setup(cfg: PPOConfig, mesh=None) -> Setup:
@@ -216,7 +217,7 @@ def setup(cfg: PPOConfig, mesh=None) -> Setup:
     count."""
     if cfg.batch_size % cfg.num_minibatches:
         raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
-    base = TimeLimit(make(cfg.task, cfg.mode), cfg.max_episode_steps)
+    base = TimeLimit(make(cfg.task, cfg.mode, cfg.precision), cfg.max_episode_steps)
     return Setup(cfg=cfg, env=AutoReset(base), eval_env=base, net=network(cfg),
                  tx=optimizer(cfg), mesh=mesh)
 

@@ -344,3 +344,44 @@ def test_host_batching_compiles_no_xla_program(walker_env, caplog):
     # under a trace the same helpers stay jnp
     traced = jax.jit(lambda ps: sim.shard.stack_rows(ps))(jax.tree.leaves(plist[0])[:1] * 2)
     np.testing.assert_array_equal(traced, np.stack(jax.tree.leaves(plist[0])[:1] * 2))
+
+
+_F32_TRAIN = r"""
+import dataclasses, json
+import jax, jax.numpy as jnp, numpy as np
+assert not jax.config.jax_enable_x64
+from jaxvox.rl import policy as pol, ppo
+from tests.rl.test_ppo import TINY, WALKER_BODY, SMALL_BODY
+cfg = dataclasses.replace(TINY, precision="float32")
+train = jax.jit(ppo.make_train(cfg), compiler_options=ppo.compiler_options(cfg))
+bodies = ppo.make_bodies(cfg, [WALKER_BODY, SMALL_BODY])
+keys = jax.random.split(jax.random.key(3), 2)
+res = train(keys, bodies)
+lay0 = jax.tree.map(lambda x: x[0], bodies.layout)
+p0 = pol.init_params(ppo.network(cfg), jax.random.split(keys[0], 3)[0], lay0)
+d = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a[0] - b))), res.final_params, p0)
+print(json.dumps({"model": str(bodies.env.model.pos0.dtype),
+                  "eval": np.asarray(res.eval_returns).tolist(),
+                  "eval_dtype": str(res.eval_returns.dtype),
+                  "fitness": np.asarray(res.fitness).tolist(), "changed": max(jax.tree.leaves(d))}))
+"""
+
+
+def test_float32_trains_without_x64():
+    """PPO on float32 envs (sim.precision) in a process without x64, as a float32 user runs
+    it: it trains (finite evaluations, a changed network, the fitness the best evaluation)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    r = subprocess.run([sys.executable, "-c", _F32_TRAIN], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["model"] == "float32" and out["eval_dtype"] == "float32"
+    ev = np.asarray(out["eval"], dtype=np.float64)
+    assert np.isfinite(ev).all()
+    np.testing.assert_array_equal(np.asarray(out["fitness"]), ev.max(axis=1))
+    assert out["changed"] > 0
