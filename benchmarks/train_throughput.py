@@ -3,6 +3,8 @@
     python benchmarks/train_throughput.py                  # throughput: one generation
     python benchmarks/train_throughput.py curve            # learning curves (long: see --help)
     python benchmarks/train_throughput.py --devices 1,2    # time 1 and 2 (forced CPU) devices
+    python benchmarks/train_throughput.py --precision float64,float32   # both, interleaved
+    python benchmarks/train_throughput.py curve --bodies 1 --precision float32 --exact-eval
 
 throughput: trains a generation of `--bodies` different bodies (evogym's sampler, seeded) on
 `--task` for `--updates` PPO updates of the paper's setting (4 envs x 128 steps per body per
@@ -18,6 +20,11 @@ Walker-v0 (default 3 x 3, 1000 updates: the paper's length), written as CSV + PN
 benchmarks/results/. All bodies x seeds train in one batched program, split over every core,
 in pieces of `--piece` updates; the state is checkpointed after each piece and a rerun of the
 same command resumes from the checkpoint (a long curve can span several sessions).
+`--exact-eval` then evaluates every best controller in exact mode (float64, evogym's bits) and
+in fast mode at both precisions (one deterministic episode each).
+
+`--precision`: the simulator's (`PPOConfig.precision`); throughput takes a comma list and runs
+the precisions one after the other per device count (interleaved).
 """
 from __future__ import annotations
 
@@ -93,23 +100,30 @@ def _train_program(cfg, bodies, n_devices=1):
 
 
 def throughput(ns) -> dict:
+    import dataclasses
+
     import jax
     from jaxvox.rl import ppo
     bodies = sample_bodies(ns.bodies, ns.seed)
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, eval_interval=10 ** 9)
     # evaluation points (update 0 and the last) add one episode per body where they run
     train_steps = ns.bodies * ns.updates * cfg.batch_size
-    runs = {}
+    by_prec = {prec: {} for prec in ns.precisions}
     print(f"{ns.task}: {ns.bodies} bodies x {ns.updates} updates x {cfg.batch_size} steps")
     for n in ns.device_counts:
-        compiled, keys, b, t_compile = _train_program(cfg, bodies, n)
-        t = time.perf_counter()
-        res = compiled(keys, b)
-        jax.block_until_ready(res.fitness)
-        t_run = time.perf_counter() - t
-        runs[n] = {"compile_s": t_compile, "run_s": t_run, "env_steps_per_s": train_steps / t_run}
-        print(f"  jaxvox PPO training, {n} device(s): {train_steps / t_run:10.1f} env steps/s  "
-              f"(compile {t_compile:.1f} s, run {t_run:.1f} s)", flush=True)
+        for prec in ns.precisions:                        # interleaved per device count
+            c = dataclasses.replace(cfg, precision=prec)
+            compiled, keys, b, t_compile = _train_program(c, bodies, n)
+            t = time.perf_counter()
+            res = compiled(keys, b)
+            jax.block_until_ready(res.fitness)
+            t_run = time.perf_counter() - t
+            by_prec[prec][n] = {"compile_s": t_compile, "run_s": t_run,
+                                "env_steps_per_s": train_steps / t_run}
+            print(f"  jaxvox PPO training, {prec}, {n} device(s): "
+                  f"{train_steps / t_run:10.1f} env steps/s  (compile {t_compile:.1f} s, run "
+                  f"{t_run:.1f} s)", flush=True)
+    runs = by_prec[ns.precisions[0]]
     best_n = max(runs, key=lambda n: runs[n]["env_steps_per_s"])
     jv = runs[best_n]["env_steps_per_s"]
     procs = ns.procs or os.cpu_count()
@@ -118,7 +132,9 @@ def throughput(ns) -> dict:
     out = {
         "benchmark": "train_throughput", "task": ns.task, "bodies": ns.bodies,
         "updates": ns.updates, "steps_per_update_per_body": cfg.batch_size,
+        "precision": ns.precisions[0],
         "jaxvox_by_devices": {str(n): r for n, r in runs.items()}, "best_devices": best_n,
+        "by_precision": {prec: {str(n): r for n, r in v.items()} for prec, v in by_prec.items()},
         "jaxvox_compile_s": runs[best_n]["compile_s"], "jaxvox_run_s": runs[best_n]["run_s"],
         "jaxvox_train_env_steps_per_s": jv, "evogym_procs": procs,
         "evogym_sim_env_steps_per_s": ev_sps, "ratio_jaxvox_train_over_evogym_sim": jv / ev_sps,
@@ -128,7 +144,14 @@ def throughput(ns) -> dict:
         "time": time.strftime("%Y-%m-%d %H:%M:%S"), "note": ns.note,
     }
     print(f"  evogym sim only     : {ev_sps:10.1f} env steps/s  ({procs} processes)")
-    print(f"  ratio jaxvox ({best_n} device(s))/evogym : {jv / ev_sps:10.3f}")
+    print(f"  ratio jaxvox ({ns.precisions[0]}, {best_n} device(s))/evogym : {jv / ev_sps:10.3f}")
+    for prec in ns.precisions[1:]:
+        for n, r in by_prec[prec].items():
+            r["ratio_vs_first_precision"] = r["env_steps_per_s"] / runs[n]["env_steps_per_s"]
+            r["ratio_vs_evogym"] = r["env_steps_per_s"] / ev_sps
+            print(f"  {prec} / {ns.precisions[0]} ({n} device(s)): "
+                  f"{r['ratio_vs_first_precision']:.3f}; {prec} / evogym "
+                  f"{r['ratio_vs_evogym']:.3f}")
     return out
 
 
@@ -138,7 +161,7 @@ def curve(ns) -> dict:
     from jaxvox.codesign import runfolder as rf
     from jaxvox.rl.pieces import Pieces
     bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
-    cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates)
+    cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, precision=ns.precisions[0])
     pieces = Pieces(cfg, _mesh(max(ns.device_counts)))
     # every (seed, body) in one batch: body i of seed s gets key fold_in(key(s), i), the key
     # train(key(s), bodies) would give it, so the batch changes nothing but the wall time
@@ -147,7 +170,8 @@ def curve(ns) -> dict:
                             for s in range(ns.seeds) for i in range(nb)])
     keys, b = pieces.pad((keys, ppo.make_bodies(cfg, bodies * ns.seeds)))
     RESULTS.mkdir(parents=True, exist_ok=True)
-    base = RESULTS / f"learning_curve-{ns.task}-{nb}x{ns.seeds}x{ns.updates}"
+    tag = "" if cfg.precision == "float64" else f"-{cfg.precision}"
+    base = RESULTS / f"learning_curve-{ns.task}-{nb}x{ns.seeds}x{ns.updates}{tag}"
     ckpt = Path(ns.checkpoint) if ns.checkpoint else base.with_suffix(".partial.npz")
     # wall time of the pieces over every process that worked on it; "steady": pieces whose
     # program was already compiled in that process (the env steps/s reported)
@@ -227,12 +251,47 @@ def curve(ns) -> dict:
     fig.savefig(csv_path.with_suffix(".png"))
     print(f"wrote {csv_path} and {csv_path.with_suffix('.png')}")
     ckpt.unlink()
+    evals = exact_eval(cfg, bodies, ns.seeds, res) if ns.exact_eval else None
     return {"benchmark": "learning_curve", "task": ns.task, "updates": ns.updates,
+            "precision": cfg.precision, "evaluations": evals,
             "bodies": [np.asarray(b).tolist() for b in bodies], "seeds": ns.seeds,
             "fitness": finals, "train_wall_s": wall,
             "env_steps_per_s_compiled_pieces": rate(),
             "devices": max(ns.device_counts), "device": str(jax.devices()[0]),
             "jax_version": jax.__version__}
+
+
+def exact_eval(cfg, bodies, seeds, res) -> dict:
+    """Each training's best controller (network and observation statistics) evaluated in one
+    deterministic episode in exact mode (float64, evogym's bits) and in fast mode in float64
+    and float32: {"body{i}_seed{s}": {"exact": r, "fast-float64": r, "fast-float32": r}}."""
+    import dataclasses
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+    from jaxvox.rl import policy as pol
+    from jaxvox.rl import ppo
+    out = {}
+    for mode, prec in (("exact", "float64"), ("fast", "float64"), ("fast", "float32")):
+        su = ppo.setup(dataclasses.replace(cfg, mode=mode, precision=prec))
+        ev = jax.jit(functools.partial(ppo.evaluate, su), compiler_options=su.compiler_options)
+        t = time.perf_counter()
+        for s in range(seeds):
+            for i, body in enumerate(bodies):
+                k = s * len(bodies) + i
+                params = jax.tree.map(lambda x: x[k], res.best_params)
+                dt = jnp.float32 if prec == "float32" else jnp.float64
+                stats = jax.tree.map(lambda x: jnp.asarray(x[k], dt)
+                                     if jnp.issubdtype(x.dtype, jnp.floating) else x[k],
+                                     res.best_obs_stats)
+                ep = su.eval_env.params(body)
+                r = float(ev(params, stats, ep, pol.body_layout(su.eval_env, body),
+                             jax.random.key(0)))
+                out.setdefault(f"body{i}_seed{s}", {})[f"{mode}-{prec}"] = r
+        print(f"evaluated in {mode} mode, {prec} ({time.perf_counter() - t:.0f} s): "
+              + ", ".join(f"{k} {v[f'{mode}-{prec}']:.3f}" for k, v in out.items()), flush=True)
+    return out
 
 
 def main(argv=None) -> int:
@@ -254,8 +313,17 @@ def main(argv=None) -> int:
                    help="curve: checkpoint file (default benchmarks/results/learning_curve-"
                         "TASK-BxSxU.partial.npz); an existing one is resumed, and removed at "
                         "the end")
+    p.add_argument("--precision", default="float64",
+                   help="the simulator's: float64 or float32 (throughput: a comma list, "
+                        "interleaved; the first is compared with evogym)")
+    p.add_argument("--exact-eval", action="store_true",
+                   help="curve: evaluate the best controllers in exact mode and in fast mode "
+                        "at both precisions")
     p.add_argument("--note", default="")
     ns = p.parse_args(argv)
+    ns.precisions = ns.precision.split(",")
+    if any(x not in ("float64", "float32") for x in ns.precisions):
+        p.error(f"--precision: float64 and/or float32, got {ns.precision!r}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if ns.devices is None:
         ns.device_counts = sorted({1, cores}) if ns.what == "throughput" else [cores]

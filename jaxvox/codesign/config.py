@@ -14,6 +14,7 @@ import sim
 
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.runfolder import RunFolderError
+from jaxvox.envs import tasks as T
 from jaxvox.envs.tasks import TASK_NAMES
 from jaxvox.rl.ppo import PPOConfig
 
@@ -84,7 +85,7 @@ class EvolveConfig:
         if self.precision == "float32" and self.mode == "exact":
             raise ConfigError("precision float32 runs fast mode only (exact mode is evogym's "
                               "float64)")
-        if self.precision == "float32" and not sim.on_lattice(self.task):
+        if self.precision == "float32" and not sim.on_lattice(T.get(self.task).world):
             raise ConfigError(f"precision float32 runs on the lattice engine, and "
                               f"{self.task} is off it (sim.on_lattice); use float64")
         try:

@@ -23,6 +23,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 import sim
+from sim import precision as P
 from jaxvox.envs import draw
 from jaxvox.envs import tasks as _tasks
 from jaxvox.envs.env import make, stack_params
@@ -56,11 +57,17 @@ def _keyed_reset(env):
     return reset
 
 
-def _single_fns(task: str, mode: str):
-    """jitted (reset, step) of one env, cached per (task, mode)."""
-    k = (task, mode, "single")
+def _tag(mode: str, precision: str) -> str:
+    """The cache's and TRACE_COUNTS' mode entry: the mode, with a float32 precision named."""
+    return mode if precision == "float64" else f"{mode}/{precision}"
+
+
+def _single_fns(task: str, mode: str, precision: str = "float64"):
+    """jitted (reset, step) of one env, cached per (task, mode, precision)."""
+    k = (task, _tag(mode, precision), "single")
     if k not in _CACHE:
-        env = make(task, mode)
+        env = make(task, mode, precision)
+        mode = _tag(mode, precision)
 
         reset = _keyed_reset(env)
 
@@ -73,11 +80,13 @@ def _single_fns(task: str, mode: str):
     return _CACHE[k]
 
 
-def _vector_fns(task: str, mode: str, autoreset: AutoresetMode):
-    """jitted batched (reset, step) with time limit and autoreset, cached per (task, mode)."""
-    k = (task, mode, "vector", autoreset)
+def _vector_fns(task: str, mode: str, autoreset: AutoresetMode, precision: str = "float64"):
+    """jitted batched (reset, step) with time limit and autoreset, cached per (task, mode,
+    precision)."""
+    k = (task, _tag(mode, precision), "vector", autoreset)
     if k not in _CACHE:
-        env = make(task, mode)
+        env = make(task, mode, precision)
+        mode = _tag(mode, precision)
 
         reset_one = _keyed_reset(env)
 
@@ -107,16 +116,17 @@ def _vector_fns(task: str, mode: str, autoreset: AutoresetMode):
     return _CACHE[k]
 
 
-def _host_action(action, n: int, pad: int | None = None) -> np.ndarray:
-    """evogym's `np.clip(a, 0.6, 1.6)` (and `a[|a| < 1e-8] = 0`), padded with 1.0 to `pad`."""
-    a = np.array(action, dtype=np.float64)
+def _host_action(action, n: int, pad: int | None = None, dtype=np.float64) -> np.ndarray:
+    """evogym's `np.clip(a, 0.6, 1.6)` (and `a[|a| < 1e-8] = 0`), padded with 1.0 to `pad`,
+    as `dtype` (the env's precision)."""
+    a = np.array(action, dtype=dtype)
     if a.shape[-1:] != (n,):
         raise ValueError(f"expected actions of length {n}, got shape {a.shape}")
     a = np.clip(a, ACTION_LOW, ACTION_HIGH)
     a[np.abs(a) < 1e-8] = 0
     if pad is None or pad == n:
         return a
-    out = np.ones(a.shape[:-1] + (pad,))
+    out = np.ones(a.shape[:-1] + (pad,), dtype)
     out[..., :n] = a
     return out
 
@@ -132,16 +142,18 @@ class JaxvoxEnv(gymnasium.Env):
 
     def __init__(self, task: str = "Walker-v0", body=None, connections=None,
                  render_mode: str | None = None, render_options: dict | None = None,
-                 mode: str = "fast", goals=None):
-        sim.enable_x64()                           # a gymnasium entry point: evogym's float64
+                 mode: str = "fast", goals=None, precision: str = "float64"):
+        if precision == "float64":
+            sim.enable_x64()                       # a gymnasium entry point: evogym's float64
         if body is None:
             raise ValueError("body is required: an (h, w) voxel matrix, h, w <= 5")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
         self.task_name = task
-        self.mode = mode
-        self.functional = make(task, mode)
+        self.mode, self.precision = mode, precision
+        self.functional = make(task, mode, precision)
+        self._dtype = np.dtype(precision)
         self.body = np.asarray(body)
         self.connections = connections
         self.params = self.functional.params(body, connections, goals)
@@ -149,11 +161,12 @@ class JaxvoxEnv(gymnasium.Env):
         self.n_actuators = int(np.asarray(self.params.action_mask).sum())
         self._obs_mask = np.asarray(self.params.obs_mask)
         obs_dim = self.functional.task.evogym_obs_dim(self.n_robot_points)
-        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, (obs_dim,), np.float64)
-        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (self.n_actuators,), np.float64)
+        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, (obs_dim,), self._dtype)
+        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (self.n_actuators,),
+                                       self._dtype)
         self.render_mode = render_mode
         self.render_options = dict(render_options or {})
-        self._reset_fn, self._step_fn = _single_fns(task, mode)
+        self._reset_fn, self._step_fn = _single_fns(task, mode, precision)
         self._key = None
         self.state = None
         self._layout = None
@@ -173,7 +186,7 @@ class JaxvoxEnv(gymnasium.Env):
     def step(self, action):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        a = _host_action(action, self.n_actuators, self.functional.action_size)
+        a = _host_action(action, self.n_actuators, self.functional.action_size, self._dtype)
         obs, self.state, r, term, bad, over = self._step_fn(self.state, a, self.params)
         obs, r, term, bad, over = jax.device_get((obs, r, term, bad, over))
         info = {"unstable": bool(bad), "overflow": bool(over)}
@@ -187,7 +200,8 @@ class JaxvoxEnv(gymnasium.Env):
         if self._layout is None:
             self._layout = draw.layout(self.task_name, self.body, self.connections)
         pos = (self.params.model.pos0 if self.state is None else self.state.sim.snap_pos)
-        return draw.render_frame(self._layout, np.asarray(pos), **self.render_options)
+        pos = P.metres(self.params.model, np.asarray(pos, np.float64))   # float32: voxels
+        return draw.render_frame(self._layout, pos, **self.render_options)
 
 
 class JaxvoxVectorEnv(VectorEnv):
@@ -204,8 +218,9 @@ class JaxvoxVectorEnv(VectorEnv):
                  bodies=None, connections=None, max_episode_steps: int | None = None,
                  mode: str = "fast", autoreset_mode=AutoresetMode.NEXT_STEP,
                  padded: bool = False, render_mode: str | None = None,
-                 render_options: dict | None = None, goals=None):
-        sim.enable_x64()                           # a gymnasium entry point: evogym's float64
+                 render_options: dict | None = None, goals=None, precision: str = "float64"):
+        if precision == "float64":
+            sim.enable_x64()                       # a gymnasium entry point: evogym's float64
         if (body is None) == (bodies is None):
             raise ValueError("give exactly one of body (copied num_envs times) or bodies")
         if bodies is None:
@@ -223,8 +238,9 @@ class JaxvoxVectorEnv(VectorEnv):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.metadata = dict(self.metadata, autoreset_mode=autoreset_mode)
         self.autoreset_mode = autoreset_mode
-        self.task_name, self.mode = task, mode
-        self.functional = make(task, mode)
+        self.task_name, self.mode, self.precision = task, mode, precision
+        self.functional = make(task, mode, precision)
+        self._dtype = dt = np.dtype(precision)
         self.num_envs = len(bodies)
         self.bodies, self.connections = bodies, connections
         plist = [self.functional.params(b, c, goals) for b, c in zip(bodies, connections)]
@@ -244,16 +260,14 @@ class JaxvoxVectorEnv(VectorEnv):
         else:
             obs_dim = self.functional.task.evogym_obs_dim(n_pts.pop())
             self._n_act = n_act.pop()
-        self.single_observation_space = spaces.Box(OBS_LOW, OBS_HIGH, (obs_dim,), np.float64)
-        self.single_action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (self._n_act,),
-                                              np.float64)
-        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, (self.num_envs, obs_dim),
-                                            np.float64)
+        self.single_observation_space = spaces.Box(OBS_LOW, OBS_HIGH, (obs_dim,), dt)
+        self.single_action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (self._n_act,), dt)
+        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, (self.num_envs, obs_dim), dt)
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (self.num_envs, self._n_act),
-                                       np.float64)
+                                       dt)
         self.render_mode = render_mode
         self.render_options = dict(render_options or {})
-        self._reset_fn, self._step_fn = _vector_fns(task, mode, autoreset_mode)
+        self._reset_fn, self._step_fn = _vector_fns(task, mode, autoreset_mode, precision)
         self._keys = None
         self.state = None
         self._steps = None
@@ -291,14 +305,15 @@ class JaxvoxVectorEnv(VectorEnv):
     def step(self, actions):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(actions, dtype=np.float64)
+        a = np.asarray(actions, dtype=self._dtype)
         if a.shape != (self.num_envs, self._n_act):
             raise ValueError(f"expected actions of shape {(self.num_envs, self._n_act)}, "
                              f"got {a.shape}")
         if self.padded:
-            a = np.where(self.action_mask, _host_action(a, self._n_act), 1.0)
+            a = np.where(self.action_mask, _host_action(a, self._n_act, dtype=self._dtype),
+                         1.0).astype(self._dtype)
         else:
-            a = _host_action(a, self._n_act, self.functional.action_size)
+            a = _host_action(a, self._n_act, self.functional.action_size, self._dtype)
         out = self._step_fn(self._keys, self.state, self._steps, a, self.params,
                             jnp.asarray(self._needs_reset), jnp.int32(self.max_episode_steps))
         self._keys, self.state, self._steps = out[:3]
@@ -313,7 +328,7 @@ class JaxvoxVectorEnv(VectorEnv):
             if done.any():
                 info["final_obs"] = self._out_obs(final)
                 info["_final_obs"] = done
-        return (self._out_obs(obs), np.asarray(r, np.float64), term, trunc, info)
+        return (self._out_obs(obs), np.asarray(r, self._dtype), term, trunc, info)
 
     def render(self):
         """A tuple of (H, W, 3) uint8 images, one per env (None without a render_mode)."""
@@ -323,7 +338,8 @@ class JaxvoxVectorEnv(VectorEnv):
             self._layouts = [draw.layout(self.task_name, b, c)
                              for b, c in zip(self.bodies, self.connections)]
         pos = np.asarray(self.params.model.pos0 if self.state is None
-                         else self.state.sim.snap_pos)
+                         else self.state.sim.snap_pos, np.float64)
+        pos = P.metres(self.params.model, pos)                            # float32: voxels
         return tuple(draw.render_frame(lay, p, **self.render_options)
                      for lay, p in zip(self._layouts, pos))
 

@@ -22,6 +22,7 @@ import numpy as np
 from PIL import Image
 
 import sim
+from sim import precision as P
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign.config import EvolveConfig
 from jaxvox.codesign.runfolder import RunFolderError
@@ -68,7 +69,8 @@ def robot_episode(run: Path, gen: int, slot: int):
     layout = pol.body_layout(su.eval_env, body)
     pos, done, ret = jax.device_get(fn(params, stats, ep, layout, jax.random.key(0)))
     T = int(np.argmax(done)) if done.any() else len(done)
-    return pos[:max(T, 1)], float(ret), cfg.task, body
+    pos = P.metres(ep.model, np.asarray(pos[:max(T, 1)], np.float64))   # float32 runs: voxels
+    return pos, float(ret), cfg.task, body
 
 
 def frames(task: str, body, positions, every: int = 4, width: int = 384,

@@ -7,9 +7,10 @@ shared by tests/sim/test_float32.py and benchmarks/f32_fidelity.py.
    max |dx| / max |x| over the movable points (tests/reference/fidelity.py's measure). Its
    yardstick is the problem's own sensitivity at float32's precision, the larger of (a) float64
    in voxel units (`sim.precision.to_voxels64`: the same formulas, roundings moved by float64
-   ulps) times 2**29 (float32's epsilon over float64's) and (b) float64 from the state rounded
-   to float32 (what storing a state in float32 moves; it decides where a point lies exactly on
-   a boundary, as every robot does at the start). A state passes within max(SUBSTEP_FLOOR,
+   ulps) times 2**29 (float32's epsilon over float64's) and (b) float64 from the float32 model
+   and state (`widened`: what storing the world and the state in float32 moves, whatever the
+   arithmetic; it decides where a point lies exactly on a boundary, as every robot does on the
+   terrain at the start). A state passes within max(SUBSTEP_FLOOR,
    YARDSTICK x that).
 2. Rollouts (`rollout_divergence`): float32 against float64 on one action sequence, against
    float32's own divergence when every action moves by one float32 ulp (and, reported beside
@@ -76,13 +77,21 @@ SUBSTEP_FLOOR = 1e-5       # float32's level: a relative error below this always
 YARDSTICK = 10.0           # ... or within this many times float64's own sensitivity, scaled
 
 
-def _rounded(st):
-    """A float64 State rounded to what the float32 model stores (voxels), back in metres."""
-    from sim import precision as P
-    r = lambda a: (np.asarray(a) * P.VOXELS_PER_METRE).astype(np.float32).astype(  # noqa: E731
-        np.float64) / P.VOXELS_PER_METRE
-    return st.replace(pos=r(st.pos), vel=r(st.vel), pos_last=r(st.pos_last),
-                      vel_true=r(st.vel_true))
+def widened(tree):
+    """A float32 Model or State with every float32 value as float64 (the same values): what
+    float32 stores, computed in float64."""
+    import jax
+    import jax.numpy as jnp
+
+    from sim.lattice_build import Static
+    f = lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x  # noqa: E731
+    out = jax.tree.map(f, tree)
+    lat = getattr(out, "lattice", None)
+    if lat is None:
+        return out
+    wide = lambda st: None if st is None else Static(**{  # noqa: E731
+        k: v.astype(np.float64) if v.dtype == np.float32 else v for k, v in st.arrays.items()})
+    return out.replace(lattice=lat.replace(terrain=wide(lat.terrain), window=wide(lat.window)))
 
 
 def substep_errors(task, bodies, warm, seed, every=1):
@@ -90,9 +99,9 @@ def substep_errors(task, bodies, warm, seed, every=1):
     random-action env steps of sampled bodies): per state and quantity (positions, velocities,
     contact forces; `_rel`) the relative error of float32 and, as its yardstick, that of
     float64 in voxel units (`sim.precision.to_voxels64`: the same arithmetic, roundings moved
-    by float64 ulps) scaled by float32's larger epsilon (`EPS_RATIO`), and that of float64 from
-    the state rounded to float32 (`_rounded`: what storing the state in float32 moves, whatever
-    the arithmetic; it decides where a point lies exactly on a boundary, as at the start)."""
+        by float64 ulps) scaled by float32's larger epsilon (`EPS_RATIO`), and that of float64 from
+    the float32 model and state (`widened`: what storing them in float32 moves, whatever the
+    arithmetic; it decides where a point lies exactly on a boundary, as at the start)."""
     import jax
     import jax.numpy as jnp
 
@@ -101,6 +110,7 @@ def substep_errors(task, bodies, warm, seed, every=1):
     m64, m32, _ = models(task, bodies, seed)
     b64, b32 = stack(m64), stack(m32)
     bv = stack([P.to_voxels64(m) for m in m64])
+    bq = widened(b32)
     step, f = programs(task)
     mov = np.zeros(b64.point_mask.shape, bool)          # the movable points, per body
     for i in range(bodies):
@@ -119,7 +129,8 @@ def substep_errors(task, bodies, warm, seed, every=1):
                    for x in f(bv, P.state_to_float32(st, np.float64), a64)]
             got = [np.asarray(x, np.float64) / P.VOXELS_PER_METRE
                    for x in f(b32, P.state_to_float32(st), jnp.asarray(act))]
-            rnd = [np.asarray(x) for x in f(b64, _rounded(st), a64)]
+            rnd = [np.asarray(x) / P.VOXELS_PER_METRE
+                   for x in f(bq, widened(P.state_to_float32(st)), a64)]
             for k, r, g, v, q in zip(names, ref, got, vox, rnd):
                 for i in range(bodies):
                     rel = lambda a: float(_rel(a[i:i + 1], r[i:i + 1], mov[i])[0])  # noqa: E731
