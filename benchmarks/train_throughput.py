@@ -160,7 +160,8 @@ def curve(ns) -> dict:
     from jaxvox.rl import ppo
     from jaxvox.codesign import runfolder as rf
     from jaxvox.rl.pieces import Pieces
-    bodies = [np.asarray(GOOD_WALKER)] + list(sample_bodies(ns.bodies - 1, ns.seed))
+    bodies = [np.asarray(GOOD_WALKER)] + (list(sample_bodies(ns.bodies - 1, ns.seed))
+                                           if ns.bodies > 1 else [])
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, precision=ns.precisions[0])
     pieces = Pieces(cfg, _mesh(max(ns.device_counts)))
     # every (seed, body) in one batch: body i of seed s gets key fold_in(key(s), i), the key

@@ -10,6 +10,8 @@ whose acos is 4.5e-3; float64 reads e.g. 0.0012 for a robot at rest, float32 0.0
 """
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +24,11 @@ from jaxvox.envs.tasks import TASK_NAMES, TASKS
 from sim import precision as P
 
 LATTICE_TASKS = [t for t in TASK_NAMES if sim.on_lattice(TASKS[t].world)]
+#: one task of each task class (and the paper's); JAXVOX_SLOW_TESTS=1: every lattice task
+CI_TASKS = ("Walker-v0", "BridgeWalker-v0", "BidirectionalWalker-v0", "Carrier-v0",
+            "ObstacleTraverser-v1", "Pusher-v0", "Lifter-v0", "Climber-v0", "Flipper-v0",
+            "Balancer-v0", "Jumper-v0", "AreaMaximizer-v0")
+SLOW = os.environ.get("JAXVOX_SLOW_TESTS", "") == "1"
 OBS_ATOL = 2e-5           # observations are O(1-10): float32's rounding, a few ulps
 REWARD_ATOL = 2e-6        # a step's reward is a difference of O(1) means
 
@@ -44,7 +51,7 @@ def _transition(env, params, pre, post, vel):
     return jax.device_get(fn(params, pre, post, vel))
 
 
-@pytest.mark.parametrize("task", LATTICE_TASKS)
+@pytest.mark.parametrize("task", LATTICE_TASKS if SLOW else CI_TASKS)
 def test_float32_task_layer_matches_float64(task):
     rng = np.random.default_rng(LATTICE_TASKS.index(task))
     body = sample_body(rng)

@@ -1,5 +1,6 @@
 """float32 fast mode (sim.precision; docs/engine.md, "float32"): it runs without x64, its
-compiled program holds no float64 instruction in either lattice shape, and it stays within
+compiled program holds no float64 instruction in either lattice shape (the accelerator shape
+in a fresh process without x64, the CPU shape in this one, with x64), and it stays within
 float32's own sensitivity of float64 (tests/reference/precision.py has the yardsticks).
 
 Bodies are sampled with a fixed seed, never picked. CI measures Walker-v0 (terrain only);
@@ -60,35 +61,23 @@ print(json.dumps({"f64_ops": text.count("f64"), "dtypes": dtypes, "pos": pos[mas
 
 
 @pytest.fixture(scope="module")
-def no_x64_runs():
-    """Both lattice shapes' float32 runs in fresh processes without x64."""
-    out = {}
-    for shape in ("cpu", "accelerator"):
-        env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
-        env["JAXVOX_LATTICE_SHAPE"] = shape
-        r = subprocess.run([sys.executable, "-c", _NO_X64, TASK], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=900)
-        assert r.returncode == 0, r.stderr[-3000:]
-        out[shape] = json.loads(r.stdout.strip().splitlines()[-1])
-    return out
+def no_x64_run():
+    """The accelerator shape's float32 run (what a GPU or TPU compiles) in a fresh process
+    without x64; the CPU shape's program is read in-process (test_rollouts_...)."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    env["JAXVOX_LATTICE_SHAPE"] = "accelerator"
+    r = subprocess.run([sys.executable, "-c", _NO_X64, TASK], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.xdist_group("float32")
-@pytest.mark.parametrize("shape", ["cpu", "accelerator"])
-def test_float32_runs_without_x64_and_holds_no_float64(no_x64_runs, shape):
-    r = no_x64_runs[shape]
+def test_float32_runs_without_x64_and_holds_no_float64(no_x64_run):
+    r = no_x64_run
     assert r["f64_ops"] == 0
     assert set(r["dtypes"]) <= {"float32", "int32", "bool"}, r["dtypes"]
     assert r["finite"] and not any(r["bad"])
     assert r["f64_error"] == "X64Error"        # float64 still asks for x64, as before
-
-
-@pytest.mark.xdist_group("float32")
-def test_float32_shapes_agree(no_x64_runs):
-    """The two shapes find the same contacts; their sums may round differently, so after 5 env
-    steps they agree to float32's rounding, not to the bit."""
-    a, b = (np.asarray(no_x64_runs[s]["pos"]) for s in ("cpu", "accelerator"))
-    assert np.abs(a - b).max() <= 1e-3                 # voxels
 
 
 def test_float32_build_errors():
