@@ -78,7 +78,7 @@ def main(argv=None) -> int:
         out.write_text(json.dumps(res, indent=1) + "\n")
         ratio = np.asarray(roll["f32_vs_f64_m"]) / np.maximum(roll["f32_ulp_m"], 1e-12)
         q = {k: max(sub[k]) for k in sub if k not in ("step", "contact")}
-        res["tasks"][task]["substep_fails"] = R.substep_passes(sub)
+        res["tasks"][task]["substep_fails"] = R.substep_fails(sub)
         print(f"{task}: one substep from {len(sub['contact'])} states ("
               f"{sum(sub['contact'])} in contact), largest relative error, float32 (yardstick: "
               f"float64 in voxels x 2^29 or on float32's values): positions {q['positions']:.2e} "

@@ -131,7 +131,8 @@ def config_from_args(ns) -> EvolveConfig:
         ppo_envs=ns.ppo_envs, ppo_steps=ns.ppo_steps,
         eval_interval=ns.eval_interval if ns.eval_interval is not None else (50 if paper
                                                                             else d.eval_interval),
-        episode_steps=ns.episode_steps, mode=ns.mode, precision=ns.precision, share_hv=not ns.no_share_hv,
+        episode_steps=ns.episode_steps, mode=ns.mode, precision=ns.precision,
+        share_hv=not ns.no_share_hv,
         inherit_obs_stats=ns.inherit_obs_stats,
         seed=ns.seed)
 

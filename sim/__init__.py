@@ -12,7 +12,7 @@ The simulator computes in float64: call `sim.enable_x64()` (or
 Fast mode also runs in float32, without x64, in voxel units: `sim.build(..., precision=
 "float32")` (`sim.precision`; docs/engine.md, "float32").
 """
-from .build import build, compiler_options, on_lattice, robot_capacities
+from .build import build, check_precision, compiler_options, on_lattice, robot_capacities
 from .dynamics import EXACT_COMPILER_OPTIONS, MODES, actuator_goals, init, step, substep
 from .trajectory import Rollout, pad_actions, rollout, rollout_many
 from .types import Model, State
@@ -23,4 +23,4 @@ from .x64 import X64Error, enable_x64, require_x64
 __all__ = ["build", "compiler_options", "on_lattice", "robot_capacities", "Rollout", "rollout", "rollout_many", "pad_actions", "init", "step",
            "substep", "actuator_goals", "EXACT_COMPILER_OPTIONS", "MODES", "Model", "State",
            "World", "WorldObject", "load_world", "world_names", "full_connectivity", "X64Error",
-           "enable_x64", "require_x64", "PRECISIONS", "PrecisionError"]
+           "enable_x64", "require_x64", "PRECISIONS", "PrecisionError", "check_precision"]

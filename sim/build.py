@@ -626,6 +626,18 @@ def _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice,
         tree_depth=int(max(paths.depth_cap)), **caps._asdict())
 
 
+def check_precision(precision: str, mode: str = "fast", world=None) -> None:
+    """PrecisionError unless `world` (a name or a `World`; None: any) runs in `mode` at
+    `precision`: float32 is fast mode's, on the lattice engine's worlds only."""
+    P.check(precision)
+    if precision == "float32" and mode == "exact":
+        raise P.PrecisionError("exact mode computes in float64: float32 runs fast mode only")
+    if precision == "float32" and world is not None and not on_lattice(world):
+        name = world if isinstance(world, str) else "this world"
+        raise P.PrecisionError(f"float32 runs on the lattice engine only, and {name} is off "
+                               f"it (sim.on_lattice); use precision='float64'")
+
+
 def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE,
           precision: str = "float64") -> Model:
     """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.

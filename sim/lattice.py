@@ -71,6 +71,10 @@ class Units(NamedTuple):
     short: float           # a side shorter than this has no line
     ground_mu: float       # friction coefficient inside the ground's tanh (its argument is
     #                        velocity x force: length squared)
+    grid_tol: float        # slack of a grid-line index (cell units), and of the widest box
+    #                        (`span_tol`, a length) that two grid lines cover: equal in cells, and
+    #                        above float32's rounding in a world 100 voxels wide
+    span_tol: float
 
 
 @functools.lru_cache(maxsize=None)
@@ -78,9 +82,11 @@ def units(scale: float) -> Units:
     """The engine's lengths for `scale` length units per metre; at 1.0 evogym's constants
     exactly (the same literals, so the float64 program is unchanged)."""
     s = scale
+    tol = 1e-6 if s == 1.0 else 1e-4
     return Units(cell=C.CELL * s, margin=SELF_MARGIN * s, base_offset=C.BASE_OFFSET * s,
                  gravity=C.GRAVITY * s, det_min=0.0001 * s * s, short=0.000001 * s,
-                 ground_mu=C.MU_D / (s * s))
+                 ground_mu=C.MU_D / (s * s), grid_tol=tol,
+                 span_tol=1e-6 if s == 1.0 else tol * C.CELL * s)
 
 
 def _c(like, v: float):
@@ -920,8 +926,8 @@ def _terrain_vertex_near(lat, box, surf, H, W):
     Gh, Gw = T.cell.shape
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     vert_tab = jnp.asarray(T.vert.reshape(-1))
-    gx0 = jnp.ceil((minx - pad) / u.cell - 1e-6).astype(jnp.int32) - ox
-    gy0 = jnp.ceil((miny - pad) / u.cell - 1e-6).astype(jnp.int32) - oy
+    gx0 = jnp.ceil((minx - pad) / u.cell - u.grid_tol).astype(jnp.int32) - ox
+    gy0 = jnp.ceil((miny - pad) / u.cell - u.grid_tol).astype(jnp.int32) - oy
     hit = jnp.zeros_like(surf)
     for di in range(3):
         for dj in range(3):
@@ -940,8 +946,9 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W, listed=N
     and the envs with a box wide enough to hold a third grid line (flagged as overflow)."""
     cells = _bc_cells(lat)
     minx, maxx, miny, maxy, surf = (_rows(a, cells) for a in (minx, maxx, miny, maxy, surf))
-    cell = units(lat.scale).cell
-    span = 2 * cell - 1e-6        # a box this wide or wider could hold a third grid line
+    u = units(lat.scale)
+    cell = u.cell
+    span = 2 * cell - u.span_tol  # a box this wide or wider could hold a third grid line
     wide = jnp.any(surf & ((maxx - minx >= span) | (maxy - miny >= span)), axis=0)
     own = _own_corners(lat, cells, H, W)
     if listed is not None:        # the listed voxels only, in the list's (ascending) order
@@ -955,8 +962,8 @@ def _terrain_vertex_candidates(lat, minx, maxx, miny, maxy, surf, H, W, listed=N
     xs, ys = jnp.asarray(T.xs), jnp.asarray(T.ys)
     vert_tab = jnp.asarray(T.vert.reshape(-1))
     Vw = Gw + 1
-    ux0 = jnp.clip(jnp.ceil(minx / cell - 1e-6).astype(jnp.int32) - ox, 1, Gw - 2)
-    uy0 = jnp.clip(jnp.ceil(miny / cell - 1e-6).astype(jnp.int32) - oy, 1, Gh - 2)
+    ux0 = jnp.clip(jnp.ceil(minx / cell - u.grid_tol).astype(jnp.int32) - ox, 1, Gw - 2)
+    uy0 = jnp.clip(jnp.ceil(miny / cell - u.grid_tol).astype(jnp.int32) - oy, 1, Gh - 2)
     # a pinned corner of a piece cell (`own`) is that terrain vertex's point: evogym skips a
     # cell's own points
     vmask, vfeat = [], []

@@ -79,15 +79,10 @@ class EvolveConfig:
             raise ConfigError("ppo-envs x ppo-steps must be divisible by 4 (minibatches)")
         if self.mode not in ("fast", "exact"):
             raise ConfigError(f"mode must be 'fast' or 'exact', got {self.mode!r}")
-        if self.precision not in ("float64", "float32"):
-            raise ConfigError(f"precision must be 'float64' or 'float32', got "
-                              f"{self.precision!r}")
-        if self.precision == "float32" and self.mode == "exact":
-            raise ConfigError("precision float32 runs fast mode only (exact mode is evogym's "
-                              "float64)")
-        if self.precision == "float32" and not sim.on_lattice(T.get(self.task).world):
-            raise ConfigError(f"precision float32 runs on the lattice engine, and "
-                              f"{self.task} is off it (sim.on_lattice); use float64")
+        try:
+            sim.check_precision(self.precision, self.mode, T.get(self.task).world)
+        except sim.PrecisionError as e:
+            raise ConfigError(str(e)) from None
         try:
             S.generation_schedule(self.budget, self.population, self.elite_rate_high,
                                   self.elite_rate_low)

@@ -59,13 +59,7 @@ class Env:
     def __post_init__(self):
         if self.mode not in sim.MODES:
             raise ValueError(f"mode must be one of {sim.MODES}, got {self.mode!r}")
-        P.check(self.precision)
-        if self.precision == "float32" and self.mode == "exact":
-            raise P.PrecisionError("exact mode computes in float64: use mode='fast' with "
-                                   "precision='float32'")
-        if self.precision == "float32" and not sim.on_lattice(self.task.world):
-            raise P.PrecisionError(f"{self.task.name}: float32 runs on the lattice engine "
-                                   f"only, and this world is off it (sim.on_lattice)")
+        sim.check_precision(self.precision, self.mode, self.task.world)
 
     # --- static facts ---------------------------------------------------------------------
     @property

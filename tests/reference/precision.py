@@ -144,7 +144,7 @@ def substep_errors(task, bodies, warm, seed, every=1):
     return out
 
 
-def substep_passes(sub: dict) -> dict:
+def substep_fails(sub: dict) -> dict:
     """quantity -> states where float32's error exceeds max(SUBSTEP_FLOOR, YARDSTICK x the
     yardstick: the larger of the two sensitivities)."""
     fails = {}

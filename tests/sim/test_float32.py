@@ -107,7 +107,7 @@ def test_one_substep_within_float32_level(substeps):
     stays within max(1e-5, 10 x the problem's sensitivity at float32's precision) in positions,
     velocities and contact forces."""
     assert sum(substeps["contact"]) >= 4
-    fails = R.substep_passes(substeps)
+    fails = R.substep_fails(substeps)
     for k, idx in fails.items():
         detail = [(substeps["step"][i], substeps[k][i], substeps["yardstick_" + k][i])
                   for i in idx]
