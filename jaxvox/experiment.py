@@ -32,16 +32,28 @@ their evolve arguments, status and wall time per session); `heartbeat.json` hold
 rewritten every minute while the runner lives, so that a session a kill leaves open is closed
 at its last beat. The analysis (`jaxvox.analysis`) is written to `analysis/` once every run is
 finished.
+
+A grid across hosts (docs/cluster.md): `--shard I/N` (or `slurm`, from a job array) trains only
+the units k of the grid with k % N == I (a unit: a task and seed's arms side by side, or one run
+`--one-by-one`), on one folder shared by all shards. Each run folder being trained is claimed by
+FOLDER/<run>.claim (host, pid, shard), so no two processes train it; manifest writes merge only
+the writer's run records into the file, under flock on FOLDER/experiment.lock; heartbeat and log
+are the shard's own (heartbeat-shard-IofN.json, experiment-shard-IofN.log). The shard whose
+write finds the grid complete runs the analysis; the others say how many runs remain.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime as _dt
+import fcntl
 import functools
+import json
 import os
 import platform
 import shutil
+import socket
 import subprocess
 import sys
 import threading
@@ -61,6 +73,9 @@ MANIFEST = "experiment.json"
 LOG = "experiment.log"
 HEARTBEAT = "heartbeat.json"
 HEARTBEAT_S = 60.0
+LOCK = "experiment.lock"
+CLAIM = ".claim"                 # FOLDER/<run folder>.claim: the run is being trained
+CLAIM_STALE_S = 10 * HEARTBEAT_S # another host's claim untouched this long is taken over
 FORMAT = 1
 
 #: arm name -> (evolve --method, --crossover-rate)
@@ -354,20 +369,27 @@ def _last_write(run: Path) -> float | None:
 
 
 class _Heartbeat:
-    """While the runner lives, FOLDER/heartbeat.json holds the time, rewritten every `every`
-    seconds (a daemon thread): a session that a kill leaves open ends at the last beat. File
-    times cannot tell that once the folder went through git (a checkout stamps every file
-    with its own time: a session of 2026-12-22 was closed 36 h long that way)."""
+    """While the runner lives, FOLDER/heartbeat.json (a shard's: heartbeat-shard-IofN.json)
+    holds the time, rewritten every `every` seconds (a daemon thread): a session that a kill
+    leaves open ends at the last beat. File times cannot tell that once the folder went through
+    git (a checkout stamps every file with its own time: a session of 2026-12-22 was closed
+    36 h long that way). Each beat also calls `touch` (the claims' own beat)."""
 
-    def __init__(self, exp: Path, every: float = HEARTBEAT_S):
-        self.path, self.every, self.start = Path(exp) / HEARTBEAT, every, time.time()
+    def __init__(self, exp: Path, every: float = HEARTBEAT_S, name: str = HEARTBEAT,
+                 touch=None, shard: str | None = None):
+        self.path, self.every, self.start = Path(exp) / name, every, time.time()
+        self.touch, self.shard = touch, shard
         self._stop = threading.Event()
         self.beat()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
 
     def beat(self) -> None:
-        rf.write_json(self.path, {"pid": os.getpid(), "start": self.start, "alive": time.time()})
+        rf.write_json(self.path, {"pid": os.getpid(), "host": socket.gethostname(),
+                                  "shard": self.shard, "start": self.start,
+                                  "alive": time.time()})
+        if self.touch is not None:
+            self.touch()
 
     def _loop(self) -> None:
         while not self._stop.wait(self.every):
@@ -379,23 +401,29 @@ class _Heartbeat:
         self.beat()
 
 
-def _last_beat(exp: Path) -> dict | None:
-    """The last heartbeat ({"start", "alive"} times), or None when missing or unreadable (it
-    only dates a killed session; the file times are used then)."""
+def _last_beat(exp: Path, name: str = HEARTBEAT) -> dict | None:
+    """The last heartbeat ({"start", "alive"} times) in file `name`, or None when missing or
+    unreadable (it only dates a killed session; the file times are used then)."""
     try:
-        hb = rf.read_json(Path(exp) / HEARTBEAT)
+        hb = rf.read_json(Path(exp) / name)
         return {"start": float(hb["start"]), "alive": float(hb["alive"])}
     except (RunFolderError, KeyError, TypeError, ValueError):
         return None
 
 
-def _close_killed_sessions(m: dict, exp: Path) -> None:
-    """Sessions a kill left open end at the last heartbeat of the process that opened them
-    (`end_from`: "heartbeat"), else at the run folder's last write ("file times")."""
-    hb = _last_beat(exp)
+def _close_killed_sessions(m: dict, exp: Path, keys=None, beats=None) -> None:
+    """Sessions a kill left open (of the runs `keys`; default every run) end at the last
+    heartbeat of the process that opened them, read from the heartbeat file of the shard the
+    session names (`end_from`: "heartbeat"), else at the run folder's last write ("file
+    times"). `beats` (file name -> beat) overrides files read before this process's own
+    heartbeat replaced them."""
     for r in m["runs"]:
+        if keys is not None and r["key"] not in keys:
+            continue
         for s in r["sessions"]:
             if s.get("end") is None:
+                name = Shard.from_tag(s.get("shard")).file(HEARTBEAT)
+                hb = beats[name] if beats and name in beats else _last_beat(exp, name)
                 if hb is not None and s["t0"] >= hb["start"] - 1.0:
                     last, s["end_from"] = max(hb["alive"], s["t0"]), "heartbeat"
                 else:
@@ -408,6 +436,308 @@ def _close_killed_sessions(m: dict, exp: Path) -> None:
 
 def wall_s(r: dict) -> float:
     return sum(s.get("wall_s") or 0.0 for s in r["sessions"])
+
+
+# ---------------------------------------------------------------------------------------------
+# a grid across hosts: shards, claims, the manifest under a lock
+# ---------------------------------------------------------------------------------------------
+
+
+class ShardError(ValueError):
+    """A --shard value that names no shard."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Shard:
+    """Shard `index` of `count` of a grid (docs/cluster.md). The grid's units of work, in
+    grid order (`units`), are dealt out as cards: unit k belongs to shard k % count, so every
+    shard finds its part alone, with no coordination. `named` False: a plain run (the whole
+    grid, the unsharded file names)."""
+    index: int = 0
+    count: int = 1
+    named: bool = False
+
+    @property
+    def tag(self) -> str | None:
+        return f"{self.index}/{self.count}" if self.named else None
+
+    @classmethod
+    def from_tag(cls, tag: str | None) -> "Shard":
+        if tag is None:
+            return cls()
+        i, n = (int(x) for x in tag.split("/"))
+        return cls(i, n, True)
+
+    def file(self, name: str) -> str:
+        """The shard's own file for `name`: heartbeat.json -> heartbeat-shard-0of2.json."""
+        if not self.named:
+            return name
+        stem, ext = name.rsplit(".", 1)
+        return f"{stem}-shard-{self.index}of{self.count}.{ext}"
+
+    def takes(self, unit: int) -> bool:
+        return unit % self.count == self.index
+
+
+def parse_shard(text: str | None, environ=os.environ) -> Shard:
+    """`--shard I/N` (0 <= I < N), or `slurm`: I and N from the job array
+    (SLURM_ARRAY_TASK_ID minus SLURM_ARRAY_TASK_MIN, SLURM_ARRAY_TASK_COUNT)."""
+    if text is None:
+        return Shard()
+    if text == "slurm":
+        tid, count = environ.get("SLURM_ARRAY_TASK_ID"), environ.get("SLURM_ARRAY_TASK_COUNT")
+        if tid is None or count is None:
+            raise ShardError("--shard slurm: SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT "
+                             "are not set (run it as a task of a job array, sbatch --array "
+                             "0-3, or give --shard I/N)")
+        try:
+            i = int(tid) - int(environ.get("SLURM_ARRAY_TASK_MIN", 0))
+            n = int(count)
+        except ValueError:
+            raise ShardError(f"--shard slurm: SLURM_ARRAY_TASK_ID={tid!r} / "
+                             f"SLURM_ARRAY_TASK_COUNT={count!r} are not integers") from None
+        where = (f" (SLURM_ARRAY_TASK_ID={tid}, SLURM_ARRAY_TASK_COUNT={count}: the array "
+                 f"must be one range without steps, e.g. --array=0-{n - 1})")
+    else:
+        parts = text.split("/")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            i, n = int(parts[0]), int(parts[1])
+        except ValueError:
+            raise ShardError(f"--shard {text!r}: expected I/N (shard I of N, counted from 0, "
+                             f"e.g. 0/2) or slurm") from None
+        where = ""
+    if n < 1:
+        raise ShardError(f"--shard: {n} shards; there must be at least 1{where}")
+    if not 0 <= i < n:
+        raise ShardError(f"--shard: shard {i} of {n} does not exist (0 <= I < N){where}")
+    return Shard(i, n, True)
+
+
+def units(specs, lockstep: bool) -> list[list[int]]:
+    """The grid's units of work (indices into `specs`), in grid order: a (task, seed)'s arms
+    when they run side by side, else each run alone."""
+    if not lockstep:
+        return [[k] for k in range(len(specs))]
+    groups: dict = {}
+    for k, s in enumerate(specs):
+        groups.setdefault((s.task, s.seed), []).append(k)
+    return list(groups.values())
+
+
+@contextlib.contextmanager
+def _locked(exp: Path):
+    """The experiment folder's lock (flock on FOLDER/experiment.lock), held by whoever reads
+    and writes the manifest or the claims. Not reentrant: never nested."""
+    with open(Path(exp) / LOCK, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _left(m: dict) -> list[str]:
+    return [r["key"] for r in m["runs"] if r["status"] != "done"]
+
+
+def create_or_join(exp: Path, m: dict) -> dict:
+    """The experiment's manifest: `m`, written if the folder has none, else the one there
+    (RunFolderError if it is another experiment). Under the lock, so that shards starting
+    together on a new folder agree on one manifest."""
+    exp.mkdir(parents=True, exist_ok=True)
+    with _locked(exp):
+        if not (exp / MANIFEST).exists():
+            rf.write_json(exp / MANIFEST, m)
+            return m
+        old = read_manifest(exp)
+    if not same_experiment(old, m):
+        raise RunFolderError(f"{exp} holds another experiment; continue it with --resume "
+                             f"{exp} or choose another --out")
+    return old
+
+
+def same_experiment(old: dict, new: dict) -> bool:
+    return (Protocol.from_json(old["protocol"]).to_json() == new["protocol"]
+            and old["arms"] == new["arms"] and old["share_gen0"] == new["share_gen0"])
+
+
+class ClaimError(RunFolderError):
+    """A run folder that another live process is training."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:                   # another user's process
+        return True
+    return True
+
+
+class _Claims:
+    """The run folders this process trains, each claimed by a file FOLDER/<run>.claim
+    (created with O_CREAT|O_EXCL, holding host, pid, shard and start time; removed when the
+    unit is done or the process ends normally). Taken and released under the folder's lock.
+
+    A claim of this host is stale when its process is gone; one of another host when its
+    file was not touched for CLAIM_STALE_S (the holder's heartbeat touches it every minute;
+    the hosts' clocks must agree to well within that). A stale claim is taken over, with a
+    note; an unreadable one can only be a crash's leftover (a claim is written under the
+    lock), so it is stale too."""
+
+    def __init__(self, exp: Path, shard: Shard):
+        self.exp = Path(exp)
+        self.me = {"host": socket.gethostname(), "pid": os.getpid(), "shard": shard.tag}
+        self.held: dict[str, dict] = {}       # run folder -> our claim
+
+    def path(self, folder: str) -> Path:
+        return self.exp / (folder + CLAIM)
+
+    def read(self, folder: str) -> dict | None:
+        try:
+            c = json.loads(self.path(folder).read_text())
+            return c if isinstance(c, dict) else None
+        except (OSError, ValueError):
+            return None
+
+    def stale(self, folder: str, c: dict | None) -> str | None:
+        """Why claim `c` of `folder` is stale, or None while its holder lives."""
+        if c is None:
+            return "it is unreadable"
+        if c.get("host") == self.me["host"]:
+            pid = c.get("pid")
+            if isinstance(pid, int) and pid != os.getpid() and _alive(pid):
+                return None
+            return "its process is gone"
+        try:
+            age = time.time() - self.path(folder).stat().st_mtime
+        except FileNotFoundError:
+            return "it is gone"
+        if age > CLAIM_STALE_S:
+            return f"its holder last touched it {age:.0f} s ago (> {CLAIM_STALE_S:.0f} s)"
+        return None
+
+    @staticmethod
+    def who(c: dict) -> str:
+        shard = f"shard {c['shard']}" if c.get("shard") else "no --shard"
+        return f"host {c.get('host')} pid {c.get('pid')} ({shard}, since {c.get('since')})"
+
+    def take(self, folders) -> None:
+        """Claim every run folder of `folders` or none (ClaimError naming the holder). The
+        caller holds the lock."""
+        notes = []
+        for f in folders:
+            if f in self.held or not self.path(f).exists():
+                continue
+            c = self.read(f)
+            why = self.stale(f, c)
+            if why is None:
+                raise ClaimError(f"{self.exp / f} is being trained by {self.who(c)}, as its "
+                                 f"claim {self.path(f)} says; this process leaves it alone "
+                                 f"(if that process is gone, delete the claim)")
+            notes.append((f, c, why))
+        for f, c, why in notes:
+            print(f"note: {f}: taking over the stale claim of "
+                  f"{self.who(c) if c else 'an unknown process'} ({why})")
+            self.path(f).unlink(missing_ok=True)
+        for f in folders:
+            if f in self.held:
+                continue
+            claim = {**self.me, "since": _now(), "t0": time.time()}
+            fd = os.open(self.path(f), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            with os.fdopen(fd, "w") as fh:
+                fh.write(json.dumps(claim) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            self.held[f] = claim
+
+    def check(self, folders) -> None:
+        """ClaimError if a claim of ours was taken over (this process was taken for dead)."""
+        for f in folders:
+            if f in self.held and self.read(f) != self.held[f]:
+                raise ClaimError(f"{self.path(f)} is no longer this process's (taken over by "
+                                 f"{self.who(self.read(f) or {})}): stopping without writing")
+
+    def release(self, folders) -> None:
+        for f in folders:
+            if f in self.held:
+                if self.read(f) == self.held[f]:
+                    self.path(f).unlink(missing_ok=True)
+                del self.held[f]
+
+    def touch(self) -> None:
+        for f in list(self.held):
+            try:
+                os.utime(self.path(f))
+            except OSError:
+                pass
+
+
+class _Manifest:
+    """The manifest as one process writes it. Every write merges this process's run records
+    (those of the units it holds) into the file on disk, re-read under the lock, and replaces
+    it atomically (`rf.write_json`: temp file + rename): shards never overwrite each other's
+    records. `completed` is set by the write that found runs not done and left none: the one
+    process that finished the grid, which runs the analysis."""
+
+    def __init__(self, exp: Path, m: dict, shard: Shard):
+        self.exp, self.m, self.shard = Path(exp), m, shard
+        self.by_key = {r["key"]: r for r in m["runs"]}
+        self.claims = _Claims(exp, shard)
+        name = shard.file(HEARTBEAT)
+        self.beats = {name: _last_beat(exp, name)}   # before this process's heartbeat starts
+        self.completed = False
+
+    def session(self) -> dict:
+        """What a session entry says of who ran it."""
+        return {"shard": self.shard.tag, "host": self.claims.me["host"], "pid": os.getpid()}
+
+    def _merge(self, keys) -> dict:
+        self.claims.check([self.by_key[k]["folder"] for k in keys])
+        disk = read_manifest(self.exp)
+        before = _left(disk)
+        disk["runs"] = [self.by_key[r["key"]] if r["key"] in keys else r for r in disk["runs"]]
+        rf.write_json(self.exp / MANIFEST, disk)
+        if before and not _left(disk):
+            self.completed = True
+        return disk
+
+    def save(self, keys) -> None:
+        with _locked(self.exp):
+            self._merge(set(keys))
+
+    def left(self) -> list[str]:
+        """The grid's runs not done, as the manifest on disk has them."""
+        with _locked(self.exp):
+            return _left(read_manifest(self.exp))
+
+    @contextlib.contextmanager
+    def unit(self, keys):
+        """Hold the runs `keys` (one unit of work): claim their folders, take their records
+        as they are on disk, close the sessions a kill left open in them; release at the
+        end."""
+        keys = set(keys)
+        folders = [self.by_key[k]["folder"] for k in keys]
+        with _locked(self.exp):
+            self.claims.take(folders)
+            try:
+                for r in read_manifest(self.exp)["runs"]:
+                    if r["key"] in keys:
+                        self.by_key[r["key"]].clear()
+                        self.by_key[r["key"]].update(r)
+                _close_killed_sessions(self.m, self.exp, keys, self.beats)
+                self._merge(keys)
+            except BaseException:
+                self.claims.release(folders)
+                raise
+        try:
+            yield
+        finally:
+            with _locked(self.exp):
+                self.claims.release(folders)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -442,81 +772,99 @@ def _pace(rate, exp: Path, later) -> str:
             f"robot-updates left take {left * per / 3600:.1f} h")
 
 
-def _one_by_one(exp: Path, m: dict, specs, cfgs, devices: int, common) -> int:
-    """Each run in turn, through `jaxvox.evolve`'s own command line."""
-    by_key = {r["key"]: r for r in m["runs"]}
+def _one_by_one(book: _Manifest, specs, cfgs, devices: int, common) -> int:
+    """Each run of this process's shard in turn, through `jaxvox.evolve`'s own command
+    line."""
+    exp, m = book.exp, book.m
+    mine = [k for n, (k,) in enumerate(units(specs, False)) if book.shard.takes(n)]
     rate = []                    # (robot-updates trained, seconds) of this session's runs
-    for k, (spec, cfg) in enumerate(zip(specs, cfgs)):
-        rec = by_key[spec.key]
-        out = exp / spec.folder
-        st = state(out, cfg)
-        rec["robot_updates"] = cfg.budget * cfg.ppo_updates
-        if st == "done" and (out / "best.gif").exists():
-            print(f"[{k + 1}/{len(specs)}] {spec.key}: finished, skipped")
-            rec["status"] = "done"
-            continue
-        if st == "new" and m["share_gen0"]:
-            donor = next((o for o, c in zip(specs[:k], cfgs[:k])
-                          if c.task == cfg.task and c.seed == cfg.seed and gen0_matches(c, cfg)
-                          and (exp / o.folder / "gen_00" / rf.GENERATION).exists()), None)
-            if donor is not None:
-                seed_gen0(exp / donor.folder, out, cfg)
-                rec["gen0_from"] = donor.key
-                st = "partial"
-                print(f"[{k + 1}/{len(specs)}] {spec.key}: generation 0 copied from "
-                      f"{donor.key}")
-        rf.fault(f"experiment-run-{k}")
-        argv = (["--resume", str(out)] if st != "new"
-                else [*spec.evolve_args, "--out", str(out)]) + common
-        print(f"[{k + 1}/{len(specs)}] {spec.key}: "
-              f"{'resuming' if st != 'new' else 'starting'} "
-              f"python -m jaxvox.evolve {' '.join(argv)}")
-        t0, before = time.time(), trained(out)
-        rec["status"] = "running"
-        rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices,
-                                **session_info()})
-        rf.write_json(exp / MANIFEST, m)
-        rc = evolve.main(argv)
-        sess = rec["sessions"][-1]
-        sess.update(end=_now(), wall_s=time.time() - t0, rc=rc)
-        rec["status"] = "done" if rc == 0 and trained(out) >= cfg.budget else "stopped"
-        rf.write_json(exp / MANIFEST, m)
-        if rc != 0:
-            print(f"{spec.key}: jaxvox.evolve ended with code {rc}; the experiment stops "
-                  f"(continue with python -m jaxvox.experiment --resume {exp})")
+    for k in mine:
+        spec, cfg = specs[k], cfgs[k]
+        with book.unit([spec.key]):
+            rc = _one_run(book, specs, cfgs, k, devices, common, rate, mine)
+        if rc:
             return rc
-        rate.append(((trained(out) - before) * cfg.ppo_updates, sess["wall_s"]))
-        print(f"[{k + 1}/{len(specs)}] {spec.key}: done in {sess['wall_s']:.0f} s; "
-              + _pace(rate, exp, list(zip(specs[k + 1:], cfgs[k + 1:]))))
     return 0
 
 
-def _lockstep(exp: Path, m: dict, specs, cfgs, devices: int, checkpoint_minutes: float,
+def _one_run(book: _Manifest, specs, cfgs, k: int, devices: int, common, rate, mine) -> int:
+    exp, m = book.exp, book.m
+    spec, cfg = specs[k], cfgs[k]
+    rec = book.by_key[spec.key]
+    out = exp / spec.folder
+    st = state(out, cfg)
+    rec["robot_updates"] = cfg.budget * cfg.ppo_updates
+    if st == "done" and (out / "best.gif").exists():
+        print(f"[{k + 1}/{len(specs)}] {spec.key}: finished, skipped")
+        rec["status"] = "done"
+        book.save([spec.key])
+        return 0
+    if st == "new" and m["share_gen0"]:
+        # another shard's donor counts once its generation 0 is written (its generation.json
+        # comes last); if it is not yet, this run trains its own, the same robots
+        donor = next((o for o, c in zip(specs[:k], cfgs[:k])
+                      if c.task == cfg.task and c.seed == cfg.seed and gen0_matches(c, cfg)
+                      and (exp / o.folder / "gen_00" / rf.GENERATION).exists()), None)
+        if donor is not None:
+            seed_gen0(exp / donor.folder, out, cfg)
+            rec["gen0_from"] = donor.key
+            st = "partial"
+            print(f"[{k + 1}/{len(specs)}] {spec.key}: generation 0 copied from "
+                  f"{donor.key}")
+    rf.fault(f"experiment-run-{k}")
+    argv = (["--resume", str(out)] if st != "new"
+            else [*spec.evolve_args, "--out", str(out)]) + common
+    print(f"[{k + 1}/{len(specs)}] {spec.key}: "
+          f"{'resuming' if st != 'new' else 'starting'} "
+          f"python -m jaxvox.evolve {' '.join(argv)}")
+    t0, before = time.time(), trained(out)
+    rec["status"] = "running"
+    rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices,
+                            **book.session(), **session_info()})
+    book.save([spec.key])
+    rc = evolve.main(argv)
+    sess = rec["sessions"][-1]
+    sess.update(end=_now(), wall_s=time.time() - t0, rc=rc)
+    rec["status"] = "done" if rc == 0 and trained(out) >= cfg.budget else "stopped"
+    book.save([spec.key])
+    if rc != 0:
+        print(f"{spec.key}: jaxvox.evolve ended with code {rc}; the experiment stops "
+              f"(continue with python -m jaxvox.experiment --resume {exp})")
+        return rc
+    rate.append(((trained(out) - before) * cfg.ppo_updates, sess["wall_s"]))
+    later = [(specs[j], cfgs[j]) for j in mine if j > k]
+    print(f"[{k + 1}/{len(specs)}] {spec.key}: done in {sess['wall_s']:.0f} s; "
+          + _pace(rate, exp, later))
+    return 0
+
+
+def _lockstep(book: _Manifest, specs, cfgs, devices: int, checkpoint_minutes: float,
               progress: bool) -> int:
-    """The runs of each (task, seed) side by side: generation g of every arm is trained in
-    one batch (`trainer.train_together`), then each arm's generation is saved in its own run
-    folder, as `jaxvox.evolve` saves it."""
-    by_key = {r["key"]: r for r in m["runs"]}
-    groups: dict = {}
-    for spec, cfg in zip(specs, cfgs):
-        groups.setdefault((spec.task, spec.seed), []).append((spec, cfg))
+    """The runs of each (task, seed) of this process's shard side by side: generation g of
+    every arm is trained in one batch (`trainer.train_together`), then each arm's generation
+    is saved in its own run folder, as `jaxvox.evolve` saves it."""
+    groups = [[(specs[k], cfgs[k]) for k in u] for n, u in enumerate(units(specs, True))
+              if book.shard.takes(n)]
     rate = []
-    for n, group in enumerate(groups.values()):
+    for n, group in enumerate(groups):
         t0 = time.time()
-        ru = _lockstep_group(exp, m, group, by_key, devices, checkpoint_minutes, progress)
+        with book.unit([spec.key for spec, _ in group]):
+            ru = _lockstep_group(book, group, devices, checkpoint_minutes, progress)
         if ru:
             rate.append((ru, time.time() - t0))
-            later = [sc for g in list(groups.values())[n + 1:] for sc in g]
-            print(f"{group[0][0].task} seed {group[0][0].seed}: " + _pace(rate, exp, later))
+            later = [sc for g in groups[n + 1:] for sc in g]
+            print(f"{group[0][0].task} seed {group[0][0].seed}: " + _pace(rate, book.exp, later))
     return 0
 
 
-def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
-                    checkpoint_minutes: float, progress: bool) -> int:
+def _lockstep_group(book: _Manifest, group, devices: int, checkpoint_minutes: float,
+                    progress: bool) -> int:
     """Run one (task, seed)'s arms side by side; the robot-updates trained."""
+    exp, m = book.exp, book.m
+    keys = [spec.key for spec, _ in group]
     name = f"{group[0][0].task} seed {group[0][0].seed}"
     outs = [exp / spec.folder for spec, _ in group]
-    recs = [by_key[spec.key] for spec, _ in group]
+    recs = [book.by_key[k] for k in keys]
     sts = [state(o, c) for o, (_, c) in zip(outs, group)]
     for rec, (_, cfg) in zip(recs, group):
         rec["robot_updates"] = cfg.budget * cfg.ppo_updates
@@ -524,6 +872,7 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
         for rec, (spec, _) in zip(recs, group):
             rec["status"] = "done"
             print(f"{spec.key}: finished, skipped")
+        book.save(keys)
         return 0
     loop.enable_compilation_cache()
     donor_spec, donor_cfg = group[0]
@@ -534,9 +883,9 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
     for rec in recs:
         rec["status"] = "running"
         rec["sessions"].append({"start": _now(), "t0": time.time(), "end": None,
-                                "devices": devices, "lockstep": [s.key for s, _ in group],
+                                "devices": devices, "lockstep": keys, **book.session(),
                                 **session_info()})
-    rf.write_json(exp / MANIFEST, m)
+    book.save(keys)
 
     # the trainers before anything runs on JAX (they set the CPU's device count)
     holder: list = []
@@ -570,7 +919,7 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
             print(f"{spec.key}: generation 0 copied from {donor_spec.key}")
             opened(k, loop.Run(cfg, outs[k], resume=True))
             waiting.remove(k)
-        rf.write_json(exp / MANIFEST, m)       # gen0_from, before a kill could lose it
+        book.save(keys)                        # gen0_from, before a kill could lose it
 
     for k, (spec, cfg) in enumerate(group):
         if k not in waiting:
@@ -606,17 +955,19 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
                 f.unlink()
             if g == 0 and waiting:
                 open_waiting()
+        bar.close()
+        for k in sorted(runs):                 # "done" in the manifest: the folder finished
+            if not (outs[k] / "best.gif").exists():
+                evolve.write_best_gif(outs[k], print)
     finally:
         bar.close()
         for k, rec in enumerate(recs):
             sess = rec["sessions"][-1]
             sess.update(end=_now(), wall_s=time.time() - sess["t0"])
-            done = k in runs and runs[k].done
+            done = k in runs and runs[k].done and (outs[k] / "best.gif").exists()
             rec["status"] = "done" if done else "stopped"
-        rf.write_json(exp / MANIFEST, m)
+        book.save(keys)
     for k, r in sorted(runs.items()):
-        if not (outs[k] / "best.gif").exists():
-            evolve.write_best_gif(outs[k], print)
         r.summary()
     print(f"{name}: {len(runs)} arms finished side by side")
     # robot-updates this process trained: a checkpoint's updates were trained before it
@@ -625,26 +976,40 @@ def _lockstep_group(exp: Path, m: dict, group, by_key, devices: int,
 
 
 def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,
-                   progress: bool = True, analyse: bool = True) -> int:
-    """Run every unfinished run of manifest `m` in folder `exp`; 0 when all are done."""
+                   progress: bool = True, analyse: bool = True, shard: Shard = Shard()) -> int:
+    """Run every unfinished run of manifest `m` in folder `exp` (of `shard`'s units only, if
+    it is one); 0 when they are done. The analysis is run by a plain run, and by the shard
+    whose write finished the grid."""
     exp = Path(exp)
-    _close_killed_sessions(m, exp)
-    rf.write_json(exp / MANIFEST, m)
+    book = _Manifest(exp, m, shard)
     specs = specs_of(m)
     cfgs = [config_of(s) for s in specs]
     common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
     if not progress:
         common.append("--no-progress")
-    heart = _Heartbeat(exp)
+    heart = _Heartbeat(exp, name=shard.file(HEARTBEAT), touch=book.claims.touch,
+                       shard=shard.tag)
     try:
         if m.get("lockstep"):
-            rc = _lockstep(exp, m, specs, cfgs, devices, checkpoint_minutes, progress)
+            rc = _lockstep(book, specs, cfgs, devices, checkpoint_minutes, progress)
         else:
-            rc = _one_by_one(exp, m, specs, cfgs, devices, common)
+            rc = _one_by_one(book, specs, cfgs, devices, common)
     finally:
         heart.stop()
     if rc:
         return rc
+    left = book.left()
+    if shard.named and not book.completed:
+        if left:
+            print(f"shard {shard.tag}: its part of the grid is done; {len(left)} of the "
+                  f"grid's {len(specs)} runs remain, for the other shards")
+        else:
+            print(f"shard {shard.tag}: its part is done and so is the grid (the analysis is "
+                  f"the shard's that finished it; again: python -m jaxvox.analysis {exp})")
+        return 0
+    if left:                                     # a plain run leaves none; say so if it did
+        print(f"{len(left)} runs are not done: {', '.join(left)}")
+        return 1
     print(f"all {len(specs)} runs finished")
     if analyse:
         try:
@@ -721,6 +1086,11 @@ def parser() -> argparse.ArgumentParser:
     a("--devices", type=int, default=0, help="passed to jaxvox.evolve (0: every core)")
     a("--checkpoint-minutes", type=float, default=10.0, help="passed to jaxvox.evolve")
     a("--no-progress", action="store_true", help="no progress bars")
+    a("--shard", metavar="I/N", default=None,
+      help="train only shard I of N (0-based) of the grid, for N hosts or a Slurm job array "
+           "on one shared folder ('slurm': I and N from SLURM_ARRAY_TASK_ID and "
+           "SLURM_ARRAY_TASK_COUNT); unit k of the grid (a task and seed's arms side by side, "
+           "or one run --one-by-one) is shard k %% N's. docs/cluster.md")
     return p
 
 
@@ -728,6 +1098,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ns = parser().parse_args(argv)
     try:
+        shard = parse_shard(ns.shard)
         if ns.resume is not None:
             exp = Path(ns.resume)
             m = read_manifest(exp)
@@ -748,40 +1119,70 @@ def main(argv=None) -> int:
                 config_of(s)                     # evolve refuses bad settings here
             if (exp / MANIFEST).exists():
                 old = read_manifest(exp)
-                if Protocol.from_json(old["protocol"]).to_json() != m["protocol"] or \
-                        old["arms"] != m["arms"] or \
-                        old["share_gen0"] != m["share_gen0"]:
+                if not same_experiment(old, m):
                     print(f"error: {exp} holds another experiment; continue it with --resume "
                           f"{exp} or choose another --out", file=sys.stderr)
                     return 2
                 m = old
         if p.precision == "float64":
             sim.enable_x64()           # evogym's float64; a float32 grid leaves x64 off
-        if ns.resume is not None and ns.lockstep is not None:
+        if ns.resume is not None and ns.lockstep is not None and not shard.named:
             m["lockstep"] = ns.lockstep
+        if shard.named:
+            _same_mode(m, ns.lockstep)
         print(describe(p, arms, m["share_gen0"]))
         print("runs: " + ("the arms of a task and seed side by side (one batch per generation)"
                           if m.get("lockstep") else "one after another"))
         if ns.dry_run:
-            for s in specs_of(m):
-                print(f"  {s.folder}: python -m jaxvox.evolve {' '.join(s.evolve_args)}")
+            specs = specs_of(m)
+            mine = [k for n, u in enumerate(units(specs, m.get("lockstep")))
+                    if shard.takes(n) for k in u]
+            if shard.named:
+                print(f"shard {shard.tag} trains {len(mine)} of the {len(specs)} runs "
+                      f"(unit k of the grid is shard k % {shard.count}'s):")
+            for k in mine:
+                s = specs[k]
+                done = (exp / s.folder / "best.gif").exists() and \
+                    state(exp / s.folder, config_of(s)) == "done"
+                print(f"  {s.folder}: " + ("finished, skipped" if done else
+                                           f"python -m jaxvox.evolve {' '.join(s.evolve_args)}"))
             return 0
-        exp.mkdir(parents=True, exist_ok=True)
+        if ns.resume is None:
+            m = create_or_join(exp, m)
+            if shard.named:
+                _same_mode(m, ns.lockstep)
+        elif ns.lockstep is not None and not shard.named:
+            with _locked(exp):                   # the mode is the manifest's, not a run's
+                disk = read_manifest(exp)
+                disk["lockstep"] = ns.lockstep
+                rf.write_json(exp / MANIFEST, disk)
         print(f"experiment folder: {exp}")
-        with open(exp / LOG, "a") as logf:
+        with open(exp / shard.file(LOG), "a") as logf:
             out, sys.stdout = sys.stdout, _Tee(sys.stdout, logf)
             try:
                 print(f"--- {_now()}: python -m jaxvox.experiment {' '.join(argv)}")
                 return run_experiment(exp, m, ns.devices, ns.checkpoint_minutes,
-                                      not ns.no_progress, not ns.no_analysis)
+                                      not ns.no_progress, not ns.no_analysis, shard)
             finally:
                 sys.stdout = out
+    except ShardError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (RunFolderError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("\ninterrupted; continue with --resume", file=sys.stderr)
         return 130
+
+
+def _same_mode(m: dict, lockstep: bool | None) -> None:
+    """Shards deal out units of the manifest's mode: one shard cannot change it."""
+    if lockstep is not None and lockstep != bool(m.get("lockstep")):
+        have = "side by side (--lockstep)" if m.get("lockstep") else "--one-by-one"
+        raise ShardError(f"the experiment runs {have}, and every shard must deal out the "
+                         f"same units: drop --lockstep/--one-by-one here (change the mode "
+                         f"with a plain --resume, no shard running)")
 
 
 if __name__ == "__main__":
