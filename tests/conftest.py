@@ -12,16 +12,20 @@ if str(_ROOT) not in sys.path:  # make `tests.reference` importable under plain 
     sys.path.insert(0, str(_ROOT))
 
 # Fast-mode programs take tens of seconds to compile on a 2-core CPU, and many tests compile the
-# same one (same world, same shapes). JAX's persistent cache, set here through the environment
-# before jax is imported, shares them between the xdist workers, later runs and the `python -m
-# jaxvox...` subprocesses the tests start. The key covers the program, compiler options and JAX
-# version, so a hit is the same executable. Set JAX_COMPILATION_CACHE_DIR="" to switch it off.
-# (No size limit: JAX needs the `filelock` package for one, and without it turns the cache off.)
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+# same one (same world, same shapes). jaxvox's shared compilation cache (sim.xla_cache: whole
+# entries or none, checked on reading, one folder per kind of host) keeps them for the xdist
+# workers, later runs and the `python -m jaxvox...` subprocesses the tests start (they read
+# $JAXVOX_COMPILATION_CACHE). The key covers the program, compiler options and JAX version, so
+# a hit is the same executable. Set JAXVOX_COMPILATION_CACHE=0 to switch it off.
+os.environ.setdefault("JAXVOX_COMPILATION_CACHE",
                       str(Path.home() / ".cache" / "jaxvox" / "xla-cache-tests"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
-import jax  # noqa: E402  (after the cache settings above, which jax reads at import)
+import jax  # noqa: E402  (after the settings above, which jax reads at import)
+
+from sim import xla_cache  # noqa: E402
+
+xla_cache.enable()
 
 # the simulator computes in float64 (`import sim` leaves JAX's settings alone; sim.build
 # refuses 32-bit mode): on for every test, before any array is created

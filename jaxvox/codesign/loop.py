@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -16,6 +15,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from sim import xla_cache
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
@@ -108,13 +108,10 @@ def _load_state(out: Path, cfg: EvolveConfig):
 
 
 def enable_compilation_cache() -> None:
-    """Keep compiled PPO programs on disk (`$JAXVOX_COMPILATION_CACHE`, default
-    ~/.cache/jaxvox/xla; "0" disables), so a resumed or repeated run skips compilation."""
-    if jax.config.jax_compilation_cache_dir:
-        return
-    d = os.environ.get("JAXVOX_COMPILATION_CACHE", str(Path.home() / ".cache/jaxvox/xla"))
-    if d and d != "0":
-        jax.config.update("jax_compilation_cache_dir", d)
+    """Keep compiled programs on disk (`sim.xla_cache`: $JAXVOX_COMPILATION_CACHE, default
+    ~/.cache/jaxvox/xla; "0" disables), so a resumed or repeated run skips compilation; safe
+    for several processes and hosts on one folder."""
+    xla_cache.enable()
 
 
 def open_folder(cfg: EvolveConfig, out: Path, resume: bool) -> None:

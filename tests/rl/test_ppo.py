@@ -350,6 +350,7 @@ _F32_TRAIN = r"""
 import dataclasses, json
 import jax, jax.numpy as jnp, numpy as np
 assert not jax.config.jax_enable_x64
+from sim import xla_cache; xla_cache.enable()   # the suite's cache (tests/conftest.py)
 from jaxvox.rl import policy as pol, ppo
 from tests.rl.test_ppo import TINY, WALKER_BODY, SMALL_BODY
 cfg = dataclasses.replace(TINY, precision="float32")

@@ -32,6 +32,7 @@ import json, sys
 import numpy as np
 import jax, jax.numpy as jnp
 assert not jax.config.jax_enable_x64
+from sim import xla_cache; xla_cache.enable()   # the suite's cache (tests/conftest.py)
 import sim
 from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS

@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
+    from sim import xla_cache; xla_cache.enable()   # the suite's cache (tests/conftest.py)
     import sim
     from sim import shard
     sim.enable_x64()
@@ -57,6 +58,7 @@ def test_sharded_step_matches_vmap():
 
 PPO_SCRIPT = textwrap.dedent("""
     import jax
+    from sim import xla_cache; xla_cache.enable()   # the suite's cache (tests/conftest.py)
     jax.config.update("jax_num_cpu_devices", 2)
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp, numpy as np
