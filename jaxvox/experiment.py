@@ -531,7 +531,12 @@ def _locked(exp: Path):
     """The experiment folder's lock (flock on FOLDER/experiment.lock), held by whoever reads
     and writes the manifest or the claims. Not reentrant: never nested."""
     with open(Path(exp) / LOCK, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX)
+        except OSError as e:
+            raise RunFolderError(f"cannot lock {Path(exp) / LOCK} ({e}): the experiment "
+                                 f"folder needs a file system with working flock "
+                                 f"(docs/cluster.md)") from None
         try:
             yield
         finally:
@@ -722,8 +727,8 @@ class _Manifest:
         keys = set(keys)
         folders = [self.by_key[k]["folder"] for k in keys]
         with _locked(self.exp):
-            self.claims.take(folders)
             try:
+                self.claims.take(folders)
                 for r in read_manifest(self.exp)["runs"]:
                     if r["key"] in keys:
                         self.by_key[r["key"]].clear()
@@ -775,12 +780,10 @@ def _pace(rate, exp: Path, later) -> str:
 def _one_by_one(book: _Manifest, specs, cfgs, devices: int, common) -> int:
     """Each run of this process's shard in turn, through `jaxvox.evolve`'s own command
     line."""
-    exp, m = book.exp, book.m
     mine = [k for n, (k,) in enumerate(units(specs, False)) if book.shard.takes(n)]
     rate = []                    # (robot-updates trained, seconds) of this session's runs
     for k in mine:
-        spec, cfg = specs[k], cfgs[k]
-        with book.unit([spec.key]):
+        with book.unit([specs[k].key]):
             rc = _one_run(book, specs, cfgs, k, devices, common, rate, mine)
         if rc:
             return rc
