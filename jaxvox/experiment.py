@@ -74,8 +74,8 @@ LOG = "experiment.log"
 HEARTBEAT = "heartbeat.json"
 HEARTBEAT_S = 60.0
 LOCK = "experiment.lock"
-CLAIM = ".claim"                 # FOLDER/<run folder>.claim: the run is being trained
-CLAIM_STALE_S = 10 * HEARTBEAT_S # another host's claim untouched this long is taken over
+CLAIM = ".claim"                  # FOLDER/<run folder>.claim: the run is being trained
+CLAIM_STALE_S = 10 * HEARTBEAT_S  # another host's claim untouched this long is taken over
 FORMAT = 1
 
 #: arm name -> (evolve --method, --crossover-rate)
