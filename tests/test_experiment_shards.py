@@ -345,7 +345,8 @@ def test_shard_processes_share_a_new_folder(tmp_path, monkeypatch):
 
 @pytest.mark.skipif(os.environ.get("JAXVOX_SLOW_TESTS") != "1",
                     reason="trains for real (three processes compile the tiny grid's PPO "
-                           "programs); set JAXVOX_SLOW_TESTS=1")
+                           "programs: 608 s measured on the 2-core CPU, shared); set "
+                           "JAXVOX_SLOW_TESTS=1")
 @pytest.mark.xdist_group("experiment-real")
 def test_two_real_shards_train_what_one_process_trains(tmp_path):
     """The tiny grid with two seeds (two units: a seed's three arms side by side), as shards
