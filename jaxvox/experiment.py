@@ -27,36 +27,17 @@ both give the same folder).
 
 Resumable as a whole: a finished run is skipped, an unfinished one continues with evolve's
 resume (from its last generation, or from its training checkpoint), a missing one starts.
-`experiment.json` in the experiment folder is the manifest (protocol, arms, the runs with
-their evolve arguments, status and wall time per session); `heartbeat.json` holds the time,
-rewritten every minute while the runner lives, so that a session a kill leaves open is closed
-at its last beat. The analysis (`jaxvox.analysis`) is written to `analysis/` once every run is
-finished.
-
-A grid across hosts (docs/cluster.md): `--shard I/N` (or `slurm`, from a job array) trains only
-the units k of the grid with k % N == I (a unit: a task and seed's arms side by side, or one run
-`--one-by-one`), on one folder shared by all shards. Each run folder being trained is claimed by
-FOLDER/<run>.claim (host, pid, shard), so no two processes train it; manifest writes merge only
-the writer's run records into the file, under flock on FOLDER/experiment.lock; heartbeat and log
-are the shard's own (heartbeat-shard-IofN.json, experiment-shard-IofN.log). The shard whose
-write finds the grid complete runs the analysis; the others say how many runs remain.
+The experiment folder's own files (manifest, heartbeats, and for a grid across hosts
+`--shard`'s claims and lock) are `jaxvox.manifest`'s; the protocols and the grid are
+`jaxvox.protocols`'. The analysis (`jaxvox.analysis`) is written to `analysis/` once every
+run is finished.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
-import datetime as _dt
-import fcntl
-import functools
-import json
 import os
-import platform
 import shutil
-import socket
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -64,192 +45,20 @@ import sim
 from jaxvox import analysis, evolve
 from jaxvox.codesign import loop
 from jaxvox.codesign import runfolder as rf
-from jaxvox.codesign.config import PAPER_BUDGETS, ConfigError, EvolveConfig
+from jaxvox.codesign.config import ConfigError, EvolveConfig
 from jaxvox.codesign.runfolder import RunFolderError
 from jaxvox.codesign.trainer import Trainer, train_together
 from jaxvox.envs.tasks import TASK_NAMES
-
-MANIFEST = "experiment.json"
-LOG = "experiment.log"
-HEARTBEAT = "heartbeat.json"
-HEARTBEAT_S = 60.0
-LOCK = "experiment.lock"
-CLAIM = ".claim"                  # FOLDER/<run folder>.claim: the run is being trained
-CLAIM_STALE_S = 10 * HEARTBEAT_S  # another host's claim untouched this long is taken over
-FORMAT = 1
-
-#: arm name -> (evolve --method, --crossover-rate)
-ARMS = {
-    "lamarck-cx": ("lamarck", 0.5),
-    "lamarck": ("lamarck", 0.0),
-    "baseline": ("baseline", 0.0),
-}
-#: measured seconds per robot-update (task -> (seconds, how)): the dry run's cost estimate
-RATES = {
-    "Carrier-v0": (0.50, "2026-12-24, 2-core AMD EPYC, 10 bodies: 40 and 80 updates, 236 s "
-                         "and 423 s"),
-    "BridgeWalker-v0": (0.50, "2026-12-24, 2-core AMD EPYC, the cpu10h grid's seed 2"),
-    "Walker-v0": (0.091, "2026-12-24, 2-core AMD EPYC, a paper-size generation of 25 bodies"),
-}
-#: The paper's tasks (its section 4.2), in the order the issue asks for them.
-PAPER_TASKS = ("BridgeWalker-v0", "Carrier-v0", "Carrier-v1", "BidirectionalWalker-v0",
-               "ObstacleTraverser-v1", "Pusher-v0")
-#: config fields that generation 0 does not depend on (arms differing only here share it)
-GEN0_FREE = frozenset({"method", "crossover_rate", "mutation_rate", "elite_rate_high",
-                       "elite_rate_low", "share_hv", "inherit_obs_stats", "budget"})
-
-
-@dataclasses.dataclass(frozen=True)
-class Protocol:
-    """The settings of every run of an experiment (what differs between runs: task, arm, seed)."""
-    name: str
-    about: str
-    population: int
-    budgets: tuple             # ((task, robots trained), ...); a task not listed gets `budget`
-    budget: int
-    ppo_updates: int
-    eval_interval: int
-    seeds: tuple
-    tasks: tuple
-    ppo_envs: int = 4
-    ppo_steps: int = 128
-    episode_steps: int | None = None
-    elite_rate_low: float = 0.0
-    for_results: bool = True   # False: a plumbing test, not a test of any claim
-    precision: str = "float64" # the simulator's (float32: fast mode, docs/engine.md "float32")
-
-    def budget_of(self, task: str) -> int:
-        return dict(self.budgets).get(task, self.budget)
-
-    def robot_updates(self, task: str, arms: int, share_gen0: bool = True) -> int:
-        """PPO robot-updates of one seed's arms of `task` (generation 0 once if shared)."""
-        b = self.budget_of(task)
-        robots = arms * b - (arms - 1) * self.population * share_gen0
-        return robots * self.ppo_updates
-
-    def to_json(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["budgets"] = dict(self.budgets)
-        d["seeds"], d["tasks"] = list(self.seeds), list(self.tasks)
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict) -> "Protocol":
-        d = dict(d)
-        d["budgets"] = tuple(sorted(d["budgets"].items()))
-        d["seeds"], d["tasks"] = tuple(d["seeds"]), tuple(d["tasks"])
-        return cls(**d)
-
-
-def _paper_budgets():
-    return tuple(sorted((t, PAPER_BUDGETS[t]) for t in PAPER_TASKS))
-
-
-PROTOCOLS = {
-    "tiny": Protocol(
-        "tiny", "plumbing test only (controllers do not learn in 3 updates): population 3, "
-        "5 robots per run, 3 PPO updates of 2 envs x 16 steps, 20-step episodes, evaluation "
-        "every 2 updates, seed 0, Walker-v0",
-        population=3, budgets=(), budget=5, ppo_updates=3, eval_interval=2, seeds=(0,),
-        tasks=("Walker-v0",), ppo_envs=2, ppo_steps=16, episode_steps=20, for_results=False),
-    "cpu10h": Protocol(
-        "cpu10h", "the largest BridgeWalker-v0 grid that fits ~10 h of the 2-core CPU at the "
-        "rates measured on 2026-12-17 (0.86 s per robot-update with 10 bodies, 1.10 s with 6): "
-        "population 10, 16 robots per run (one generation of 6 children per arm), 500 PPO "
-        "updates of 4 envs x 128 steps, the task's episodes, evaluation every 25 updates, "
-        "seeds 0-2; 42,000 robot-updates",
-        population=10, budgets=(), budget=16, ppo_updates=500, eval_interval=25,
-        seeds=(0, 1, 2), tasks=("BridgeWalker-v0",)),
-    "ga-cpu": Protocol(
-        "ga-cpu", "the paper's three claims on Carrier-v0 in 17-21 h of the 2-core CPU "
-        "(0.47-0.53 s per robot-update measured on 2026-12-24 with 10 bodies; the rounds of "
-        "15-24 children train side by side, which was faster per robot on BridgeWalker-v0): "
-        "population 10, 40 robots per run (generation 0 shared by the arms, then 5 "
-        "generations of 5, 6, 7, 8 and 4 children), 300 PPO updates of 4 envs x 128 steps, "
-        "the task's episodes, evaluation every 25 updates, seeds 0-4; 150,000 robot-updates",
-        population=10, budgets=(), budget=40, ppo_updates=300, eval_interval=25,
-        seeds=(0, 1, 2, 3, 4), tasks=("Carrier-v0",)),
-    "paper": Protocol(
-        "paper", "the paper's (section 4.2): population 25, its budget per task "
-        "(BridgeWalker-v0 250, Carrier-v0 500, Carrier-v1 330, BidirectionalWalker-v0, "
-        "ObstacleTraverser-v1 and Pusher-v0 750), 1000 PPO updates of 4 envs x 128 steps, "
-        "evaluation every 50 updates, seeds 0-2, the six tasks",
-        population=25, budgets=_paper_budgets(), budget=250, ppo_updates=1000,
-        eval_interval=50, seeds=(0, 1, 2), tasks=PAPER_TASKS),
-}
-
-
-def customise(p: Protocol, tasks=None, seeds=None, population=None, budget=None,
-              ppo_updates=None, eval_interval=None, precision=None) -> Protocol:
-    """`p` with a sub-grid (tasks, seeds) or changed sizes; sizes change the name."""
-    changes, named = {}, []
-    if tasks:
-        changes["tasks"] = tuple(tasks)
-    if seeds:
-        changes["seeds"] = tuple(int(s) for s in seeds)
-    for field, v in (("population", population), ("ppo_updates", ppo_updates),
-                     ("eval_interval", eval_interval), ("precision", precision)):
-        if v is not None and v != getattr(p, field):
-            changes[field] = v
-            named.append(f"{field}={v}")
-    if budget is not None:
-        changes["budget"], changes["budgets"] = budget, ()
-        named.append(f"budget={budget}")
-    if named:
-        changes["name"] = f"{p.name}+{','.join(named)}"
-        changes["about"] = p.about + f" (changed: {', '.join(named)})"
-        if (ppo_updates or p.ppo_updates) < analysis.MIN_UPDATES:
-            changes["for_results"] = False
-    return dataclasses.replace(p, **changes)
+from jaxvox.manifest import (HEARTBEAT, LOG, MANIFEST, Book, Heartbeat, Shard, ShardError,
+                             create_or_join, locked, new_manifest, now, parse_shard,
+                             read_manifest, same_experiment, session_info, specs_of, units)
+from jaxvox.protocols import (ARMS, PROTOCOLS, Protocol, config_of, customise, describe,
+                              gen0_matches)
 
 
 # ---------------------------------------------------------------------------------------------
-# the grid
+# the run folders
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class RunSpec:
-    task: str
-    arm: str
-    seed: int
-    folder: str                 # relative to the experiment folder
-    evolve_args: tuple          # `python -m jaxvox.evolve` arguments (without --out)
-
-    @property
-    def key(self) -> str:
-        return f"{self.task}/{self.arm}/s{self.seed}"
-
-
-def run_name(task: str, arm: str, seed: int) -> str:
-    return f"{task}-{arm}-s{seed}"
-
-
-def evolve_args(p: Protocol, task: str, arm: str, seed: int) -> list[str]:
-    method, cx = ARMS[arm]
-    a = ["--task", task, "--method", method, "--crossover-rate", repr(cx),
-         "--population", str(p.population), "--budget", str(p.budget_of(task)),
-         "--ppo-updates", str(p.ppo_updates), "--ppo-envs", str(p.ppo_envs),
-         "--ppo-steps", str(p.ppo_steps), "--eval-interval", str(p.eval_interval),
-         "--elite-rate-low", repr(p.elite_rate_low), "--seed", str(seed)]
-    if p.episode_steps is not None:
-        a += ["--episode-steps", str(p.episode_steps)]
-    if p.precision != "float64":
-        a += ["--precision", p.precision]
-    return a
-
-
-def grid(p: Protocol, arms) -> list[RunSpec]:
-    """Every run, in the order they are run: task, then seed, then arm."""
-    return [RunSpec(t, a, s, run_name(t, a, s), tuple(evolve_args(p, t, a, s)))
-            for t in p.tasks for s in p.seeds for a in arms]
-
-
-def config_of(spec: RunSpec):
-    """The EvolveConfig evolve's own command line makes of the run's arguments."""
-    cfg = evolve.config_from_args(evolve.parser().parse_args(list(spec.evolve_args)))
-    cfg.validate()
-    return cfg
 
 
 def saved_config(run: Path):
@@ -280,11 +89,6 @@ def state(run: Path, cfg) -> str:
     return "done" if trained(run) >= cfg.budget else "partial"
 
 
-def gen0_matches(a, b) -> bool:
-    da, db = a.to_json(), b.to_json()
-    return all(da[k] == db[k] for k in da if k not in GEN0_FREE)
-
-
 def seed_gen0(donor: Path, run: Path, cfg) -> None:
     """Make `run` a run folder of `cfg` whose generation 0 is a copy of `donor`'s (built
     beside it and renamed into place: a kill leaves either no run or the whole copy)."""
@@ -300,449 +104,6 @@ def seed_gen0(donor: Path, run: Path, cfg) -> None:
     if run.exists():
         run.rmdir()                        # empty (checked by state())
     os.replace(tmp, run)
-
-
-# ---------------------------------------------------------------------------------------------
-# the manifest
-# ---------------------------------------------------------------------------------------------
-
-
-def _now() -> str:
-    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
-
-
-def session_info() -> dict:
-    """This machine's CPU model and core count and the code's commit, kept with each session
-    in the manifest: one grid's sessions can run on machines of very different speed
-    (benchmarks/README.md) and with later code."""
-    model = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": model, "cores": os.cpu_count(), "jaxvox_commit": _commit()}
-
-
-@functools.lru_cache(maxsize=None)
-def _commit() -> str | None:
-    """HEAD when this process first asks (its code was imported then: a later commit in the
-    checkout does not change what the process runs)."""
-    try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                           capture_output=True, text=True, timeout=10)
-        return r.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def new_manifest(p: Protocol, arms, share_gen0: bool, argv, lockstep: bool = False) -> dict:
-    runs = [{"key": s.key, "task": s.task, "arm": s.arm, "seed": s.seed, "folder": s.folder,
-             "evolve_args": list(s.evolve_args), "robot_updates": 0, "status": "pending",
-             "gen0_from": None, "sessions": []} for s in grid(p, arms)]
-    return {"kind": "jaxvox.experiment", "format": FORMAT, "protocol": p.to_json(),
-            "arms": {a: {"method": ARMS[a][0], "crossover_rate": ARMS[a][1]} for a in arms},
-            "share_gen0": share_gen0, "lockstep": lockstep, "created": _now(),
-            "jaxvox_commit": _commit(),
-            "command": ["python", "-m", "jaxvox.experiment", *argv], "runs": runs}
-
-
-def read_manifest(exp: Path) -> dict:
-    m = rf.read_json(Path(exp) / MANIFEST)
-    if not isinstance(m, dict) or m.get("kind") != "jaxvox.experiment":
-        raise RunFolderError(f"{Path(exp) / MANIFEST} is not a jaxvox.experiment manifest")
-    if m.get("format") != FORMAT:
-        raise RunFolderError(f"{Path(exp) / MANIFEST}: format {m.get('format')} is not {FORMAT}")
-    return m
-
-
-def specs_of(m: dict) -> list[RunSpec]:
-    return [RunSpec(r["task"], r["arm"], r["seed"], r["folder"], tuple(r["evolve_args"]))
-            for r in m["runs"]]
-
-
-def _last_write(run: Path) -> float | None:
-    times = [f.stat().st_mtime for f in Path(run).rglob("*") if f.is_file()]
-    return max(times) if times else None
-
-
-class _Heartbeat:
-    """While the runner lives, FOLDER/heartbeat.json (a shard's: heartbeat-shard-IofN.json)
-    holds the time, rewritten every `every` seconds (a daemon thread): a session that a kill
-    leaves open ends at the last beat. File times cannot tell that once the folder went through
-    git (a checkout stamps every file with its own time: a session of 2026-12-22 was closed
-    36 h long that way). Each beat also calls `touch` (the claims' own beat)."""
-
-    def __init__(self, exp: Path, every: float = HEARTBEAT_S, name: str = HEARTBEAT,
-                 touch=None, shard: str | None = None):
-        self.path, self.every, self.start = Path(exp) / name, every, time.time()
-        self.touch, self.shard = touch, shard
-        self._stop = threading.Event()
-        self.beat()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def beat(self) -> None:
-        rf.write_json(self.path, {"pid": os.getpid(), "host": socket.gethostname(),
-                                  "shard": self.shard, "start": self.start,
-                                  "alive": time.time()})
-        if self.touch is not None:
-            self.touch()
-
-    def _loop(self) -> None:
-        while not self._stop.wait(self.every):
-            self.beat()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.beat()
-
-
-def _last_beat(exp: Path, name: str = HEARTBEAT) -> dict | None:
-    """The last heartbeat ({"start", "alive"} times) in file `name`, or None when missing or
-    unreadable (it only dates a killed session; the file times are used then)."""
-    try:
-        hb = rf.read_json(Path(exp) / name)
-        return {"start": float(hb["start"]), "alive": float(hb["alive"])}
-    except (RunFolderError, KeyError, TypeError, ValueError):
-        return None
-
-
-def _close_killed_sessions(m: dict, exp: Path, keys=None, beats=None) -> None:
-    """Sessions a kill left open (of the runs `keys`; default every run) end at the last
-    heartbeat of the process that opened them, read from the heartbeat file of the shard the
-    session names (`end_from`: "heartbeat"), else at the run folder's last write ("file
-    times"). `beats` (file name -> beat) overrides files read before this process's own
-    heartbeat replaced them."""
-    for r in m["runs"]:
-        if keys is not None and r["key"] not in keys:
-            continue
-        for s in r["sessions"]:
-            if s.get("end") is None:
-                name = Shard.from_tag(s.get("shard")).file(HEARTBEAT)
-                hb = beats[name] if beats and name in beats else _last_beat(exp, name)
-                if hb is not None and s["t0"] >= hb["start"] - 1.0:
-                    last, s["end_from"] = max(hb["alive"], s["t0"]), "heartbeat"
-                else:
-                    last, s["end_from"] = _last_write(exp / r["folder"]), "file times"
-                s["end"] = None if last is None else _dt.datetime.fromtimestamp(
-                    last).astimezone().isoformat(timespec="seconds")
-                s["wall_s"] = None if last is None else max(0.0, last - s["t0"])
-                s["killed"] = True
-
-
-def wall_s(r: dict) -> float:
-    return sum(s.get("wall_s") or 0.0 for s in r["sessions"])
-
-
-# ---------------------------------------------------------------------------------------------
-# a grid across hosts: shards, claims, the manifest under a lock
-# ---------------------------------------------------------------------------------------------
-
-
-class ShardError(ValueError):
-    """A --shard value that names no shard."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Shard:
-    """Shard `index` of `count` of a grid (docs/cluster.md). The grid's units of work, in
-    grid order (`units`), are dealt out as cards: unit k belongs to shard k % count, so every
-    shard finds its part alone, with no coordination. `named` False: a plain run (the whole
-    grid, the unsharded file names)."""
-    index: int = 0
-    count: int = 1
-    named: bool = False
-
-    @property
-    def tag(self) -> str | None:
-        return f"{self.index}/{self.count}" if self.named else None
-
-    @classmethod
-    def from_tag(cls, tag: str | None) -> "Shard":
-        if tag is None:
-            return cls()
-        i, n = (int(x) for x in tag.split("/"))
-        return cls(i, n, True)
-
-    def file(self, name: str) -> str:
-        """The shard's own file for `name`: heartbeat.json -> heartbeat-shard-0of2.json."""
-        if not self.named:
-            return name
-        stem, ext = name.rsplit(".", 1)
-        return f"{stem}-shard-{self.index}of{self.count}.{ext}"
-
-    def takes(self, unit: int) -> bool:
-        return unit % self.count == self.index
-
-
-def parse_shard(text: str | None, environ=os.environ) -> Shard:
-    """`--shard I/N` (0 <= I < N), or `slurm`: I and N from the job array
-    (SLURM_ARRAY_TASK_ID minus SLURM_ARRAY_TASK_MIN, SLURM_ARRAY_TASK_COUNT)."""
-    if text is None:
-        return Shard()
-    if text == "slurm":
-        tid, count = environ.get("SLURM_ARRAY_TASK_ID"), environ.get("SLURM_ARRAY_TASK_COUNT")
-        if tid is None or count is None:
-            raise ShardError("--shard slurm: SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT "
-                             "are not set (run it as a task of a job array, sbatch --array "
-                             "0-3, or give --shard I/N)")
-        try:
-            i = int(tid) - int(environ.get("SLURM_ARRAY_TASK_MIN", 0))
-            n = int(count)
-        except ValueError:
-            raise ShardError(f"--shard slurm: SLURM_ARRAY_TASK_ID={tid!r} / "
-                             f"SLURM_ARRAY_TASK_COUNT={count!r} are not integers") from None
-        where = (f" (SLURM_ARRAY_TASK_ID={tid}, SLURM_ARRAY_TASK_COUNT={count}: the array "
-                 f"must be one range without steps, e.g. --array=0-{n - 1})")
-    else:
-        parts = text.split("/")
-        try:
-            if len(parts) != 2:
-                raise ValueError
-            i, n = int(parts[0]), int(parts[1])
-        except ValueError:
-            raise ShardError(f"--shard {text!r}: expected I/N (shard I of N, counted from 0, "
-                             f"e.g. 0/2) or slurm") from None
-        where = ""
-    if n < 1:
-        raise ShardError(f"--shard: {n} shards; there must be at least 1{where}")
-    if not 0 <= i < n:
-        raise ShardError(f"--shard: shard {i} of {n} does not exist (0 <= I < N){where}")
-    return Shard(i, n, True)
-
-
-def units(specs, lockstep: bool) -> list[list[int]]:
-    """The grid's units of work (indices into `specs`), in grid order: a (task, seed)'s arms
-    when they run side by side, else each run alone."""
-    if not lockstep:
-        return [[k] for k in range(len(specs))]
-    groups: dict = {}
-    for k, s in enumerate(specs):
-        groups.setdefault((s.task, s.seed), []).append(k)
-    return list(groups.values())
-
-
-@contextlib.contextmanager
-def _locked(exp: Path):
-    """The experiment folder's lock (flock on FOLDER/experiment.lock), held by whoever reads
-    and writes the manifest or the claims. Not reentrant: never nested."""
-    with open(Path(exp) / LOCK, "a") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX)
-        except OSError as e:
-            raise RunFolderError(f"cannot lock {Path(exp) / LOCK} ({e}): the experiment "
-                                 f"folder needs a file system with working flock "
-                                 f"(docs/cluster.md)") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def _left(m: dict) -> list[str]:
-    return [r["key"] for r in m["runs"] if r["status"] != "done"]
-
-
-def create_or_join(exp: Path, m: dict) -> dict:
-    """The experiment's manifest: `m`, written if the folder has none, else the one there
-    (RunFolderError if it is another experiment). Under the lock, so that shards starting
-    together on a new folder agree on one manifest."""
-    exp.mkdir(parents=True, exist_ok=True)
-    with _locked(exp):
-        if not (exp / MANIFEST).exists():
-            rf.write_json(exp / MANIFEST, m)
-            return m
-        old = read_manifest(exp)
-    if not same_experiment(old, m):
-        raise RunFolderError(f"{exp} holds another experiment; continue it with --resume "
-                             f"{exp} or choose another --out")
-    return old
-
-
-def same_experiment(old: dict, new: dict) -> bool:
-    return (Protocol.from_json(old["protocol"]).to_json() == new["protocol"]
-            and old["arms"] == new["arms"] and old["share_gen0"] == new["share_gen0"])
-
-
-class ClaimError(RunFolderError):
-    """A run folder that another live process is training."""
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:                   # another user's process
-        return True
-    return True
-
-
-class _Claims:
-    """The run folders this process trains, each claimed by a file FOLDER/<run>.claim
-    (created with O_CREAT|O_EXCL, holding host, pid, shard and start time; removed when the
-    unit is done or the process ends normally). Taken and released under the folder's lock.
-
-    A claim of this host is stale when its process is gone; one of another host when its
-    file was not touched for CLAIM_STALE_S (the holder's heartbeat touches it every minute;
-    the hosts' clocks must agree to well within that). A stale claim is taken over, with a
-    note; an unreadable one can only be a crash's leftover (a claim is written under the
-    lock), so it is stale too."""
-
-    def __init__(self, exp: Path, shard: Shard):
-        self.exp = Path(exp)
-        self.me = {"host": socket.gethostname(), "pid": os.getpid(), "shard": shard.tag}
-        self.held: dict[str, dict] = {}       # run folder -> our claim
-
-    def path(self, folder: str) -> Path:
-        return self.exp / (folder + CLAIM)
-
-    def read(self, folder: str) -> dict | None:
-        try:
-            c = json.loads(self.path(folder).read_text())
-            return c if isinstance(c, dict) else None
-        except (OSError, ValueError):
-            return None
-
-    def stale(self, folder: str, c: dict | None) -> str | None:
-        """Why claim `c` of `folder` is stale, or None while its holder lives."""
-        if c is None:
-            return "it is unreadable"
-        if c.get("host") == self.me["host"]:
-            pid = c.get("pid")
-            if isinstance(pid, int) and pid != os.getpid() and _alive(pid):
-                return None
-            return "its process is gone"
-        try:
-            age = time.time() - self.path(folder).stat().st_mtime
-        except FileNotFoundError:
-            return "it is gone"
-        if age > CLAIM_STALE_S:
-            return f"its holder last touched it {age:.0f} s ago (> {CLAIM_STALE_S:.0f} s)"
-        return None
-
-    @staticmethod
-    def who(c: dict) -> str:
-        shard = f"shard {c['shard']}" if c.get("shard") else "no --shard"
-        return f"host {c.get('host')} pid {c.get('pid')} ({shard}, since {c.get('since')})"
-
-    def take(self, folders) -> None:
-        """Claim every run folder of `folders` or none (ClaimError naming the holder). The
-        caller holds the lock."""
-        notes = []
-        for f in folders:
-            if f in self.held or not self.path(f).exists():
-                continue
-            c = self.read(f)
-            why = self.stale(f, c)
-            if why is None:
-                raise ClaimError(f"{self.exp / f} is being trained by {self.who(c)}, as its "
-                                 f"claim {self.path(f)} says; this process leaves it alone "
-                                 f"(if that process is gone, delete the claim)")
-            notes.append((f, c, why))
-        for f, c, why in notes:
-            print(f"note: {f}: taking over the stale claim of "
-                  f"{self.who(c) if c else 'an unknown process'} ({why})")
-            self.path(f).unlink(missing_ok=True)
-        for f in folders:
-            if f in self.held:
-                continue
-            claim = {**self.me, "since": _now(), "t0": time.time()}
-            fd = os.open(self.path(f), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            with os.fdopen(fd, "w") as fh:
-                fh.write(json.dumps(claim) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            self.held[f] = claim
-
-    def check(self, folders) -> None:
-        """ClaimError if a claim of ours was taken over (this process was taken for dead)."""
-        for f in folders:
-            if f in self.held and self.read(f) != self.held[f]:
-                raise ClaimError(f"{self.path(f)} is no longer this process's (taken over by "
-                                 f"{self.who(self.read(f) or {})}): stopping without writing")
-
-    def release(self, folders) -> None:
-        for f in folders:
-            if f in self.held:
-                if self.read(f) == self.held[f]:
-                    self.path(f).unlink(missing_ok=True)
-                del self.held[f]
-
-    def touch(self) -> None:
-        for f in list(self.held):
-            try:
-                os.utime(self.path(f))
-            except OSError:
-                pass
-
-
-class _Manifest:
-    """The manifest as one process writes it. Every write merges this process's run records
-    (those of the units it holds) into the file on disk, re-read under the lock, and replaces
-    it atomically (`rf.write_json`: temp file + rename): shards never overwrite each other's
-    records. `completed` is set by the write that found runs not done and left none: the one
-    process that finished the grid, which runs the analysis."""
-
-    def __init__(self, exp: Path, m: dict, shard: Shard):
-        self.exp, self.m, self.shard = Path(exp), m, shard
-        self.by_key = {r["key"]: r for r in m["runs"]}
-        self.claims = _Claims(exp, shard)
-        name = shard.file(HEARTBEAT)
-        self.beats = {name: _last_beat(exp, name)}   # before this process's heartbeat starts
-        self.completed = False
-
-    def session(self) -> dict:
-        """What a session entry says of who ran it."""
-        return {"shard": self.shard.tag, "host": self.claims.me["host"], "pid": os.getpid()}
-
-    def _merge(self, keys) -> dict:
-        self.claims.check([self.by_key[k]["folder"] for k in keys])
-        disk = read_manifest(self.exp)
-        before = _left(disk)
-        disk["runs"] = [self.by_key[r["key"]] if r["key"] in keys else r for r in disk["runs"]]
-        rf.write_json(self.exp / MANIFEST, disk)
-        if before and not _left(disk):
-            self.completed = True
-        return disk
-
-    def save(self, keys) -> None:
-        with _locked(self.exp):
-            self._merge(set(keys))
-
-    def left(self) -> list[str]:
-        """The grid's runs not done, as the manifest on disk has them."""
-        with _locked(self.exp):
-            return _left(read_manifest(self.exp))
-
-    @contextlib.contextmanager
-    def unit(self, keys):
-        """Hold the runs `keys` (one unit of work): claim their folders, take their records
-        as they are on disk, close the sessions a kill left open in them; release at the
-        end."""
-        keys = set(keys)
-        folders = [self.by_key[k]["folder"] for k in keys]
-        with _locked(self.exp):
-            try:
-                self.claims.take(folders)
-                for r in read_manifest(self.exp)["runs"]:
-                    if r["key"] in keys:
-                        self.by_key[r["key"]].clear()
-                        self.by_key[r["key"]].update(r)
-                _close_killed_sessions(self.m, self.exp, keys, self.beats)
-                self._merge(keys)
-            except BaseException:
-                self.claims.release(folders)
-                raise
-        try:
-            yield
-        finally:
-            with _locked(self.exp):
-                self.claims.release(folders)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -777,7 +138,7 @@ def _pace(rate, exp: Path, later) -> str:
             f"robot-updates left take {left * per / 3600:.1f} h")
 
 
-def _one_by_one(book: _Manifest, specs, cfgs, devices: int, common) -> int:
+def _one_by_one(book: Book, specs, cfgs, devices: int, common) -> int:
     """Each run of this process's shard in turn, through `jaxvox.evolve`'s own command
     line."""
     mine = [k for n, (k,) in enumerate(units(specs, False)) if book.shard.takes(n)]
@@ -790,7 +151,7 @@ def _one_by_one(book: _Manifest, specs, cfgs, devices: int, common) -> int:
     return 0
 
 
-def _one_run(book: _Manifest, specs, cfgs, k: int, devices: int, common, rate, mine) -> int:
+def _one_run(book: Book, specs, cfgs, k: int, devices: int, common, rate, mine) -> int:
     exp, m = book.exp, book.m
     spec, cfg = specs[k], cfgs[k]
     rec = book.by_key[spec.key]
@@ -822,12 +183,12 @@ def _one_run(book: _Manifest, specs, cfgs, k: int, devices: int, common, rate, m
           f"python -m jaxvox.evolve {' '.join(argv)}")
     t0, before = time.time(), trained(out)
     rec["status"] = "running"
-    rec["sessions"].append({"start": _now(), "t0": t0, "end": None, "devices": devices,
+    rec["sessions"].append({"start": now(), "t0": t0, "end": None, "devices": devices,
                             **book.session(), **session_info()})
     book.save([spec.key])
     rc = evolve.main(argv)
     sess = rec["sessions"][-1]
-    sess.update(end=_now(), wall_s=time.time() - t0, rc=rc)
+    sess.update(end=now(), wall_s=time.time() - t0, rc=rc)
     rec["status"] = "done" if rc == 0 and trained(out) >= cfg.budget else "stopped"
     book.save([spec.key])
     if rc != 0:
@@ -841,7 +202,7 @@ def _one_run(book: _Manifest, specs, cfgs, k: int, devices: int, common, rate, m
     return 0
 
 
-def _lockstep(book: _Manifest, specs, cfgs, devices: int, checkpoint_minutes: float,
+def _lockstep(book: Book, specs, cfgs, devices: int, checkpoint_minutes: float,
               progress: bool) -> int:
     """The runs of each (task, seed) of this process's shard side by side: generation g of
     every arm is trained in one batch (`trainer.train_together`), then each arm's generation
@@ -860,7 +221,7 @@ def _lockstep(book: _Manifest, specs, cfgs, devices: int, checkpoint_minutes: fl
     return 0
 
 
-def _lockstep_group(book: _Manifest, group, devices: int, checkpoint_minutes: float,
+def _lockstep_group(book: Book, group, devices: int, checkpoint_minutes: float,
                     progress: bool) -> int:
     """Run one (task, seed)'s arms side by side; the robot-updates trained."""
     exp, m = book.exp, book.m
@@ -885,7 +246,7 @@ def _lockstep_group(book: _Manifest, group, devices: int, checkpoint_minutes: fl
     runs: dict = {}
     for rec in recs:
         rec["status"] = "running"
-        rec["sessions"].append({"start": _now(), "t0": time.time(), "end": None,
+        rec["sessions"].append({"start": now(), "t0": time.time(), "end": None,
                                 "devices": devices, "lockstep": keys, **book.session(),
                                 **session_info()})
     book.save(keys)
@@ -966,7 +327,7 @@ def _lockstep_group(book: _Manifest, group, devices: int, checkpoint_minutes: fl
         bar.close()
         for k, rec in enumerate(recs):
             sess = rec["sessions"][-1]
-            sess.update(end=_now(), wall_s=time.time() - sess["t0"])
+            sess.update(end=now(), wall_s=time.time() - sess["t0"])
             done = k in runs and runs[k].done and (outs[k] / "best.gif").exists()
             rec["status"] = "done" if done else "stopped"
         book.save(keys)
@@ -984,13 +345,13 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
     it is one); 0 when they are done. The analysis is run by a plain run, and by the shard
     whose write finished the grid."""
     exp = Path(exp)
-    book = _Manifest(exp, m, shard)
+    book = Book(exp, m, shard)
     specs = specs_of(m)
     cfgs = [config_of(s) for s in specs]
     common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
     if not progress:
         common.append("--no-progress")
-    heart = _Heartbeat(exp, name=shard.file(HEARTBEAT), touch=book.claims.touch,
+    heart = Heartbeat(exp, name=shard.file(HEARTBEAT), touch=book.claims.touch,
                        shard=shard.tag)
     try:
         if m.get("lockstep"):
@@ -1023,31 +384,6 @@ def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: flo
             print(f"analysis written to {exp / 'analysis'} ({len(res['files'])} files); the "
                   f"report: python -m jaxvox.report {exp}")
     return 0
-
-
-def describe(p: Protocol, arms, share_gen0: bool) -> str:
-    arm_s = ", ".join(f"{a} (--method {ARMS[a][0]} --crossover-rate {ARMS[a][1]})"
-                      for a in arms)
-    lines = [f"protocol {p.name}: {p.about}", f"arms: {arm_s}",
-             f"{len(p.tasks)} task(s) x {len(p.seeds)} seed(s) x {len(arms)} arm(s) = "
-             f"{len(p.tasks) * len(p.seeds) * len(arms)} runs"
-             + (" (generation 0 shared by the arms of a task and seed)" if share_gen0 else "")]
-    total = 0
-    for t in p.tasks:
-        ru = p.robot_updates(t, len(arms), share_gen0) * len(p.seeds)
-        total += ru
-        lines.append(f"  {t}: {p.budget_of(t)} robots per run, {ru:,} robot-updates "
-                     f"({ru * p.ppo_envs * p.ppo_steps:,} env steps)")
-    lines.append(f"total {total:,} robot-updates"
-                 + ("" if p.for_results else f"; not meant for results (fewer than "
-                                              f"{analysis.MIN_UPDATES} PPO updates per robot)"))
-    hours = [(t, p.robot_updates(t, len(arms), share_gen0) * len(p.seeds) * RATES[t][0] / 3600)
-             for t in p.tasks if t in RATES]
-    for t, h in hours:
-        lines.append(f"  {t}: ~{h:.1f} h at {RATES[t][0]} s per robot-update ({RATES[t][1]})")
-    if hours and len(hours) == len(p.tasks):
-        lines.append(f"cost: ~{sum(h for _, h in hours):.1f} h of this kind of machine")
-    return "\n".join(lines)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -1155,7 +491,7 @@ def main(argv=None) -> int:
             if shard.named:
                 _same_mode(m, ns.lockstep)
         elif ns.lockstep is not None and not shard.named:
-            with _locked(exp):                   # the mode is the manifest's, not a run's
+            with locked(exp):                   # the mode is the manifest's, not a run's
                 disk = read_manifest(exp)
                 disk["lockstep"] = ns.lockstep
                 rf.write_json(exp / MANIFEST, disk)
@@ -1163,7 +499,7 @@ def main(argv=None) -> int:
         with open(exp / shard.file(LOG), "a") as logf:
             out, sys.stdout = sys.stdout, _Tee(sys.stdout, logf)
             try:
-                print(f"--- {_now()}: python -m jaxvox.experiment {' '.join(argv)}")
+                print(f"--- {now()}: python -m jaxvox.experiment {' '.join(argv)}")
                 return run_experiment(exp, m, ns.devices, ns.checkpoint_minutes,
                                       not ns.no_progress, not ns.no_analysis, shard)
             finally:

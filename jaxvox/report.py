@@ -32,7 +32,7 @@ from jaxvox import analysis as an
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign.runfolder import RunFolderError
 from jaxvox.envs.draw import COLORS
-from jaxvox.experiment import read_manifest, wall_s
+from jaxvox.manifest import read_manifest, wall_s
 from jaxvox.viz import plot, replay
 
 _NAMES = {0: "empty", 1: "rigid", 2: "soft", 3: "horizontal actuator", 4: "vertical actuator",

@@ -22,6 +22,8 @@ from handmade import curve_rows
 from jaxvox import evolve
 from jaxvox import analysis as an
 from jaxvox import experiment as ex
+from jaxvox import manifest as mf
+from jaxvox import protocols
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 
@@ -96,34 +98,34 @@ class FakeEvolve:
 
 
 def test_protocols_are_the_papers_and_stated():
-    p = ex.PROTOCOLS["paper"]
+    p = protocols.PROTOCOLS["paper"]
     want = {"BridgeWalker-v0": 250, "Carrier-v0": 500, "Carrier-v1": 330,
             "BidirectionalWalker-v0": 750, "ObstacleTraverser-v1": 750, "Pusher-v0": 750}
     assert set(p.tasks) == set(want) and p.tasks[0] == "BridgeWalker-v0"
-    specs = ex.grid(p, list(ex.ARMS))
+    specs = protocols.grid(p, list(protocols.ARMS))
     assert len(specs) == 6 * 3 * 3
     for s in specs:
-        cfg = ex.config_of(s)
+        cfg = protocols.config_of(s)
         assert (cfg.task, cfg.population, cfg.budget, cfg.ppo_updates, cfg.eval_interval,
                 cfg.ppo_envs, cfg.ppo_steps) == (s.task, 25, want[s.task], 1000, 50, 4, 128)
-        assert (cfg.method, cfg.crossover_rate) == ex.ARMS[s.arm]
+        assert (cfg.method, cfg.crossover_rate) == protocols.ARMS[s.arm]
     assert {s.seed for s in specs} == {0, 1, 2}
-    assert ex.config_of(specs[0]).crossover_rate == 0.5 and specs[0].arm == "lamarck-cx"
+    assert protocols.config_of(specs[0]).crossover_rate == 0.5 and specs[0].arm == "lamarck-cx"
     for name in ("paper", "cpu10h", "ga-cpu"):
-        assert ex.PROTOCOLS[name].for_results
-        assert ex.PROTOCOLS[name].ppo_updates >= an.MIN_UPDATES
+        assert protocols.PROTOCOLS[name].for_results
+        assert protocols.PROTOCOLS[name].ppo_updates >= an.MIN_UPDATES
     # ga-cpu tests the GA's claims: >= 5 generations of children, >= 5 seeds (with 4 no sign
     # pattern of the paired test reaches p <= 0.05), population >= 10, >= 300 updates
-    ga = ex.PROTOCOLS["ga-cpu"]
+    ga = protocols.PROTOCOLS["ga-cpu"]
     kids = S.generation_schedule(ga.budget, ga.population).children
     assert len(kids) >= 5 and len(ga.seeds) >= 5 and ga.population >= 10
     assert ga.tasks == ("Carrier-v0",) and ga.robot_updates("Carrier-v0", 3) * 5 == 150_000
-    dry = ex.describe(ga, list(ex.ARMS), True)
+    dry = protocols.describe(ga, list(protocols.ARMS), True)
     assert "Carrier-v0: ~20.8 h at 0.5 s per robot-update" in dry and "cost: ~20.8 h" in dry
-    assert not ex.PROTOCOLS["tiny"].for_results
-    short = ex.customise(ex.PROTOCOLS["cpu10h"], ppo_updates=100)
+    assert not protocols.PROTOCOLS["tiny"].for_results
+    short = protocols.customise(protocols.PROTOCOLS["cpu10h"], ppo_updates=100)
     assert short.name == "cpu10h+ppo_updates=100" and not short.for_results
-    assert ex.customise(ex.PROTOCOLS["paper"], tasks=["Carrier-v0"]).name == "paper"
+    assert protocols.customise(protocols.PROTOCOLS["paper"], tasks=["Carrier-v0"]).name == "paper"
     # robot-updates: BridgeWalker-v0, 3 arms sharing generation 0: (250 + 2 x 225) x 1000
     assert p.robot_updates("BridgeWalker-v0", 3) == 700_000
     assert p.robot_updates("BridgeWalker-v0", 3, share_gen0=False) == 750_000
@@ -143,7 +145,7 @@ def test_grid_kill_resume_skip(tmp_path, monkeypatch, capsys):
         ex.main(args)
     # run 1 died in its generation 1: generation 0 copied from run 0, nothing else finished
     assert fake.calls == [("Walker-v0-lamarck-cx-s0", "new"), ("Walker-v0-lamarck-s0", "resume")]
-    m = json.loads((exp / ex.MANIFEST).read_text())
+    m = json.loads((exp / mf.MANIFEST).read_text())
     assert [r["status"] for r in m["runs"][:3]] == ["done", "running", "pending"]
     assert m["runs"][1]["gen0_from"] == "Walker-v0/lamarck-cx/s0"
     assert m["protocol"]["name"] == "tiny" and m["protocol"]["seeds"] == [0, 1]
@@ -169,13 +171,13 @@ def test_grid_kill_resume_skip(tmp_path, monkeypatch, capsys):
     assert folder_files(exp / "Walker-v0-lamarck-cx-s0") == first
     assert (exp / "Walker-v0-lamarck-cx-s0" / "best.gif").stat().st_mtime_ns == stamp
     assert not list(exp.glob("*.seeding"))
-    m = json.loads((exp / ex.MANIFEST).read_text())
+    m = json.loads((exp / mf.MANIFEST).read_text())
     assert all(r["status"] == "done" for r in m["runs"])
     killed = m["runs"][1]["sessions"]
     assert len(killed) == 2 and killed[0]["killed"] and killed[1]["rc"] == 0
     # every arm of a seed holds the same generation 0, byte for byte; each its own config
     for seed in (0, 1):
-        runs = [exp / f"Walker-v0-{a}-s{seed}" for a in ex.ARMS]
+        runs = [exp / f"Walker-v0-{a}-s{seed}" for a in protocols.ARMS]
         g0 = [{k: v for k, v in folder_files(r).items() if k.startswith("gen_00")} for r in runs]
         assert g0[0] and g0[0] == g0[1] == g0[2]
         assert [json.loads((r / "config.json").read_text())["method"] for r in runs] == \
@@ -187,7 +189,7 @@ def test_grid_kill_resume_skip(tmp_path, monkeypatch, capsys):
     claims = (exp / "analysis" / "claims.md").read_text()
     assert "3 PPO updates per robot" in claims and "| yes |" not in claims
     assert (exp / "analysis" / "fitness_Walker-v0.png").exists()
-    assert "--- " in (exp / ex.LOG).read_text()
+    assert "--- " in (exp / mf.LOG).read_text()
     # the experiment's report: the runs table, the analysis, one section per run
     from jaxvox import report as rp
     html = rp.report(exp, render=False).read_text()
@@ -208,9 +210,9 @@ def test_unshared_gen0_gives_the_same_runs(tmp_path, monkeypatch):
     base = ["--protocol", "tiny", "--no-progress", "--no-analysis", "--one-by-one"]
     assert ex.main(base + ["--out", str(shared)]) == 0
     assert ex.main(base + ["--out", str(own), "--no-share-gen0"]) == 0
-    m = json.loads((own / ex.MANIFEST).read_text())
+    m = json.loads((own / mf.MANIFEST).read_text())
     assert [r["gen0_from"] for r in m["runs"]] == [None, None, None]
-    for a in ex.ARMS:
+    for a in protocols.ARMS:
         assert folder_files(shared / f"Walker-v0-{a}-s0") == folder_files(own / f"Walker-v0-{a}-s0")
 
 
@@ -354,7 +356,7 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
     # generation 0 once, alone (the other arms copy it), then generation 1 of the three arms
     # together
     assert calls == [[(*lam_cx, 0, 3)], [(*lam_cx, 1, 1), (*lam, 1, 1), (*bl, 1, 1)]]
-    m = json.loads((side / ex.MANIFEST).read_text())
+    m = json.loads((side / mf.MANIFEST).read_text())
     assert m["lockstep"] and [r["gen0_from"] for r in m["runs"]] == \
         [None, "Walker-v0/lamarck-cx/s0", "Walker-v0/lamarck-cx/s0"]
     assert [ex.trained(side / r["folder"]) for r in m["runs"]] == [4, 3, 3]
@@ -366,11 +368,11 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
     # the two arms left in generation 1, then the last generation of all three
     assert calls == [[(*lam, 1, 1), (*bl, 1, 1)],
                      [(*lam_cx, 2, 1), (*lam, 2, 1), (*bl, 2, 1)]]
-    m = json.loads((side / ex.MANIFEST).read_text())
+    m = json.loads((side / mf.MANIFEST).read_text())
     assert all(r["status"] == "done" for r in m["runs"])
     assert m["runs"][0]["sessions"][-1]["lockstep"] == [r["key"] for r in m["runs"]]
     last = m["runs"][0]["sessions"][-1]
-    assert last["cpu"] == ex.session_info()["cpu"] != "" and last["cores"] == os.cpu_count()
+    assert last["cpu"] == mf.session_info()["cpu"] != "" and last["cores"] == os.cpu_count()
     assert last["jaxvox_commit"] == m["jaxvox_commit"]
     assert not list(side.glob("lockstep-*.npz"))
     for r in m["runs"]:
@@ -408,7 +410,7 @@ def test_tiny_protocol_side_by_side_for_real(tmp_path):
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
     assert p.returncode == -9, p.stdout + p.stderr
     assert "generation 1: 3 robots x 3 PPO updates trained in" in p.stdout
-    runs = [exp / f"Walker-v0-{a}-s0" for a in ex.ARMS]
+    runs = [exp / f"Walker-v0-{a}-s0" for a in protocols.ARMS]
     assert [ex.trained(r) for r in runs] == [4, 3, 3]
     env.pop("JAXVOX_KILL_AT")
     p = subprocess.run([sys.executable, "-m", "jaxvox.experiment", "--resume", str(exp),
@@ -427,7 +429,7 @@ def test_tiny_protocol_side_by_side_for_real(tmp_path):
         kids = [json.loads(f.read_text()) for f in r.glob("gen_0[12]/id_*/info.json")]
         assert len(kids) == 2 and all(k["inherited"] == inherited and k["trained"]
                                       and np.isfinite(k["fitness"]) for k in kids), kids
-    m = json.loads((exp / ex.MANIFEST).read_text())
+    m = json.loads((exp / mf.MANIFEST).read_text())
     assert m["lockstep"] and all(r["status"] == "done" for r in m["runs"])
 
 
@@ -441,29 +443,29 @@ def test_a_killed_session_ends_at_its_last_heartbeat(tmp_path):
     os.utime(exp / "run" / "config.json", (t0 + 50_000, t0 + 50_000))      # "checked out" later
     m = {"runs": [{"folder": "run", "sessions": [{"t0": t0 - 900, "end": "x", "wall_s": 5.0},
                                                   {"t0": t0, "end": None}]}]}
-    rf.write_json(exp / ex.HEARTBEAT, {"pid": 1, "start": t0 - 2, "alive": t0 + 321.5})
-    ex._close_killed_sessions(m, exp)
+    rf.write_json(exp / mf.HEARTBEAT, {"pid": 1, "start": t0 - 2, "alive": t0 + 321.5})
+    mf.close_killed_sessions(m, exp)
     old, s = m["runs"][0]["sessions"]
     assert old == {"t0": t0 - 900, "end": "x", "wall_s": 5.0}            # closed ones untouched
     assert s["killed"] and s["end_from"] == "heartbeat" and s["wall_s"] == 321.5
     # a heartbeat of a later process cannot date it: the file times
     s.update(end=None)
-    rf.write_json(exp / ex.HEARTBEAT, {"pid": 2, "start": t0 + 10, "alive": t0 + 20})
-    ex._close_killed_sessions(m, exp)
+    rf.write_json(exp / mf.HEARTBEAT, {"pid": 2, "start": t0 + 10, "alive": t0 + 20})
+    mf.close_killed_sessions(m, exp)
     assert s["end_from"] == "file times" and s["wall_s"] == 50_000
-    (exp / ex.HEARTBEAT).write_text("{not json")                          # unreadable: same
+    (exp / mf.HEARTBEAT).write_text("{not json")                          # unreadable: same
     s.update(end=None)
-    ex._close_killed_sessions(m, exp)
+    mf.close_killed_sessions(m, exp)
     assert s["end_from"] == "file times"
 
 
 def test_the_heartbeat_beats(tmp_path):
     import time
-    heart = ex._Heartbeat(tmp_path, every=0.05)
-    first = json.loads((tmp_path / ex.HEARTBEAT).read_text())
+    heart = mf.Heartbeat(tmp_path, every=0.05)
+    first = json.loads((tmp_path / mf.HEARTBEAT).read_text())
     time.sleep(0.3)
     heart.stop()
-    last = json.loads((tmp_path / ex.HEARTBEAT).read_text())
+    last = json.loads((tmp_path / mf.HEARTBEAT).read_text())
     assert last["pid"] == os.getpid() and last["start"] == first["start"]
     assert last["alive"] - first["alive"] >= 0.2
     assert not heart._thread.is_alive()
@@ -474,18 +476,18 @@ def test_precision_reaches_every_run():
     config (PPO's too); float64 protocols keep their arguments (old grids resume unchanged);
     float32 with exact mode or a world off the lattice is refused by name."""
     from jaxvox.codesign.config import ConfigError, EvolveConfig
-    p = ex.customise(ex.PROTOCOLS["ga-cpu"], precision="float32")
+    p = protocols.customise(protocols.PROTOCOLS["ga-cpu"], precision="float32")
     assert p.precision == "float32" and "precision=float32" in p.name
-    for s in ex.grid(p, list(ex.ARMS)):
+    for s in protocols.grid(p, list(protocols.ARMS)):
         assert s.evolve_args[-2:] == ("--precision", "float32")
-        cfg = ex.config_of(s)
+        cfg = protocols.config_of(s)
         assert cfg.precision == "float32" and cfg.ppo_config().precision == "float32"
     assert all("--precision" not in s.evolve_args
-               for s in ex.grid(ex.PROTOCOLS["ga-cpu"], list(ex.ARMS)))
+               for s in protocols.grid(protocols.PROTOCOLS["ga-cpu"], list(protocols.ARMS)))
     # a manifest written before the field existed reads as float64
-    old = ex.PROTOCOLS["ga-cpu"].to_json()
+    old = protocols.PROTOCOLS["ga-cpu"].to_json()
     del old["precision"]
-    assert ex.Protocol.from_json(old) == ex.PROTOCOLS["ga-cpu"]
+    assert protocols.Protocol.from_json(old) == protocols.PROTOCOLS["ga-cpu"]
     with pytest.raises(ConfigError, match="fast mode only"):
         EvolveConfig(precision="float32", mode="exact").validate()
     with pytest.raises(ConfigError, match="Catcher-v0 is off it"):

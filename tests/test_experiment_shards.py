@@ -20,6 +20,8 @@ import pytest
 
 from jaxvox import evolve
 from jaxvox import experiment as ex
+from jaxvox import manifest as mf
+from jaxvox import protocols
 from jaxvox.codesign import runfolder as rf
 from test_experiment import FakeEvolve, folder_files
 
@@ -34,50 +36,50 @@ def sessions_by_run(m: dict) -> dict[str, list]:
 def test_units_are_dealt_out_by_grid_order():
     """Unit k (grid order: task, seed; then arm one by one) is shard k % N's: the shards'
     parts are disjoint and cover the grid, for every N."""
-    p = ex.customise(ex.PROTOCOLS["tiny"], tasks=["Walker-v0", "Carrier-v0"], seeds=[0, 1, 2])
-    specs = ex.grid(p, list(ex.ARMS))
-    side = ex.units(specs, True)
+    p = protocols.customise(protocols.PROTOCOLS["tiny"], tasks=["Walker-v0", "Carrier-v0"], seeds=[0, 1, 2])
+    specs = protocols.grid(p, list(protocols.ARMS))
+    side = mf.units(specs, True)
     assert len(side) == 6 and all(len(u) == 3 for u in side)
     assert [(specs[u[0]].task, specs[u[0]].seed) for u in side] == \
         [(t, s) for t in ("Walker-v0", "Carrier-v0") for s in (0, 1, 2)]
-    assert all({specs[k].arm for k in u} == set(ex.ARMS) for u in side)
-    assert ex.units(specs, False) == [[k] for k in range(18)]
+    assert all({specs[k].arm for k in u} == set(protocols.ARMS) for u in side)
+    assert mf.units(specs, False) == [[k] for k in range(18)]
     for lockstep in (True, False):
-        us = ex.units(specs, lockstep)
+        us = mf.units(specs, lockstep)
         for n in (1, 2, 4, 7, 30):
-            parts = [[k for j, u in enumerate(us) if ex.Shard(i, n, True).takes(j) for k in u]
+            parts = [[k for j, u in enumerate(us) if mf.Shard(i, n, True).takes(j) for k in u]
                      for i in range(n)]
             assert sorted(k for part in parts for k in part) == list(range(18))
             assert parts[0] == [k for j, u in enumerate(us) if j % n == 0 for k in u]
-    assert ex.Shard(1, 2, True).file(ex.HEARTBEAT) == "heartbeat-shard-1of2.json"
-    assert ex.Shard(1, 2, True).file(ex.LOG) == "experiment-shard-1of2.log"
-    assert ex.Shard().file(ex.HEARTBEAT) == ex.HEARTBEAT          # a plain run's names
-    assert ex.Shard.from_tag("3/4") == ex.Shard(3, 4, True) and ex.Shard.from_tag(None) == \
-        ex.Shard()
+    assert mf.Shard(1, 2, True).file(mf.HEARTBEAT) == "heartbeat-shard-1of2.json"
+    assert mf.Shard(1, 2, True).file(mf.LOG) == "experiment-shard-1of2.log"
+    assert mf.Shard().file(mf.HEARTBEAT) == mf.HEARTBEAT          # a plain run's names
+    assert mf.Shard.from_tag("3/4") == mf.Shard(3, 4, True) and mf.Shard.from_tag(None) == \
+        mf.Shard()
 
 
 def test_bad_shard_values_are_named(capsys, tmp_path, monkeypatch):
-    assert ex.parse_shard("0/2") == ex.Shard(0, 2, True)
-    assert ex.parse_shard(None) == ex.Shard()
+    assert mf.parse_shard("0/2") == mf.Shard(0, 2, True)
+    assert mf.parse_shard(None) == mf.Shard()
     for bad, says in (("2/2", "shard 2 of 2 does not exist"), ("-1/2", "does not exist"),
                       ("0/0", "0 shards"), ("a/2", "expected I/N"), ("1", "expected I/N"),
                       ("1/2/3", "expected I/N"), ("", "expected I/N")):
-        with pytest.raises(ex.ShardError, match=says):
-            ex.parse_shard(bad)
+        with pytest.raises(mf.ShardError, match=says):
+            mf.parse_shard(bad)
         assert ex.main([*TINY, "--out", str(tmp_path / "x"), f"--shard={bad}"]) == 2
         assert says in capsys.readouterr().err, bad
     assert not (tmp_path / "x").exists()                          # nothing made
-    with pytest.raises(ex.ShardError, match="SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT"):
-        ex.parse_shard("slurm", {"SLURM_ARRAY_TASK_ID": "1"})
+    with pytest.raises(mf.ShardError, match="SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT"):
+        mf.parse_shard("slurm", {"SLURM_ARRAY_TASK_ID": "1"})
     env = {"SLURM_ARRAY_TASK_ID": "2", "SLURM_ARRAY_TASK_COUNT": "4",
            "SLURM_ARRAY_TASK_MIN": "0"}
-    assert ex.parse_shard("slurm", env) == ex.Shard(2, 4, True)
-    assert ex.parse_shard("slurm", {**env, "SLURM_ARRAY_TASK_ID": "4",           # --array=1-4
-                                    "SLURM_ARRAY_TASK_MIN": "1"}) == ex.Shard(3, 4, True)
-    with pytest.raises(ex.ShardError, match="one range without steps"):
-        ex.parse_shard("slurm", {**env, "SLURM_ARRAY_TASK_ID": "6"})          # --array=0-6:2
-    with pytest.raises(ex.ShardError, match="not integers"):
-        ex.parse_shard("slurm", {**env, "SLURM_ARRAY_TASK_ID": "x"})
+    assert mf.parse_shard("slurm", env) == mf.Shard(2, 4, True)
+    assert mf.parse_shard("slurm", {**env, "SLURM_ARRAY_TASK_ID": "4",           # --array=1-4
+                                    "SLURM_ARRAY_TASK_MIN": "1"}) == mf.Shard(3, 4, True)
+    with pytest.raises(mf.ShardError, match="one range without steps"):
+        mf.parse_shard("slurm", {**env, "SLURM_ARRAY_TASK_ID": "6"})          # --array=0-6:2
+    with pytest.raises(mf.ShardError, match="not integers"):
+        mf.parse_shard("slurm", {**env, "SLURM_ARRAY_TASK_ID": "x"})
     for k in ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "SLURM_ARRAY_TASK_MIN"):
         monkeypatch.delenv(k, raising=False)
     assert ex.main([*TINY, "--dry-run", "--shard", "slurm"]) == 2
@@ -89,7 +91,7 @@ def test_dry_run_prints_the_shards_runs(capsys):
     out = capsys.readouterr().out
     assert "shard 1/2 trains 3 of the 6 runs" in out
     assert [line.split(":")[0].strip() for line in out.splitlines()
-            if line.startswith("  Walker-v0-")] == [f"Walker-v0-{a}-s1" for a in ex.ARMS]
+            if line.startswith("  Walker-v0-")] == [f"Walker-v0-{a}-s1" for a in protocols.ARMS]
     assert ex.main([*TINY, "--dry-run", "--shard", "1/2", "--one-by-one"]) == 0
     out = capsys.readouterr().out
     assert [line.split(":")[0].strip() for line in out.splitlines()
@@ -101,22 +103,22 @@ def test_shards_merge_their_records_under_the_lock(tmp_path):
     """Two shards (threads: flock works between open files of one process as between
     processes) each rewrite their own records many times: neither ever loses the other's."""
     exp = tmp_path / "exp"
-    m = ex.new_manifest(ex.customise(ex.PROTOCOLS["tiny"], seeds=[0, 1]), list(ex.ARMS), True,
+    m = mf.new_manifest(protocols.customise(protocols.PROTOCOLS["tiny"], seeds=[0, 1]), list(protocols.ARMS), True,
                         [])
-    ex.create_or_join(exp, m)
+    mf.create_or_join(exp, m)
     errors, n_writes = [], 60
 
     def shard(i):
         try:
-            book = ex._Manifest(exp, ex.read_manifest(exp), ex.Shard(i, 2, True))
+            book = mf.Book(exp, mf.read_manifest(exp), mf.Shard(i, 2, True))
             keys = [r["key"] for r in book.m["runs"] if r["seed"] == i]
             for n in range(1, n_writes + 1):
                 for k in keys:
                     book.by_key[k]["robot_updates"] = n
                     book.by_key[k]["sessions"].append({"shard": f"{i}/2", "n": n})
                 book.save(keys)
-                with ex._locked(exp):
-                    disk = ex.read_manifest(exp)
+                with mf.locked(exp):
+                    disk = mf.read_manifest(exp)
                 mine = [r for r in disk["runs"] if r["key"] in keys]
                 assert all(r["robot_updates"] == n and len(r["sessions"]) == n for r in mine)
         except BaseException as e:           # noqa: BLE001 (reported by the main thread)
@@ -128,7 +130,7 @@ def test_shards_merge_their_records_under_the_lock(tmp_path):
     for t in threads:
         t.join()
     assert not errors, errors
-    disk = ex.read_manifest(exp)
+    disk = mf.read_manifest(exp)
     assert [r["robot_updates"] for r in disk["runs"]] == [n_writes] * 6
     for r in disk["runs"]:
         assert [s["n"] for s in r["sessions"]] == list(range(1, n_writes + 1))
@@ -140,21 +142,21 @@ def test_shards_agree_on_a_new_manifest(tmp_path):
     """Shards starting at once on a new folder: one manifest, whoever wrote it; another
     experiment in the folder is refused."""
     exp = tmp_path / "exp"
-    p = ex.customise(ex.PROTOCOLS["tiny"], seeds=[0, 1])
-    mine = [ex.new_manifest(p, list(ex.ARMS), True, ["--shard", f"{i}/4"]) for i in range(4)]
+    p = protocols.customise(protocols.PROTOCOLS["tiny"], seeds=[0, 1])
+    mine = [mf.new_manifest(p, list(protocols.ARMS), True, ["--shard", f"{i}/4"]) for i in range(4)]
     got = [None] * 4
     threads = [threading.Thread(target=lambda i=i: got.__setitem__(
-        i, ex.create_or_join(exp, mine[i]))) for i in range(4)]
+        i, mf.create_or_join(exp, mine[i]))) for i in range(4)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    disk = ex.read_manifest(exp)
+    disk = mf.read_manifest(exp)
     assert all(g == disk for g in got) and disk in mine
-    other = ex.new_manifest(p, ["baseline"], True, [])
+    other = mf.new_manifest(p, ["baseline"], True, [])
     with pytest.raises(rf.RunFolderError, match="holds another experiment"):
-        ex.create_or_join(exp, other)
-    assert ex.read_manifest(exp) == disk
+        mf.create_or_join(exp, other)
+    assert mf.read_manifest(exp) == disk
 
 
 def test_the_analysis_runs_once_when_the_grid_is_complete(tmp_path, monkeypatch, capsys):
@@ -170,7 +172,7 @@ def test_the_analysis_runs_once_when_the_grid_is_complete(tmp_path, monkeypatch,
     assert not (exp / "analysis").exists()
     assert sorted(n for n, _ in fake.calls) == \
         sorted(["Walker-v0-lamarck-cx-s0", "Walker-v0-baseline-s0", "Walker-v0-lamarck-s1"])
-    m = ex.read_manifest(exp)
+    m = mf.read_manifest(exp)
     assert [r["status"] for r in m["runs"]] == ["done", "pending"] * 3
     assert ex.main(["--resume", str(exp), "--shard", "1/2", "--lockstep"]) == 2
     assert "drop --lockstep/--one-by-one" in capsys.readouterr().err
@@ -178,15 +180,15 @@ def test_the_analysis_runs_once_when_the_grid_is_complete(tmp_path, monkeypatch,
     out = capsys.readouterr().out
     assert "all 6 runs finished" in out and "analysis written to" in out
     assert (exp / "analysis" / "claims.md").exists()
-    m = ex.read_manifest(exp)
+    m = mf.read_manifest(exp)
     assert all(r["status"] == "done" for r in m["runs"])
     assert sessions_by_run(m) == {r["folder"]: [f"{k % 2}/2"] for k, r in enumerate(m["runs"])}
     assert all(s["host"] and s["pid"] == os.getpid() for r in m["runs"] for s in r["sessions"])
-    assert not list(exp.glob("*" + ex.CLAIM))
+    assert not list(exp.glob("*" + mf.CLAIM))
     for f in ("heartbeat-shard-0of2.json", "heartbeat-shard-1of2.json",
               "experiment-shard-0of2.log", "experiment-shard-1of2.log"):
         assert (exp / f).exists(), f
-    assert not (exp / ex.HEARTBEAT).exists() and not (exp / ex.LOG).exists()
+    assert not (exp / mf.HEARTBEAT).exists() and not (exp / mf.LOG).exists()
     # the same grid in one plain process: the same folders
     assert ex.main([*TINY, "--out", str(plain), "--one-by-one", "--no-analysis"]) == 0
     for r in m["runs"]:
@@ -202,7 +204,7 @@ def test_the_analysis_runs_once_when_the_grid_is_complete(tmp_path, monkeypatch,
 
 
 def _claim(exp: Path, folder: str, host: str, pid: int, age_s: float = 0.0) -> Path:
-    path = exp / (folder + ex.CLAIM)
+    path = exp / (folder + mf.CLAIM)
     path.write_text(json.dumps({"host": host, "pid": pid, "shard": "0/2",
                                 "since": "2026-12-25T00:00:00+00:00", "t0": 0.0}))
     t = time.time() - age_s
@@ -241,41 +243,41 @@ def test_a_claimed_run_is_refused_and_a_stale_claim_taken_over(tmp_path, monkeyp
     out = capsys.readouterr().out
     assert f"note: {run}: taking over the stale claim of host {here} pid {live.pid}" in out
     assert "its process is gone" in out and fake.calls == [(run, "new")]
-    assert not (exp / (run + ex.CLAIM)).exists()                  # released when done
+    assert not (exp / (run + mf.CLAIM)).exists()                  # released when done
     # another host's claim untouched for longer than CLAIM_STALE_S: taken over
-    m = ex.read_manifest(exp)
+    m = mf.read_manifest(exp)
     m["runs"][0]["status"] = "running"       # as a kill after the run's last write leaves it
-    rf.write_json(exp / ex.MANIFEST, m)
-    _claim(exp, run, "elsewhere", 1, age_s=ex.CLAIM_STALE_S + 60)
+    rf.write_json(exp / mf.MANIFEST, m)
+    _claim(exp, run, "elsewhere", 1, age_s=mf.CLAIM_STALE_S + 60)
     assert ex.main(["--resume", str(exp)]) == 0
     out = capsys.readouterr().out
     assert "taking over the stale claim of host elsewhere pid 1" in out
     assert "last touched it" in out and "finished, skipped" in out
-    assert ex.read_manifest(exp)["runs"][0]["status"] == "done"
+    assert mf.read_manifest(exp)["runs"][0]["status"] == "done"
     # an unreadable claim is a crash's leftover
-    (exp / (run + ex.CLAIM)).write_text("{")
+    (exp / (run + mf.CLAIM)).write_text("{")
     assert ex.main(["--resume", str(exp)]) == 0
     assert "it is unreadable" in capsys.readouterr().out
-    assert not list(exp.glob("*" + ex.CLAIM))
+    assert not list(exp.glob("*" + mf.CLAIM))
 
 
 def test_the_heartbeat_touches_the_claims_and_a_lost_claim_stops(tmp_path):
     exp = tmp_path
-    claims = ex._Claims(exp, ex.Shard(0, 2, True))
-    with ex._locked(exp):
+    claims = mf.Claims(exp, mf.Shard(0, 2, True))
+    with mf.locked(exp):
         claims.take(["a", "b"])
     for f in ("a", "b"):
         os.utime(claims.path(f), (1.0, 1.0))
-    heart = ex._Heartbeat(exp, every=0.05, name="hb.json", touch=claims.touch, shard="0/2")
+    heart = mf.Heartbeat(exp, every=0.05, name="hb.json", touch=claims.touch, shard="0/2")
     time.sleep(0.2)
     heart.stop()
     assert all(claims.path(f).stat().st_mtime > time.time() - 60 for f in ("a", "b"))
     assert json.loads((exp / "hb.json").read_text())["shard"] == "0/2"
     claims.check(["a", "b"])
     _claim(exp, "b", "elsewhere", 7)         # taken over by a process that thought us dead
-    with pytest.raises(ex.ClaimError, match="no longer this process's.*host elsewhere pid 7"):
+    with pytest.raises(mf.ClaimError, match="no longer this process's.*host elsewhere pid 7"):
         claims.check(["a", "b"])
-    with ex._locked(exp):
+    with mf.locked(exp):
         claims.release(["a", "b"])
     assert not claims.path("a").exists() and claims.path("b").exists()   # theirs stays
 
@@ -287,20 +289,20 @@ def test_a_killed_shards_sessions_end_at_its_own_heartbeat(tmp_path):
     (exp / "run").mkdir(parents=True)
     m = {"runs": [{"key": "k", "folder": "run", "sessions": [
         {"t0": t0, "end": None, "shard": "1/2"}, ]}]}
-    rf.write_json(exp / ex.HEARTBEAT, {"start": t0 - 5, "alive": t0 + 999})
+    rf.write_json(exp / mf.HEARTBEAT, {"start": t0 - 5, "alive": t0 + 999})
     rf.write_json(exp / "heartbeat-shard-0of2.json", {"start": t0 - 5, "alive": t0 + 888})
     rf.write_json(exp / "heartbeat-shard-1of2.json", {"start": t0 - 2, "alive": t0 + 77})
-    ex._close_killed_sessions(m, exp, {"k"})
+    mf.close_killed_sessions(m, exp, {"k"})
     s = m["runs"][0]["sessions"][0]
     assert s["killed"] and s["end_from"] == "heartbeat" and s["wall_s"] == 77
     # the beat read before this process's own heartbeat replaced the file
     s["end"] = None
     rf.write_json(exp / "heartbeat-shard-1of2.json", {"start": t0 + 500, "alive": t0 + 501})
-    ex._close_killed_sessions(m, exp, {"k"}, {"heartbeat-shard-1of2.json":
+    mf.close_killed_sessions(m, exp, {"k"}, {"heartbeat-shard-1of2.json":
                                               {"start": t0 - 2, "alive": t0 + 66}})
     assert s["wall_s"] == 66
     s["end"] = None
-    ex._close_killed_sessions(m, exp, {"other"})                  # not this process's run
+    mf.close_killed_sessions(m, exp, {"other"})                  # not this process's run
     assert s["end"] is None
 
 
@@ -332,11 +334,11 @@ def test_shard_processes_share_a_new_folder(tmp_path, monkeypatch):
     assert sum("analysis written to" in o for o in outs) == 1, outs
     assert sum("runs remain, for the other shards" in o or "so is the grid" in o
                for o in outs) == 2, outs
-    m = ex.read_manifest(exp)
+    m = mf.read_manifest(exp)
     assert all(r["status"] == "done" for r in m["runs"])
     assert sessions_by_run(m) == {r["folder"]: [f"{k % 3}/3"] for k, r in enumerate(m["runs"])}
     assert len({s["pid"] for r in m["runs"] for s in r["sessions"]}) == 3
-    assert not list(exp.glob("*" + ex.CLAIM)) and (exp / "analysis" / "claims.md").exists()
+    assert not list(exp.glob("*" + mf.CLAIM)) and (exp / "analysis" / "claims.md").exists()
     monkeypatch.setattr(evolve, "main", FakeEvolve())
     assert ex.main([*TINY, "--out", str(plain), "--one-by-one", "--no-analysis"]) == 0
     for r in m["runs"]:
@@ -362,10 +364,10 @@ def test_two_real_shards_train_what_one_process_trains(tmp_path):
     assert [p.returncode for p in procs] == [0, 0], outs
     assert sum("analysis written to" in o for o in outs) == 1, outs
     assert (exp / "analysis" / "claims.md").exists()
-    m = ex.read_manifest(exp)
+    m = mf.read_manifest(exp)
     assert all(r["status"] == "done" for r in m["runs"])
     assert sessions_by_run(m) == {r["folder"]: [f"{r['seed']}/2"] for r in m["runs"]}
-    assert not list(exp.glob("*" + ex.CLAIM)) and not list(exp.glob("lockstep-*.npz"))
+    assert not list(exp.glob("*" + mf.CLAIM)) and not list(exp.glob("lockstep-*.npz"))
     p = subprocess.run([*cmd, "--out", str(plain), "--no-analysis"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=1500)
     assert p.returncode == 0, p.stdout + p.stderr
