@@ -52,7 +52,10 @@ def evogym():
 # time; each of those tests passes when run again. A sixth (2026-12-24, a local full run) was
 # an abort while *reading* an entry (`compilation_cache.get_executable_and_time`, in
 # test_train_together_gives_each_run_its_own_bits), on a machine whose test cache was written
-# by an earlier session's runs. The cause is not found yet. xdist reports
+# by an earlier session's runs. Those ran on JAX's own cache; since 2026-12-25 the suite uses
+# sim.xla_cache (whole entries, checked on reading, one folder per kind of host), which closes
+# the two faults found in JAX's (docs/cluster.md, "The compilation cache") but not a fault
+# inside XLA's serialisation of a fresh executable, so this rerun stays. xdist reports
 # such a test as failed with no assertion behind it. So a test that crashed its worker is run
 # once more, alone, in a fresh process at the end of the session; the session passes only if
 # every failure was such a crash and every one of them passes there. Assertion failures are
