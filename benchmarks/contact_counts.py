@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+import common  # noqa: E402,F401  (puts the repository on sys.path)
 
 
 def main(argv=None) -> int:
@@ -27,7 +26,6 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=45)
     a = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp

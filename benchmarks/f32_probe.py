@@ -19,11 +19,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+import common  # noqa: E402,F401  (puts the repository on sys.path)
 
 
 def _to32(tree):
@@ -123,8 +122,6 @@ def main(argv=None) -> int:
                    help="also roll T env steps of min(batch, 16) bodies and compare the "
                         "trajectories")
     a = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     import jax
     jax.config.update("jax_enable_x64", True)
     speed(a.task, a.batch, a.repeats)

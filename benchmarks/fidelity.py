@@ -41,10 +41,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-RESULTS = Path(__file__).resolve().parent / "results"
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+import common  # noqa: E402,F401  (puts the repository on sys.path)
+from common import RESULTS  # noqa: E402
 
 import jax  # noqa: E402
 

@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import common  # noqa: E402  (the repository on sys.path)
 
 from jaxvox import analysis as an  # noqa: E402
 from jaxvox import stats  # noqa: E402
@@ -130,10 +129,7 @@ def main(argv=None) -> int:
                   f"of the baseline's mean), seeds for +{ns.gain:g}% at 80% power: "
                   f"{sp[arm]['seeds_for_paper_gain'] or '> %d' % stats.EXACT_MAX}")
     name = Path(ns.exp).name
-    out = Path(ns.out) if ns.out else ROOT / "benchmarks" / "results" / \
-        f"ga_power-{name}-{dt.date.today():%Y%m%d}.json"
-    out.write_text(json.dumps(res, indent=1) + "\n")
-    print(f"wrote {out}")
+    common.write_result(res, f"ga_power-{name}-{dt.date.today():%Y%m%d}", ns.out)
     return 0
 
 

@@ -33,9 +33,8 @@ import os
 import re
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+import common  # noqa: E402  (the repository on sys.path)
 
 # --- the H100 model (docs/engine.md, "On an accelerator") ------------------------------------
 LAUNCH_S = 3e-6          # seconds per dependent kernel (1.5-5 us measured in the field; mid)
@@ -274,8 +273,6 @@ def main(argv=None) -> int:
                    help="also predict this batch from the largest measured one")
     p.add_argument("--out", default=None, help="result file (default benchmarks/results/...)")
     a = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     import jax
     jax.config.update("jax_enable_x64", True)
     rows = []
@@ -296,10 +293,7 @@ def main(argv=None) -> int:
            "jax_version": jax.__version__, "backend": jax.default_backend(),
            "model": {"launch_s": LAUNCH_S, "hbm_bytes_s": HBM_BYTES_S,
                      "fp64_flops_s": FP64_FLOPS_S}, "rows": rows}
-    path = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / (
-        f"gpu_shape-{time.strftime('%Y%m%d-%H%M%S')}.json")
-    path.write_text(json.dumps(res, indent=1) + "\n")
-    print(f"wrote {path}")
+    common.write_result(res, f"gpu_shape-{common.stamp()}", a.out)
     return 0
 
 

@@ -28,9 +28,8 @@ import re
 import sys
 import tempfile
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+import common  # noqa: E402  (the repository on sys.path)
 CONTROL = ("while", "cond", "conditional", "call")
 
 
@@ -99,7 +98,6 @@ def main(argv=None) -> int:
         from xprof.convert import raw_to_tool_data
     except ImportError:
         raise SystemExit("kernel_profile.py reads traces with xprof: pip install xprof")
-    sys.path.insert(0, str(ROOT))
     import jax
     n_dev = a.devices if a.devices > 0 else len(os.sched_getaffinity(0))
     jax.config.update("jax_num_cpu_devices", n_dev)
@@ -161,10 +159,8 @@ def main(argv=None) -> int:
            "kernels_per_function": dict(n_fn),
            "top_kernels": [{"name": n, "ms": v[0] / 1e3, "count": v[1], "source": v[2]}
                            for n, v in top]}
-    path = ROOT / "benchmarks" / "results" / (f"kernel_profile-{a.task}-B{B}-"
-                                              f"{time.strftime('%Y%m%d-%H%M%S')}.json")
-    path.write_text(json.dumps(res, indent=1) + "\n")
-    print(f"\nwrote {path}")
+    print()
+    common.write_result(res, f"kernel_profile-{a.task}-B{B}-{common.stamp()}")
     return 0
 
 

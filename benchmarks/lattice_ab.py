@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from common import ROOT  # noqa: E402  (the repository on sys.path)
 
 
 def load_ref(commit: str):
@@ -75,7 +75,6 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--repeats", type=int, default=7)
     a = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np

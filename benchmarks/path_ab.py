@@ -16,11 +16,9 @@ median time per batched env step. Only ratios mean anything on a shared machine.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+import common  # noqa: E402,F401  (puts the repository on sys.path)
 
 
 def main(argv=None) -> int:
@@ -31,7 +29,6 @@ def main(argv=None) -> int:
     p.add_argument("--versus", choices=("earlier", "whole"), default="earlier")
     a = p.parse_args(argv)
 
-    sys.path.insert(0, str(ROOT))
     import jax
     import jax.numpy as jnp
     import numpy as np

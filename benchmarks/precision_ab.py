@@ -12,16 +12,13 @@ Writes benchmarks/results/precision_ab-<task>-B<batch>-<stamp>.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import common  # noqa: E402  (the repository on sys.path)
 VARIANTS = {"full": (), "springs_rk4": ("self", "terrain_points", "terrain_vertices", "edges",
                                         "rigid")}
 
@@ -77,10 +74,7 @@ def main(argv=None) -> int:
         out["ms_per_env_step"][name] = {"float64": a, "float32": b, "speedup": a / b}
         print(f"{ns.task} B={ns.batch} {name:12s} float64 {a:8.2f} ms  float32 {b:8.2f} ms  "
               f"float32 speed-up {a / b:.2f}x", flush=True)
-    path = ROOT / "benchmarks" / "results" / \
-        f"precision_ab-{ns.task}-B{ns.batch}-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(out, indent=1) + "\n")
-    print(f"wrote {path}")
+    common.write_result(out, f"precision_ab-{ns.task}-B{ns.batch}-{common.stamp()}")
     return 0
 
 

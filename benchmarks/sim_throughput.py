@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+import common  # noqa: E402,F401  (puts the repository on sys.path)
 HERE = Path(__file__).resolve().parent
 WORKER = HERE / "evogym_worker.py"
 RESULTS = HERE / "results"
@@ -59,7 +59,6 @@ ACTION_LEN = 64   # L: rows of the per-body action table, cycled
 # --------------------------------------------------------------------------- evogym side
 
 def _venv_python() -> Path:
-    sys.path.insert(0, str(ROOT))
     from tests.reference.evogym_venv import ensure_venv
     return ensure_venv()
 
@@ -343,7 +342,6 @@ def main(argv=None):
                                    f" --xla_force_host_platform_device_count={a.devices}")
     import jax
     import jax.numpy as jnp
-    sys.path.insert(0, str(ROOT))
     import sim
 
     mesh = None

@@ -25,9 +25,8 @@ import os
 import platform
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from common import ROOT  # noqa: E402  (the repository on sys.path)
 ROBOT_POS = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "ObstacleTraverser-v1": (2, 4),
              "Carrier-v0": (1, 1)}
 VARIANTS = {"full": {}, "no_contacts": {"contacts": False}, "no_rigid": {"rigid": False},
@@ -103,7 +102,6 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--note", default="")
     a = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
     import jax
     import jax.numpy as jnp
     import numpy as np

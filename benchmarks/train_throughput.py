@@ -40,14 +40,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-RESULTS = ROOT / "benchmarks" / "results"
+from common import ROOT  # noqa: E402  (the repository on sys.path)
+from common import RESULTS  # noqa: E402
 GOOD_WALKER = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
                [3, 3, 0, 3, 3]]
 
 
 def _evogym_python() -> Path:
-    sys.path.insert(0, str(ROOT))
     from tests.reference.evogym_venv import ensure_venv
     return ensure_venv()
 

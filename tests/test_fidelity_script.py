@@ -1,21 +1,16 @@
 """`benchmarks/fidelity.py` resumes an interrupted run and joins several result files."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.reference import benchmark
+
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("fidelity_script",
-                                                  ROOT / "benchmarks" / "fidelity.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark("fidelity")
 
 
 CONFIG = {"sampled": 2, "edges": ["corner_touch"], "steps": 100, "nudged": 3,

@@ -6,8 +6,6 @@ whose trip count depends on the data."""
 from __future__ import annotations
 
 import functools
-import importlib.util
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,16 +17,13 @@ from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import constants as C
 from sim import lattice as L
+from tests.reference import benchmark
 
-ROOT = Path(__file__).resolve().parents[2]
 N_BODIES, N_STEPS = 8, 24
 
 
 def _gpu_shape():
-    spec = importlib.util.spec_from_file_location("gpu_shape", ROOT / "benchmarks" / "gpu_shape.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark("gpu_shape")
 
 
 def _batch(task, seed=11):
