@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -248,3 +249,18 @@ def test_entry_points_answer_help():
                           env=dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu"))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "OK" in proc.stdout
+
+
+def test_every_module_has_its_tests_named_in_the_tests_readme():
+    """tests/README.md maps each module to the test files that exercise it (the suite is
+    organised by property): a new module gets a row, a renamed one keeps it."""
+    text = (ROOT / "tests" / "README.md").read_text()
+    named = set(re.findall(r"`((?:sim|jaxvox)(?:\.\w+)+)`", text))
+    unknown = sorted(n for n in named if n not in MODULES)
+    assert not unknown, f"tests/README.md names modules that do not exist: {unknown}"
+    missing = [m for m, path in MODULES.items() if path.name != "__init__.py"
+               and not any(m == n or m.startswith(n + ".") for n in named)]
+    assert not missing, f"modules without a row in tests/README.md: {missing}"
+    files = {f.removeprefix("tests/") for f in re.findall(r"`((?:\w+/)*test_\w+\.py)`", text)}
+    absent = sorted(f for f in files if not (ROOT / "tests" / f).exists())
+    assert not absent, f"tests/README.md names test files that do not exist: {absent}"
