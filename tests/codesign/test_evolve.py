@@ -57,7 +57,8 @@ def folder_files(run: Path) -> dict[str, bytes]:
 def baseline_run(tmp_path_factory, xla_cache):
     out = tmp_path_factory.mktemp("runs") / "baseline"
     p = evolve(TINY + ["--method", "baseline", "--out", str(out)], xla_cache)
-    p.cached = sorted(f.name.split("-")[0] for f in xla_cache.glob("*-cache"))  # before others
+    # before others; the entries lie in the cache's folder for this kind of host (sim.xla_cache)
+    p.cached = sorted(f.name.split("-")[0] for f in xla_cache.glob("host-*/*-cache"))
     return out, p
 
 
