@@ -7,17 +7,26 @@
 Every argument and result carries the batch on its leading axis, whose length must be a
 multiple of the device count (`pad_batch` repeats the last env to get there). Each device runs
 `vmap(per_env_fn)` on its own slice: envs never talk to each other, so there is no
-communication. With several hosts, call `jax.distributed.initialize()` first in every process;
-`jax.devices()` then lists all hosts' devices and the same code spans them (each process feeds
-its own addressable shard, see benchmarks/README.md).
+communication.
+
+Several processes (hosts) as one JAX program, JAX's multi-controller runtime:
+
+    devs = sim.shard.start_runtime(n, Cluster("host0:1234", 2, process_id))  # before any JAX op
+    mesh = sim.shard.batch_mesh(devs)                   # every process's devices
+    x = sim.shard.place(host_tree, sim.shard.batch_sharding(mesh))   # same host data everywhere
+    host = sim.shard.gather(result, mesh)               # the whole batch, on every process
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
+import hashlib
 import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 AXIS = "batch"
@@ -34,6 +43,11 @@ def host_devices(n: int | None = None) -> list:
     small kernels on one core, so `n` forced host devices (default: the cores this process may
     use) put every core to work; this must happen before JAX's first operation, afterwards the
     CPU devices that already exist are used. On an accelerator: its local devices (`n` caps)."""
+    n = _force_cpu_devices(n)
+    return jax.local_devices()[:n]
+
+
+def _force_cpu_devices(n: int) -> int:
     if n is None or n < 1:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     try:
@@ -41,7 +55,7 @@ def host_devices(n: int | None = None) -> list:
             jax.config.update("jax_num_cpu_devices", int(n))
     except RuntimeError:          # the backend is up: keep what it has
         pass
-    return jax.local_devices()[:n]
+    return n
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
@@ -129,3 +143,172 @@ def sharded(fn, mesh: Mesh, chunk: int | None = None, **jit_kwargs):
     body = jax.shard_map(chunked(fn, chunk), mesh=mesh, in_specs=spec, out_specs=spec,
                          check_vma=False)
     return jax.jit(body, **jit_kwargs)
+
+
+# --- several processes: JAX's multi-controller runtime (jax.distributed) ------------------------
+# Every process runs the same program on the same host data; each feeds and runs its own devices'
+# rows of a batch (the per-env programs need no communication), and the few collectives (a
+# gather of the results, a broadcast of a decision) are XLA's, over gloo between CPU processes.
+
+#: seconds without a heartbeat after which a process is held dead and the others stop
+#: (JAX's default)
+HEARTBEAT_S = 100
+
+
+class ClusterError(RuntimeError):
+    """This process could not join the cluster (what failed is in the message)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Cluster:
+    """How this process joins a run over several processes: `coordinator` ("HOST:PORT" of the
+    coordination service that process 0 starts), `num_processes` and this `process_id`; all
+    three None: `jax.distributed.initialize()` detects them (Slurm, Open MPI, Kubernetes, ...).
+    `heartbeat_s`: a process silent this long is held dead, and the others stop."""
+    coordinator: str | None = None
+    num_processes: int | None = None
+    process_id: int | None = None
+    heartbeat_s: int = HEARTBEAT_S
+
+    @property
+    def auto(self) -> bool:
+        return self.coordinator is None and self.num_processes is None and \
+            self.process_id is None
+
+    def check(self) -> None:
+        """ValueError naming what is wrong with the settings."""
+        given = [x is not None for x in (self.coordinator, self.num_processes, self.process_id)]
+        if any(given) and not all(given):
+            raise ValueError("a run over several processes needs all three of the coordinator "
+                             "address, the number of processes and this process's id")
+        if self.heartbeat_s < 1:
+            raise ValueError(f"heartbeat timeout must be at least 1 s, got {self.heartbeat_s}")
+        if self.auto:
+            return
+        host, sep, port = self.coordinator.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"coordinator address must be HOST:PORT, got {self.coordinator!r}")
+        if self.num_processes < 1:
+            raise ValueError(f"number of processes must be at least 1, got {self.num_processes}")
+        if not 0 <= self.process_id < self.num_processes:
+            raise ValueError(f"process id must be in 0..{self.num_processes - 1}, got "
+                             f"{self.process_id}")
+
+
+def start_runtime(n: int | None = None, cluster: Cluster | None = None) -> list:
+    """Start JAX for a run and return the devices its batches are split over (`batch_devices`).
+    What must happen before JAX's first operation (which brings the backend up for good)
+    happens here, in this order: on the CPU, gloo for the collectives between processes and
+    `n` forced host devices per process (`host_devices`); joining the cluster
+    (`jax.distributed.initialize`, when `cluster` is given); then the backend starts. Without
+    a cluster this is `host_devices(n)`: one process, as before."""
+    if cluster is not None and not jax.distributed.is_initialized():
+        cluster.check()
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        _force_cpu_devices(n)
+        try:              # RuntimeError if JAX's backend is up already: a bug in the caller
+            jax.distributed.initialize(cluster.coordinator, cluster.num_processes,
+                                       cluster.process_id,
+                                       heartbeat_timeout_seconds=int(cluster.heartbeat_s))
+        except ValueError as e:          # --distributed auto outside a cluster, a bad address
+            if cluster.auto:
+                raise ClusterError(f"jax.distributed found no cluster to join (it detects "
+                                   f"Slurm, Open MPI, Kubernetes and Cloud TPU; elsewhere name "
+                                   f"the coordinator, process count and id): {e}") from None
+            raise ClusterError(f"jax.distributed could not join {cluster.coordinator}: "
+                               f"{e}") from None
+    return batch_devices(n)
+
+
+def batch_devices(n: int | None = None) -> list:
+    """The devices a batch is split over: `host_devices(n)` in one process; with several
+    (jax.distributed) every process's `host_devices(n)`, in `jax.devices()`'s order (process
+    by process). Every process must bring as many devices (ValueError otherwise)."""
+    local = host_devices(n)
+    if jax.process_count() == 1:
+        return local
+    per_process = {}
+    for d in jax.devices():
+        per_process.setdefault(d.process_index, []).append(d)
+    counts = {p: len(ds) for p, ds in per_process.items()}
+    if len(set(counts.values())) != 1 or len(local) != jax.local_device_count():
+        raise ValueError(f"every process must bring as many devices (devices per process: "
+                         f"{counts}, this one uses {len(local)}); give each the same --devices")
+    return [d for p in sorted(per_process) for d in per_process[p]]
+
+
+def place(tree, sharding):
+    """`jax.device_put(tree, sharding)`, also where `sharding` spans several processes' devices:
+    each process holds the same host data and puts its own devices' rows (typed PRNG keys go
+    as their key data). A leaf already laid out so keeps its buffers (only its sharding is
+    renamed: jit compiles a program per input sharding); one laid out otherwise is resharded
+    by JAX."""
+    if sharding is None or sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+
+    def one(x):
+        global_ = isinstance(x, jax.Array) and not x.is_fully_addressable
+        if _is_key(x) and not global_:
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)),
+                                            impl=jax.random.key_impl(x))
+        if global_:
+            if x.sharding == sharding or _is_key(x):
+                return jax.device_put(x, sharding)
+            if x.sharding.is_equivalent_to(sharding, x.ndim):
+                return jax.make_array_from_single_device_arrays(
+                    x.shape, sharding, [s.data for s in x.addressable_shards])
+            return jax.device_put(x, sharding)
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+    return jax.tree.map(one, tree)
+
+
+@functools.lru_cache(maxsize=None)
+def _replicate(mesh: Mesh):
+    return jax.jit(lambda tree: tree, out_shardings=NamedSharding(mesh, P()))
+
+
+def gather(tree, mesh: Mesh):
+    """Every leaf of `tree` (arrays over `mesh`'s devices, which may span processes) as a numpy
+    array on every process, in one program (an all-gather over the mesh; typed keys come as
+    their key data)."""
+    tree = jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), _replicate(mesh)(tree))
+
+
+def broadcast(value):
+    """Process 0's `value` (a numpy scalar or array of the same shape everywhere) on every
+    process: how a decision that leads to a collective (e.g. a wall-clock checkpoint) is taken
+    the same way everywhere."""
+    return multihost_utils.broadcast_one_to_all(np.asarray(value))
+
+
+def check_same(what: str, arrays: list) -> None:
+    """RuntimeError unless every process holds the same `arrays` (their dtypes, shapes and
+    bytes; one all-gather of a digest)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    digest = np.frombuffer(h.digest(), np.uint8)
+    every = np.asarray(multihost_utils.process_allgather(digest))
+    other = [p for p in range(every.shape[0]) if not np.array_equal(every[p], every[0])]
+    if other:
+        raise RuntimeError(f"{what} differs between processes: process(es) "
+                           f"{', '.join(map(str, other))} hold other data than process 0")
+
+
+def lost_processes() -> list[int] | None:
+    """The processes the coordination service holds dead, once it knows (it waits for every
+    live process to ask, at most until a dead one's heartbeat times out); None where it cannot
+    be asked (e.g. the coordinator, process 0, is gone)."""
+    try:
+        from jax._src import distributed            # JAX 0.10.2 has no public call for this
+        client = distributed.global_state.client
+        every = list(range(jax.process_count()))
+        live = client.get_live_nodes(every)
+    except Exception:                               # noqa: BLE001 (any failure: unknown)
+        return None
+    return [p for p in every if p not in live]

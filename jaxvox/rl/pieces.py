@@ -37,13 +37,28 @@ class Pieces:
         self._advance = jit(functools.partial(ppo.advance, su), static_argnums=3)
         self._finish = jit(functools.partial(ppo.finish, su))
         self._sharding = su.sharding
+        self.mesh = mesh
+        #: the mesh spans several processes (jax.distributed): every process runs every call
+        #: with the same host data, and results come back to each of them
+        self.multiprocess = su.sharding is not None and not su.sharding.is_fully_addressable
 
     def _place(self, tree):
         """Batched leaves split over the devices, as `advance` returns them: jit compiles a
         program per input sharding, so a state fresh from `begin` or a checkpoint would
         otherwise cost a second compilation of `advance`. Host (numpy) leaves move to the
         device once here, not at every `advance`."""
+        if self.multiprocess:
+            return sim.shard.place(tree, self._sharding)
         return jax.device_put(tree, self._sharding)     # None: the default device
+
+    def to_host(self, tree):
+        """`tree`'s arrays as numpy arrays, the whole batch on every process (typed keys as
+        their key data)."""
+        if self.multiprocess:
+            return sim.shard.gather(tree, self.mesh)
+        return jax.tree.map(lambda x: np.asarray(
+            jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+            else x), tree)
 
     def pad(self, tree):
         """`tree`'s batch (leading axis; None leaves stay None) padded to the device count
@@ -68,21 +83,23 @@ class Pieces:
                              f"updates")
         cat = lambda *xs: jnp.concatenate(xs)  # noqa: E731
         res = self._finish(ck.state, jax.tree.map(cat, *ck.metrics), cat(*ck.returns))
+        if self.multiprocess:
+            res = self.to_host(res)          # other processes' rows cannot be read locally
         return res if n is None else ppo.first_bodies(res, n)
 
     # --- checkpoints: plain arrays (npz), never pickle ------------------------------------
     def to_arrays(self, ck: "Checkpoint") -> dict:
-        """`ck` as a flat dict of numpy arrays (keys as their raw key data)."""
-        cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+        """`ck` as a flat dict of numpy arrays (keys as their raw key data), on every process."""
+        state, metrics, returns = self.to_host((jax.tree.leaves(ck.state), ck.metrics,
+                                                ck.returns))
+        cat = lambda *xs: np.concatenate(xs)  # noqa: E731
         out = {"done": np.asarray(ck.done)}
-        for i, leaf in enumerate(jax.tree.leaves(ck.state)):
-            if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-                leaf = jax.random.key_data(leaf)
-            out[f"state_{i}"] = np.asarray(leaf)
+        for i, leaf in enumerate(state):
+            out[f"state_{i}"] = leaf
         if ck.done:
-            for i, leaf in enumerate(jax.tree.leaves(jax.tree.map(cat, *ck.metrics))):
+            for i, leaf in enumerate(jax.tree.leaves(jax.tree.map(cat, *metrics))):
                 out[f"metrics_{i}"] = leaf
-            out["returns"] = cat(*ck.returns)
+            out["returns"] = cat(*returns)
         return out
 
     def from_arrays(self, arrays, key, bodies: Bodies, init_params=None,
