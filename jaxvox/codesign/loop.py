@@ -15,10 +15,11 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+import sim.shard
 from sim import xla_cache
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
-from jaxvox.codesign.config import EvolveConfig
+from jaxvox.codesign.config import ConfigError, EvolveConfig
 from jaxvox.codesign.population import Robot, next_generation
 from jaxvox.codesign.runfolder import RunFolderError
 from jaxvox.codesign.trainer import Trainer, controller_templates
@@ -60,6 +61,13 @@ class Progress:
         self.bar.close()
 
 
+def _generation_record(gen: int, pop: list[Robot], survivors: list[int], n_trained: int,
+                       born: list[Robot]) -> dict:
+    return {"gen": gen, "n_trained": n_trained, "slots": [[r.gen, r.id] for r in pop],
+            "survivors": survivors, "born": [r.id for r in born],
+            "fitness": [r.fitness for r in pop]}
+
+
 def _save_generation(out: Path, gen: int, pop: list[Robot], survivors: list[int],
                      n_trained: int, born: list[Robot], curves: dict) -> dict:
     rf.fault(f"trained-{gen}")
@@ -68,9 +76,7 @@ def _save_generation(out: Path, gen: int, pop: list[Robot], survivors: list[int]
         rf.save_robot(out, r.info(), ctrl, curves.get(r.id))
         if k == 0:
             rf.fault(f"saving-{gen}")
-    rec = {"gen": gen, "n_trained": n_trained, "slots": [[r.gen, r.id] for r in pop],
-           "survivors": survivors, "born": [r.id for r in born],
-           "fitness": [r.fitness for r in pop]}
+    rec = _generation_record(gen, pop, survivors, n_trained, born)
     rf.write_json(rf.gen_dir(out, gen) / rf.GENERATION, rec)
     return rec
 
@@ -155,12 +161,13 @@ class Run:
     """A co-design run in its folder, generation by generation: `propose()` the next
     generation, train its robots (alone, `Trainer.run`, or beside other runs' robots,
     `trainer.train_together`), `commit()` it. Opening checks the folder (`open_folder`)
-    and loads its finished generations."""
+    and loads its finished generations. `write=False`: keep the run in memory only (the
+    processes of a run over several processes other than process 0, which writes)."""
 
     def __init__(self, cfg: EvolveConfig, out: Path, resume: bool = False,
-                 log: Callable[[str], None] = print):
+                 log: Callable[[str], None] = print, write: bool = True):
         cfg.validate()
-        self.cfg, self.out, self.log = cfg, Path(out), log
+        self.cfg, self.out, self.log, self.write = cfg, Path(out), log, write
         open_folder(cfg, self.out, resume)
         _, self.records, self.seen, self.pop = _load_state(self.out, cfg)
         self.n_trained = self.records[-1]["n_trained"] if self.records else 0
@@ -193,13 +200,17 @@ class Run:
         for r in p.to_train:
             if r.fitness is not None and math.isfinite(r.fitness):
                 self.best = r.fitness if self.best is None else max(self.best, r.fitness)
-        rec = _save_generation(out, p.gen, p.new_pop, p.survivors, self.n_trained, p.born,
-                               {r.id: c for r, c in zip(p.to_train, curves)})
+        if self.write:
+            rec = _save_generation(out, p.gen, p.new_pop, p.survivors, self.n_trained, p.born,
+                                   {r.id: c for r, c in zip(p.to_train, curves)})
+        else:
+            rec = _generation_record(p.gen, p.new_pop, p.survivors, self.n_trained, p.born)
         self.records.append(rec)
-        rf.write_fitness_csv(out, self.records)
-        (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
-        if after_generation is not None:
-            after_generation(out, self.log)
+        if self.write:
+            rf.write_fitness_csv(out, self.records)
+            (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
+            if after_generation is not None:
+                after_generation(out, self.log)
         rf.fault(f"finished-{p.gen}")
         self.pop = p.new_pop
         self.gen += 1
@@ -213,7 +224,7 @@ class Run:
 def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
         log: Callable[[str], None] = print, devices: int | None = None,
         checkpoint_s: float = 600.0, after_generation: Callable | None = None,
-        at_end: Callable | None = None) -> Path:
+        at_end: Callable | None = None, cluster: sim.shard.Cluster | None = None) -> Path:
     """Run (or continue) the co-design GA in folder `out`; returns `out`.
 
     `devices`: split each generation's bodies over this many devices (None: every CPU core,
@@ -226,21 +237,32 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     an uninterrupted run.
 
     `after_generation(out, log)` runs once a generation is saved, `at_end(out, log)` once the
-    budget is trained (`jaxvox.evolve` draws summary.png and best.gif there)."""
+    budget is trained (`jaxvox.evolve` draws summary.png and best.gif there).
+
+    `cluster`: this process is one of several that train each generation together
+    (`jax.distributed`, `sim.shard.Cluster`; `devices` then counts this process's devices).
+    Every process computes the same generations from the run folder (a file system they
+    share) and keeps the same state; process 0 alone writes the folder and logs."""
     enable_compilation_cache()
     out = Path(out)
+    cfg.validate()
+    # JAX's runtime first, before its first operation: the CPU's device count, the cluster
+    sim.shard.start_runtime(devices, cluster)
+    writer = jax.process_index() == 0
+    several = jax.process_count() > 1
+    if not writer:
+        log, progress = (lambda msg: None), False
     bar: Progress | None = None
     on_update = None
     if progress:
         holder: list[Progress] = []
         on_update = lambda j: holder[0].on_update(j) if holder else None  # noqa: E731
-    cfg.validate()
-    open_folder(cfg, out, resume)           # a bad folder is refused before any compiling
-    # the trainer before anything runs on JAX (it sets the CPU's device count)
+    _open_by_process_0(cfg, out, resume, writer, several)   # refused before any compiling
     trainer = Trainer(cfg, on_update=on_update, devices=devices, checkpoint_s=checkpoint_s)
     if trainer.n_devices > 1:
-        log(f"training each generation split over {trainer.n_devices} devices")
-    r = Run(cfg, out, resume=True, log=log)
+        log(f"training each generation split over {trainer.n_devices} devices"
+            + (f" of {jax.process_count()} processes" if several else ""))
+    r = Run(cfg, out, resume=True, log=log, write=writer)
     if progress:
         bar = Progress(cfg, trainer.pcfg.batch_size)
         holder.append(bar)
@@ -257,7 +279,26 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     finally:
         if bar is not None:
             bar.close()
-    if at_end is not None:
+    if at_end is not None and writer:
         at_end(out, log)
     r.summary()
     return out
+
+
+def _open_by_process_0(cfg: EvolveConfig, out: Path, resume: bool, writer: bool,
+                       several: bool) -> None:
+    """`open_folder` (which may start the run in `out`) by process 0 alone; the others learn
+    whether it succeeded (a broadcast: none of them goes on to train alone, none checks the
+    folder before process 0 has written it) and then read the folder as a resume."""
+    if not several:
+        open_folder(cfg, out, resume)
+        return
+    refused = None
+    if writer:
+        try:
+            open_folder(cfg, out, resume)
+        except (RunFolderError, ConfigError) as e:
+            refused = e
+    if not bool(sim.shard.broadcast(refused is None)):
+        raise refused or RunFolderError(f"process 0 refused the run folder {out} (its log "
+                                        f"says why)")

@@ -104,7 +104,7 @@ class Trainer:
         self.on_update = on_update
         self.checkpoint_s = checkpoint_s
         self.net = ppo.network(self.pcfg)
-        devs = sim.shard.host_devices(devices)
+        devs = sim.shard.batch_devices(devices)   # every process's, under jax.distributed
         self.n_devices = len(devs)
         if pieces is None:
             mesh = sim.shard.batch_mesh(devs) if len(devs) > 1 else None
@@ -114,6 +114,10 @@ class Trainer:
         elif pieces.cfg != self.pcfg:
             raise ValueError("a shared Pieces must have this run's PPO settings")
         self.pieces = pieces
+        #: several processes train each batch together (jax.distributed): they decide the
+        #: same way at every step and only process 0 writes the checkpoint
+        self.multiprocess = pieces.multiprocess
+        self.writer = jax.process_index() == 0
         self._apply = self._fresh = None
         #: robot-updates taken over from checkpoints by `train` (not trained by this process)
         self.resumed_robot_updates = 0
@@ -156,6 +160,9 @@ class Trainer:
                                                      batch.stats))
         tag = {"gen": np.asarray(batch.gen), "bodies": batch.grids,
                "devices": np.asarray(self.n_devices)}
+        if self.multiprocess:    # every process must have proposed this very batch
+            sim.shard.check_same(f"generation {batch.gen}'s batch of bodies",
+                                 [batch.gen, batch.grids, jax.random.key_data(batch.keys)])
         t0 = time.perf_counter()
         ck, before = self._resume(ckpt, tag, keys, bodies, init, stats, log)
         if ck is None:
@@ -166,7 +173,9 @@ class Trainer:
         took = lambda: before + time.perf_counter() - t0  # noqa: E731
         def save(ck):
             arrays = self.pieces.to_arrays(ck)   # waits for the dispatched updates to finish
-            rf.write_bytes(ckpt, rf.npz_bytes({**tag, "train_s": np.asarray(took()), **arrays}))
+            if self.writer:
+                rf.write_bytes(ckpt, rf.npz_bytes({**tag, "train_s": np.asarray(took()),
+                                                   **arrays}))
         saved = time.monotonic()
         try:
             while ck.done < self.pcfg.num_updates:
@@ -178,19 +187,29 @@ class Trainer:
                 if self.on_update is not None:
                     jax.block_until_ready(ck.state.best_return)
                     self.on_update(ck.done - 1)
-                if ckpt is not None and (time.monotonic() - saved >= self.checkpoint_s
-                                         or ck.done == self.pcfg.num_updates):
+                if ckpt is not None and self._checkpoint_now(saved, ck.done):
                     save(ck)
                     saved = time.monotonic()
                     rf.fault(f"update-{batch.gen}-{ck.done}")
         except KeyboardInterrupt:
-            if ckpt is not None and ck.done:      # Ctrl-C: keep the updates done so far
+            # Ctrl-C: keep the updates done so far (one process alone cannot: saving is a
+            # collective; there the last periodic checkpoint stays)
+            if ckpt is not None and ck.done and not self.multiprocess:
                 save(ck)
             raise
         res = jax.device_get(self.pieces.result(ck, n))
         log(f"generation {batch.gen}: {n} robots x {self.pcfg.num_updates} PPO updates "
             f"trained in {took():.0f} s" + (" (over several processes)" if before else ""))
         return res
+
+    def _checkpoint_now(self, saved: float, done: int) -> bool:
+        """Checkpoint after update `done`? Every `checkpoint_s` seconds since `saved` and after
+        the last update. Several processes save together (a collective): process 0's clock
+        decides for all of them."""
+        now = time.monotonic() - saved >= self.checkpoint_s or done == self.pcfg.num_updates
+        if self.multiprocess:
+            now = bool(sim.shard.broadcast(now))
+        return now
 
     def fill(self, robots: list[Robot], res, first: int = 0) -> list:
         """Give `robots` (rows `first`, `first + 1`, ... of `res`) their fitness, best update
