@@ -55,7 +55,9 @@ def evogym():
 # by an earlier session's runs. Those ran on JAX's own cache; since 2026-12-25 the suite uses
 # sim.xla_cache (whole entries, checked on reading, one folder per kind of host), which closes
 # the two faults found in JAX's (docs/cluster.md, "The compilation cache") but not a fault
-# inside XLA's serialisation of a fresh executable, so this rerun stays. xdist reports
+# inside XLA's serialisation of a fresh executable: a seventh crash (2026-12-25, a full run on
+# sim.xla_cache) was an abort inside `executable.serialize()`, before any file is touched. So
+# this rerun stays. xdist reports
 # such a test as failed with no assertion behind it. So a test that crashed its worker is run
 # once more, alone, in a fresh process at the end of the session; the session passes only if
 # every failure was such a crash and every one of them passes there. Assertion failures are
