@@ -183,7 +183,7 @@ def test_a_killed_process_stops_the_other_and_the_run_resumes(reference, tmp_pat
     assert ref["fitness.csv"].startswith(mine["fitness.csv"])       # generation 0's row
     assert mine["fitness.csv"].count(b"\n") == 2
     # the same checkpoint resumed by one process with two devices
-    alone = tmp_path / "alone"
+    alone = tmp_path / "alone" / "run"          # named "run" too: summary.png's title
     shutil.copytree(out, alone)
     p = one_process(["--resume", str(alone), "--no-progress"])
     assert "resuming generation 1's training after update 2 of 3" in p.stdout, p.stdout
