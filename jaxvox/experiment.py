@@ -13,8 +13,8 @@ can be continued or redone by hand).
 
 By default the arms of a (task, seed) run side by side: generation g of every arm is trained
 in one batch (`jaxvox.codesign.trainer.train_together`), then saved in each arm's folder as
-evolve saves it. Small generations train faster together (BridgeWalker-v0 on the 2-core CPU:
-4 bodies 454.7 env steps/s, 12 bodies 636.8, benchmarks/README.md). A robot gets the bits a
+evolve saves it. Small generations train faster together (benchmarks/README.md has the
+measurements). A robot gets the bits a
 batch of that size trained for its run alone gives it (tests/codesign/test_trainer.py), which
 can differ in the last bits from evolve's own batch. `--one-by-one` runs each run alone
 through evolve's command line instead.

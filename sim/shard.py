@@ -120,8 +120,8 @@ def put(tree, mesh: Mesh):
 def chunked(fn, chunk: int | None = None):
     """`vmap(fn)` that walks a long batch in slices of `chunk` envs (`lax.map` with
     `batch_size`): same results, bit for bit, but each slice's working set stays in the CPU's
-    caches (Walker-v0 on this 2-core CPU: 256 envs in one vmap 188 env steps/s, in slices of
-    64 245). None or a batch no longer than `chunk`: plain vmap."""
+    caches (faster for long batches on a CPU; benchmarks/README.md has the measurement).
+    None or a batch no longer than `chunk`: plain vmap."""
     vf = jax.vmap(fn)
     if chunk is None:
         return vf

@@ -48,7 +48,7 @@ def fresh_controller(cfg: EvolveConfig, body):
 
 def controller_templates(cfg: EvolveConfig, body):
     """The structure a controller file of `body` restores into: `fresh_controller`'s shapes
-    and dtypes only (computing the fresh network op by op took 5.5 s per body)."""
+    and dtypes only (computing the fresh network op by op runs one small program per op)."""
     return jax.eval_shape(lambda: fresh_controller(cfg, body))
 
 

@@ -438,8 +438,9 @@ def _eval_if_ready(su: Setup, s: BodyState, env, layout, j, ev):
     """The evaluation at update `j` of a slice of bodies where `ev` and one of them may be
     evaluated, else `(s, nan)`: an evaluation episode is skipped where no body counts (e.g.
     update 0). Each device decides for its own slice, so the devices never meet in a
-    collective (XLA's CPU runtime aborts a process whose device comes 40 s late to one:
-    benchmarks/README.md, session 18); a body's result is the same either way (eval_point)."""
+    collective (XLA's CPU runtime aborts a process whose device comes 40 s late to one,
+    benchmarks/cpu_collective_timeout.py); a body's result is the same either way
+    (eval_point)."""
     ready = ev & jnp.any(s.episodes >= su.cfg.eval_min_episodes)
     run = jax.vmap(functools.partial(eval_point, su), (0, 0, 0, None))
     nan = jnp.full(s.best_return.shape, jnp.nan, s.best_return.dtype)
