@@ -50,7 +50,7 @@ def worker(ns) -> None:
         cluster = sim.shard.Cluster(f"localhost:{ns.port}", ns.num_processes, ns.process_id, 60)
     sim.enable_x64()
     t = time.perf_counter()
-    sim.shard.start_runtime(ns.devices, cluster)
+    devs = sim.shard.start_runtime(ns.devices, cluster)
     start_s = time.perf_counter() - t
 
     import numpy as np
@@ -82,7 +82,7 @@ def worker(ns) -> None:
     born, _, _ = next_generation(rng, cfg, 0, [], set(), 0)
     stamps = []
     trainer = Trainer(cfg, on_update=lambda j: stamps.append(time.perf_counter()),
-                      devices=ns.devices, checkpoint_s=600.0)
+                      devices=devs, checkpoint_s=600.0)
     t = time.perf_counter()
     trainer.run(born, None, rng, 0, Path(ns.ckpt), log=lambda msg: None)
     gen_s = time.perf_counter() - t

@@ -35,19 +35,25 @@ run is finished.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
+import jax
+import numpy as np
+
 import sim
+import sim.shard
 from jaxvox import analysis, evolve
+from jaxvox.cluster import add_cluster_args, cluster_from_args, stop_lost
 from jaxvox.codesign import loop
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign.config import ConfigError, EvolveConfig
 from jaxvox.codesign.runfolder import RunFolderError
-from jaxvox.codesign.trainer import Trainer, train_together
+from jaxvox.codesign.trainer import Trainer
 from jaxvox.envs.tasks import TASK_NAMES
 from jaxvox.manifest import (HEARTBEAT, LOG, MANIFEST, Book, Heartbeat, Shard, ShardError,
                              create_or_join, locked, new_manifest, now, parse_shard,
@@ -202,18 +208,19 @@ def _one_run(book: Book, specs, cfgs, k: int, devices: int, common, rate, mine) 
     return 0
 
 
-def _lockstep(book: Book, specs, cfgs, devices: int, checkpoint_minutes: float,
+def _lockstep(book: Book, specs, cfgs, devs: list, checkpoint_minutes: float,
               progress: bool) -> int:
     """The runs of each (task, seed) of this process's shard side by side: generation g of
-    every arm is trained in one batch (`trainer.train_together`), then each arm's generation
-    is saved in its own run folder, as `jaxvox.evolve` saves it."""
+    every arm is trained in one batch (`loop.train_generations`), then each arm's generation
+    is saved in its own run folder, as `jaxvox.evolve` saves it. `devs`: the devices
+    (`sim.shard.start_runtime`'s)."""
     groups = [[(specs[k], cfgs[k]) for k in u] for n, u in enumerate(units(specs, True))
               if book.shard.takes(n)]
     rate = []
     for n, group in enumerate(groups):
         t0 = time.time()
         with book.unit([spec.key for spec, _ in group]):
-            ru = _lockstep_group(book, group, devices, checkpoint_minutes, progress)
+            ru = _lockstep_group(book, group, devs, checkpoint_minutes, progress)
         if ru:
             rate.append((ru, time.time() - t0))
             later = [sc for g in groups[n + 1:] for sc in g]
@@ -221,18 +228,43 @@ def _lockstep(book: Book, specs, cfgs, devices: int, checkpoint_minutes: float,
     return 0
 
 
-def _lockstep_group(book: Book, group, devices: int, checkpoint_minutes: float,
+_STATES = ("new", "partial", "done", "finished")      # finished: done, best.gif drawn
+
+
+def _agreed_states(outs, group) -> list[str]:
+    """Each run's `state` (or "finished": done with its best.gif) as process 0 reads it, on
+    every process (over several processes the others could read a folder process 0 is
+    writing); process 0's RunFolderError on every process."""
+    err, codes = None, []
+    if jax.process_index() == 0:
+        try:
+            for o, (_, c) in zip(outs, group):
+                st = state(o, c)
+                codes.append(3 if st == "done" and (o / "best.gif").exists() else
+                             _STATES.index(st))
+        except RunFolderError as e:
+            err, codes = e, []
+    codes = (codes + [-1] * len(group))[:len(group)]
+    if jax.process_count() > 1:
+        codes = [int(c) for c in sim.shard.broadcast(np.asarray(codes, np.int64))]
+    if -1 in codes:
+        raise err or RunFolderError(f"process 0 refused a run folder of {outs[0].parent} "
+                                    f"(its log says why)")
+    return [_STATES[c] for c in codes]
+
+
+def _lockstep_group(book: Book, group, devs: list, checkpoint_minutes: float,
                     progress: bool) -> int:
     """Run one (task, seed)'s arms side by side; the robot-updates trained."""
-    exp, m = book.exp, book.m
+    exp, m, writer = book.exp, book.m, book.write
     keys = [spec.key for spec, _ in group]
     name = f"{group[0][0].task} seed {group[0][0].seed}"
     outs = [exp / spec.folder for spec, _ in group]
     recs = [book.by_key[k] for k in keys]
-    sts = [state(o, c) for o, (_, c) in zip(outs, group)]
+    sts = _agreed_states(outs, group)
     for rec, (_, cfg) in zip(recs, group):
         rec["robot_updates"] = cfg.budget * cfg.ppo_updates
-    if all(st == "done" and (o / "best.gif").exists() for st, o in zip(sts, outs)):
+    if all(st == "finished" for st in sts):
         for rec, (spec, _) in zip(recs, group):
             rec["status"] = "done"
             print(f"{spec.key}: finished, skipped")
@@ -243,31 +275,29 @@ def _lockstep_group(book: Book, group, devices: int, checkpoint_minutes: float,
     # arms that take generation 0 from the first arm once it has one
     waiting = [k for k, (st, (_, c)) in enumerate(zip(sts, group))
                if k and st == "new" and m["share_gen0"] and gen0_matches(donor_cfg, c)]
-    runs: dict = {}
     for rec in recs:
         rec["status"] = "running"
         rec["sessions"].append({"start": now(), "t0": time.time(), "end": None,
-                                "devices": devices, "lockstep": keys, **book.session(),
+                                "devices": len(devs), "lockstep": keys, **book.session(),
                                 **session_info()})
     book.save(keys)
 
-    # the trainers before anything runs on JAX (they set the CPU's device count)
-    holder: list = []
-    on_update = (lambda j: holder[0].on_update(j)) if progress else None  # noqa: E731
-    first = Trainer(donor_cfg, on_update=on_update, devices=devices,
-                    checkpoint_s=60.0 * checkpoint_minutes)
-    trainers = {k: first if k == 0 else Trainer(c, on_update=on_update, devices=devices,
-                                                checkpoint_s=60.0 * checkpoint_minutes,
-                                                pieces=first.pieces)
-                for k, (_, c) in enumerate(group)}
-    if first.n_devices > 1:
-        print(f"training each generation split over {first.n_devices} devices")
     # the bar counts robot-updates to train: a generation 0 copied from the first arm is none
     shared = {k for k in range(len(group)) if k in waiting or recs[k].get("gen0_from")}
     total = sum(c.budget * c.ppo_updates for _, c in group) - \
         sum(group[k][1].population * group[k][1].ppo_updates for k in shared)
-    bar = loop.Progress(donor_cfg, first.pcfg.batch_size, progress, total=total)
-    holder.append(bar)
+    bar = loop.Progress(donor_cfg, donor_cfg.ppo_config().batch_size, progress, total=total)
+    on_update = bar.on_update if progress else None
+    first = Trainer(donor_cfg, on_update=on_update, devices=devs,
+                    checkpoint_s=60.0 * checkpoint_minutes)
+    trainers = {k: first if k == 0 else Trainer(c, on_update=on_update, devices=devs,
+                                                checkpoint_s=60.0 * checkpoint_minutes,
+                                                pieces=first.pieces)
+                for k, (_, c) in enumerate(group)}
+    if first.n_devices > 1:
+        print(f"training each generation split over {first.n_devices} devices"
+              + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""))
+    runs: dict = {}
     before: dict = {}
 
     def opened(k, run):
@@ -278,57 +308,45 @@ def _lockstep_group(book: Book, group, devices: int, checkpoint_minutes: float,
     def open_waiting():
         for k in list(waiting):
             spec, cfg = group[k]
-            seed_gen0(outs[0], outs[k], cfg)
+            if writer:
+                seed_gen0(outs[0], outs[k], cfg)
             recs[k]["gen0_from"] = donor_spec.key
             print(f"{spec.key}: generation 0 copied from {donor_spec.key}")
-            opened(k, loop.Run(cfg, outs[k], resume=True))
+            opened(k, loop.open_run(cfg, outs[k], resume=True))
             waiting.remove(k)
         book.save(keys)                        # gen0_from, before a kill could lose it
 
     for k, (spec, cfg) in enumerate(group):
         if k not in waiting:
             print(f"{spec.key}: {'starting' if sts[k] == 'new' else 'resuming'} {outs[k]}")
-            opened(k, loop.Run(cfg, outs[k], resume=sts[k] != "new"))
-    if (outs[0] / "gen_00" / rf.GENERATION).exists():
+            opened(k, loop.open_run(cfg, outs[k], resume=sts[k] != "new"))
+    if runs[0].gen > 0:                        # the first arm has its generation 0
         open_waiting()
     tag = f"lockstep-{group[0][0].task}-s{group[0][0].seed}"
-    try:
-        while True:
-            active = [k for k in sorted(runs) if not runs[k].done]
-            if not active:
-                break
-            g = min(runs[k].gen for k in active)
-            ks = [k for k in active if runs[k].gen == g]
-            props = {k: runs[k].propose() for k in ks}
-            bar.start_batch(sum(len(props[k].to_train) for k in ks), g,
-                            sum(r.n_trained for r in runs.values()),
-                            sum(c.budget for _, c in group),
-                            max((r.best for r in runs.values() if r.best is not None),
-                                default=None))
-            jobs = [(props[k].to_train, props[k].parents_pop, props[k].rng, g) for k in ks]
-            if len(ks) == 1:                   # alone (generation 0): as jaxvox.evolve trains it
-                curves = [trainers[ks[0]].run(*jobs[0], outs[ks[0]] / rf.TRAINING)]
-            else:
-                # one checkpoint file per round (generation and arms): a kill between the
-                # arms' saves leaves a round of the other arms, which starts its own file
-                ckpt = exp / f"{tag}-g{g:02d}-{'-'.join(str(k) for k in ks)}.npz"
-                curves = train_together([trainers[k] for k in ks], jobs, ckpt)
-            for k, c in zip(ks, curves):
-                runs[k].commit(props[k], c, evolve.write_summary)
+
+    def after_round(g):
+        if writer:
             for f in exp.glob(f"{tag}-g{g:02d}-*.npz"):
                 f.unlink()
-            if g == 0 and waiting:
-                open_waiting()
+        if g == 0 and waiting:
+            open_waiting()
+
+    # one checkpoint file per round (generation and arms): a kill between the arms' saves
+    # leaves a round of the other arms, which starts its own file
+    round_file = lambda g, ks: exp / f"{tag}-g{g:02d}-{'-'.join(map(str, ks))}.npz"  # noqa: E731
+    try:
+        loop.train_generations(runs, trainers, bar, round_file, evolve.write_summary,
+                               after_round)
         bar.close()
         for k in sorted(runs):                 # "done" in the manifest: the folder finished
-            if not (outs[k] / "best.gif").exists():
+            if writer and not (outs[k] / "best.gif").exists():
                 evolve.write_best_gif(outs[k], print)
     finally:
         bar.close()
         for k, rec in enumerate(recs):
             sess = rec["sessions"][-1]
             sess.update(end=now(), wall_s=time.time() - sess["t0"])
-            done = k in runs and runs[k].done and (outs[k] / "best.gif").exists()
+            done = k in runs and runs[k].done and (not writer or (outs[k] / "best.gif").exists())
             rec["status"] = "done" if done else "stopped"
         book.save(keys)
     for k, r in sorted(runs.items()):
@@ -340,27 +358,41 @@ def _lockstep_group(book: Book, group, devices: int, checkpoint_minutes: float,
 
 
 def run_experiment(exp: Path, m: dict, devices: int = 0, checkpoint_minutes: float = 10.0,
-                   progress: bool = True, analyse: bool = True, shard: Shard = Shard()) -> int:
+                   progress: bool = True, analyse: bool = True, shard: Shard = Shard(),
+                   cluster: sim.shard.Cluster | None = None) -> int:
     """Run every unfinished run of manifest `m` in folder `exp` (of `shard`'s units only, if
     it is one); 0 when they are done. The analysis is run by a plain run, and by the shard
-    whose write finished the grid."""
+    whose write finished the grid.
+
+    `cluster`: this process is one of several (`jax.distributed`) that train every
+    generation together, side by side only: every process goes through the same grid from
+    the folder (a file system they share) and process 0 alone writes it (manifest, run
+    folders, checkpoints, log, analysis)."""
     exp = Path(exp)
-    book = Book(exp, m, shard)
+    if cluster is not None and not m.get("lockstep"):
+        raise ConfigError("over several processes the experiment runs its arms side by side: "
+                          "drop --one-by-one (or run each run with jaxvox.evolve's own "
+                          "cluster flags)")
+    # JAX's runtime before its first operation: the CPU's device count, the cluster
+    devs = sim.shard.start_runtime(devices, cluster) if m.get("lockstep") else None
+    writer = cluster is None or jax.process_index() == 0
+    book = Book(exp, m, shard, write=writer)
     specs = specs_of(m)
     cfgs = [config_of(s) for s in specs]
     common = ["--devices", str(devices), "--checkpoint-minutes", repr(checkpoint_minutes)]
     if not progress:
         common.append("--no-progress")
     heart = Heartbeat(exp, name=shard.file(HEARTBEAT), touch=book.claims.touch,
-                       shard=shard.tag)
+                      shard=shard.tag) if writer else None
     try:
         if m.get("lockstep"):
-            rc = _lockstep(book, specs, cfgs, devices, checkpoint_minutes, progress)
+            rc = _lockstep(book, specs, cfgs, devs, checkpoint_minutes, progress and writer)
         else:
             rc = _one_by_one(book, specs, cfgs, devices, common)
     finally:
-        heart.stop()
-    if rc:
+        if heart is not None:
+            heart.stop()
+    if rc or not writer:
         return rc
     left = book.left()
     if shard.named and not book.completed:
@@ -430,89 +462,141 @@ def parser() -> argparse.ArgumentParser:
            "on one shared folder ('slurm': I and N from SLURM_ARRAY_TASK_ID and "
            "SLURM_ARRAY_TASK_COUNT); unit k of the grid (a task and seed's arms side by side, "
            "or one run --one-by-one) is shard k %% N's. docs/cluster.md")
+    add_cluster_args(p, "experiment")
     return p
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ns = parser().parse_args(argv)
+    cluster = None
     try:
-        shard = parse_shard(ns.shard)
-        if ns.resume is not None:
-            exp = Path(ns.resume)
-            m = read_manifest(exp)
-            p = Protocol.from_json(m["protocol"])
-            arms = list(m["arms"])
-        else:
-            p = customise(PROTOCOLS[ns.protocol], ns.tasks, ns.seeds, ns.population,
-                          ns.budget, ns.ppo_updates, ns.eval_interval, ns.precision)
-            arms = ns.arms or list(ARMS)
-            bad = [t for t in p.tasks if t not in TASK_NAMES]
-            if bad:
-                print(f"error: unknown task(s) {', '.join(bad)}", file=sys.stderr)
-                return 2
-            exp = Path(ns.out or f"runs/exp-{p.name}")
-            m = new_manifest(p, arms, not ns.no_share_gen0, argv,
-                             lockstep=ns.lockstep is not False)
-            for s in specs_of(m):
-                config_of(s)                     # evolve refuses bad settings here
-            if (exp / MANIFEST).exists():
-                old = read_manifest(exp)
-                if not same_experiment(old, m):
-                    print(f"error: {exp} holds another experiment; continue it with --resume "
-                          f"{exp} or choose another --out", file=sys.stderr)
-                    return 2
-                m = old
-        if p.precision == "float64":
-            sim.enable_x64()           # evogym's float64; a float32 grid leaves x64 off
-        if ns.resume is not None and ns.lockstep is not None and not shard.named:
-            m["lockstep"] = ns.lockstep
-        if shard.named:
-            _same_mode(m, ns.lockstep)
-        print(describe(p, arms, m["share_gen0"]))
-        print("runs: " + ("the arms of a task and seed side by side (one batch per generation)"
-                          if m.get("lockstep") else "one after another"))
-        if ns.dry_run:
-            specs = specs_of(m)
-            mine = [k for n, u in enumerate(units(specs, m.get("lockstep")))
-                    if shard.takes(n) for k in u]
-            if shard.named:
-                print(f"shard {shard.tag} trains {len(mine)} of the {len(specs)} runs "
-                      f"(unit k of the grid is shard k % {shard.count}'s):")
-            for k in mine:
-                s = specs[k]
-                done = (exp / s.folder / "best.gif").exists() and \
-                    state(exp / s.folder, config_of(s)) == "done"
-                print(f"  {s.folder}: " + ("finished, skipped" if done else
-                                           f"python -m jaxvox.evolve {' '.join(s.evolve_args)}"))
-            return 0
-        if ns.resume is None:
-            m = create_or_join(exp, m)
-            if shard.named:
-                _same_mode(m, ns.lockstep)
-        elif ns.lockstep is not None and not shard.named:
-            with locked(exp):                   # the mode is the manifest's, not a run's
-                disk = read_manifest(exp)
-                disk["lockstep"] = ns.lockstep
-                rf.write_json(exp / MANIFEST, disk)
-        print(f"experiment folder: {exp}")
-        with open(exp / shard.file(LOG), "a") as logf:
-            out, sys.stdout = sys.stdout, _Tee(sys.stdout, logf)
-            try:
-                print(f"--- {now()}: python -m jaxvox.experiment {' '.join(argv)}")
-                return run_experiment(exp, m, ns.devices, ns.checkpoint_minutes,
-                                      not ns.no_progress, not ns.no_analysis, shard)
-            finally:
-                sys.stdout = out
-    except ShardError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (RunFolderError, ConfigError) as e:
+        cluster = cluster_from_args(ns)
+        return _main(ns, argv, cluster)
+    except (ShardError, RunFolderError, ConfigError, sim.shard.ClusterError) as e:
+        if cluster is not None and jax.distributed.is_initialized():
+            stop_lost(e, cluster)
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("\ninterrupted; continue with --resume", file=sys.stderr)
+        if cluster is not None and jax.distributed.is_initialized():
+            sys.stderr.flush()
+            os._exit(130)
         return 130
+    except Exception as e:                  # noqa: BLE001 (several processes: see stop_lost)
+        if cluster is None or not jax.distributed.is_initialized():
+            raise
+        stop_lost(e, cluster)
+
+
+def _by_process_0(cluster, write, what: str) -> None:
+    """`write()` by process 0 alone (all of it when there is no cluster); the others wait for
+    it and learn whether it succeeded (its error is process 0's to tell)."""
+    if cluster is None:
+        write()
+        return
+    refused = None
+    if jax.process_index() == 0:
+        try:
+            write()
+        except (RunFolderError, ConfigError, ShardError) as e:
+            refused = e
+    if not bool(sim.shard.broadcast(refused is None)):
+        raise refused or RunFolderError(f"process 0 could not {what} (its log says why)")
+
+
+def _main(ns, argv, cluster) -> int:
+    shard = parse_shard(ns.shard)
+    if ns.resume is not None:
+        exp = Path(ns.resume)
+        m = read_manifest(exp)
+        p = Protocol.from_json(m["protocol"])
+        arms = list(m["arms"])
+    else:
+        p = customise(PROTOCOLS[ns.protocol], ns.tasks, ns.seeds, ns.population,
+                      ns.budget, ns.ppo_updates, ns.eval_interval, ns.precision)
+        arms = ns.arms or list(ARMS)
+        bad = [t for t in p.tasks if t not in TASK_NAMES]
+        if bad:
+            print(f"error: unknown task(s) {', '.join(bad)}", file=sys.stderr)
+            return 2
+        if cluster is not None and ns.out is None:
+            raise ConfigError("an experiment over several processes needs --out (a folder on "
+                              "a file system every process shares)")
+        exp = Path(ns.out or f"runs/exp-{p.name}")
+        m = new_manifest(p, arms, not ns.no_share_gen0, argv,
+                         lockstep=ns.lockstep is not False)
+        for s in specs_of(m):
+            config_of(s)                     # evolve refuses bad settings here
+        if (exp / MANIFEST).exists():
+            old = read_manifest(exp)
+            if not same_experiment(old, m):
+                print(f"error: {exp} holds another experiment; continue it with --resume "
+                      f"{exp} or choose another --out", file=sys.stderr)
+                return 2
+            m = old
+    if p.precision == "float64":
+        sim.enable_x64()           # evogym's float64; a float32 grid leaves x64 off
+    if ns.resume is not None and ns.lockstep is not None and not shard.named:
+        m["lockstep"] = ns.lockstep
+    if shard.named:
+        _same_mode(m, ns.lockstep)
+    if cluster is not None:
+        # JAX's runtime before its first operation (run_experiment would start it too)
+        sim.shard.start_runtime(ns.devices, cluster)
+    writer = cluster is None or jax.process_index() == 0
+    if not writer:              # the processes other than 0 keep quiet (errors go to stderr)
+        with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+            return _grid(ns, argv, cluster, shard, exp, m, p, arms, writer)
+    return _grid(ns, argv, cluster, shard, exp, m, p, arms, writer)
+
+
+def _grid(ns, argv, cluster, shard: Shard, exp: Path, m: dict, p: Protocol, arms,
+          writer: bool) -> int:
+    print(describe(p, arms, m["share_gen0"]))
+    print("runs: " + ("the arms of a task and seed side by side (one batch per generation)"
+                      if m.get("lockstep") else "one after another"))
+    if ns.dry_run:
+        specs = specs_of(m)
+        mine = [k for n, u in enumerate(units(specs, m.get("lockstep")))
+                if shard.takes(n) for k in u]
+        if shard.named:
+            print(f"shard {shard.tag} trains {len(mine)} of the {len(specs)} runs "
+                  f"(unit k of the grid is shard k % {shard.count}'s):")
+        for k in mine:
+            s = specs[k]
+            done = (exp / s.folder / "best.gif").exists() and \
+                state(exp / s.folder, config_of(s)) == "done"
+            print(f"  {s.folder}: " + ("finished, skipped" if done else
+                                       f"python -m jaxvox.evolve {' '.join(s.evolve_args)}"))
+        return 0
+    if ns.resume is None:
+        def start():
+            nonlocal m
+            m = create_or_join(exp, m)
+            if shard.named:
+                _same_mode(m, ns.lockstep)
+        _by_process_0(cluster, start, f"start the experiment in {exp}")
+        if not writer:
+            m = read_manifest(exp)
+    elif ns.lockstep is not None and not shard.named and writer:
+        with locked(exp):                   # the mode is the manifest's, not a run's
+            disk = read_manifest(exp)
+            disk["lockstep"] = ns.lockstep
+            rf.write_json(exp / MANIFEST, disk)
+    print(f"experiment folder: {exp}")
+    if not writer:
+        return run_experiment(exp, m, ns.devices, ns.checkpoint_minutes, False, False, shard,
+                              cluster)
+    with open(exp / shard.file(LOG), "a") as logf:
+        out, sys.stdout = sys.stdout, _Tee(sys.stdout, logf)
+        try:
+            print(f"--- {now()}: python -m jaxvox.experiment {' '.join(argv)}")
+            return run_experiment(exp, m, ns.devices, ns.checkpoint_minutes,
+                                  not ns.no_progress, not ns.no_analysis, shard, cluster)
+        finally:
+            sys.stdout = out
 
 
 def _same_mode(m: dict, lockstep: bool | None) -> None:

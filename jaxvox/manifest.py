@@ -423,10 +423,14 @@ class Book:
     (those of the units it holds) into the file on disk, re-read under the lock, and replaces
     it atomically (`rf.write_json`: temp file + rename): shards never overwrite each other's
     records. `completed` is set by the write that found runs not done and left none: the one
-    process that finished the grid, which runs the analysis."""
+    process that finished the grid, which runs the analysis.
 
-    def __init__(self, exp: Path, m: dict, shard: Shard):
-        self.exp, self.m, self.shard = Path(exp), m, shard
+    `write=False`: a process of a grid over several processes (jax.distributed) other than
+    process 0, which writes for all of them: it keeps its records in memory only, claims
+    nothing and saves nothing."""
+
+    def __init__(self, exp: Path, m: dict, shard: Shard, write: bool = True):
+        self.exp, self.m, self.shard, self.write = Path(exp), m, shard, write
         self.by_key = {r["key"]: r for r in m["runs"]}
         self.claims = Claims(exp, shard)
         name = shard.file(HEARTBEAT)
@@ -448,6 +452,8 @@ class Book:
         return disk
 
     def save(self, keys) -> None:
+        if not self.write:
+            return
         with locked(self.exp):
             self._merge(set(keys))
 
@@ -461,6 +467,9 @@ class Book:
         """Hold the runs `keys` (one unit of work): claim their folders, take their records
         as they are on disk, close the sessions a kill left open in them; release at the
         end."""
+        if not self.write:
+            yield
+            return
         keys = set(keys)
         folders = [self.by_key[k]["folder"] for k in keys]
         with locked(self.exp):

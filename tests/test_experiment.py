@@ -24,6 +24,7 @@ from jaxvox import analysis as an
 from jaxvox import experiment as ex
 from jaxvox import manifest as mf
 from jaxvox import protocols
+from jaxvox.codesign import loop
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 
@@ -332,7 +333,7 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
         return _fake_training(robots, self.cfg, parents, gen)
 
     monkeypatch.setattr(tr.Trainer, "run", alone)
-    monkeypatch.setattr(ex, "train_together", together)
+    monkeypatch.setattr(loop, "train_together", together)
     monkeypatch.setattr(evolve, "write_best_gif", lambda out, log: (out / "best.gif")
                         .write_bytes(b"GIF89a fake"))
     base = ["--protocol", "tiny", "--no-progress", "--no-analysis", "--devices", "1"]

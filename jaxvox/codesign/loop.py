@@ -22,7 +22,7 @@ from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import ConfigError, EvolveConfig
 from jaxvox.codesign.population import Robot, next_generation
 from jaxvox.codesign.runfolder import RunFolderError
-from jaxvox.codesign.trainer import Trainer, controller_templates
+from jaxvox.codesign.trainer import Trainer, controller_templates, train_together
 
 
 
@@ -221,6 +221,62 @@ class Run:
         self.log(f"results in {self.out}/ (fitness.csv, summary.png, best.gif, gen_*/id_*/)")
 
 
+def open_run(cfg: EvolveConfig, out: Path, resume: bool = False,
+             log: Callable[[str], None] = print) -> Run:
+    """`Run(cfg, out, resume)` as every process of a run over several processes opens it:
+    process 0 opens the folder (and starts the run there if it is new), the others learn
+    whether it succeeded (a broadcast: none of them goes on to train alone, none reads the
+    folder before process 0 has written it) and then read it as a resume, keeping the run in
+    memory only (`write=False`). In one process: `Run(cfg, out, resume, log)`."""
+    if jax.process_count() == 1:
+        return Run(cfg, out, resume=resume, log=log)
+    refused, run = None, None
+    if jax.process_index() == 0:
+        try:
+            run = Run(cfg, out, resume=resume, log=log)
+        except (RunFolderError, ConfigError) as e:
+            refused = e
+    if not bool(sim.shard.broadcast(refused is None)):
+        raise refused or RunFolderError(f"process 0 refused the run folder {out} (its log "
+                                        f"says why)")
+    return run if run is not None else Run(cfg, out, resume=True, log=lambda msg: None,
+                                           write=False)
+
+
+def train_generations(runs: dict, trainers: dict, bar: Progress,
+                      round_file: Callable[[int, list], Path] | None = None,
+                      after_generation: Callable | None = None,
+                      after_round: Callable[[int], None] | None = None,
+                      log: Callable[[str], None] = print) -> None:
+    """The one generation driver: train the runs `runs` (key -> `Run`, trained by
+    `trainers[key]`) until each has trained its budget. Round by round, the unfinished runs at
+    the lowest generation propose it, train it in one batch and commit it: a run alone as
+    `Trainer.run` trains it (checkpointing to its folder's training.npz), several side by
+    side (`train_together`, checkpointing to `round_file(gen, keys)`). `after_generation`
+    goes to each `Run.commit`; `after_round(gen)` runs once a round is committed and may add
+    runs to `runs` (the experiment's arms that copy generation 0)."""
+    while True:
+        active = [k for k in sorted(runs) if not runs[k].done]
+        if not active:
+            return
+        g = min(runs[k].gen for k in active)
+        ks = [k for k in active if runs[k].gen == g]
+        props = {k: runs[k].propose() for k in ks}
+        bar.start_batch(sum(len(props[k].to_train) for k in ks), g,
+                        sum(r.n_trained for r in runs.values()),
+                        sum(r.cfg.budget for r in runs.values()),
+                        max((r.best for r in runs.values() if r.best is not None), default=None))
+        jobs = [(props[k].to_train, props[k].parents_pop, props[k].rng, g) for k in ks]
+        if len(ks) == 1:
+            curves = [trainers[ks[0]].run(*jobs[0], runs[ks[0]].out / rf.TRAINING, log)]
+        else:
+            curves = train_together([trainers[k] for k in ks], jobs, round_file(g, ks), log)
+        for k, c in zip(ks, curves):
+            runs[k].commit(props[k], c, after_generation)
+        if after_round is not None:
+            after_round(g)
+
+
 def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = True,
         log: Callable[[str], None] = print, devices: int | None = None,
         checkpoint_s: float = 600.0, after_generation: Callable | None = None,
@@ -247,58 +303,24 @@ def run(cfg: EvolveConfig, out: Path, resume: bool = False, progress: bool = Tru
     out = Path(out)
     cfg.validate()
     # JAX's runtime first, before its first operation: the CPU's device count, the cluster
-    sim.shard.start_runtime(devices, cluster)
+    devs = sim.shard.start_runtime(devices, cluster)
     writer = jax.process_index() == 0
-    several = jax.process_count() > 1
     if not writer:
         log, progress = (lambda msg: None), False
-    bar: Progress | None = None
-    on_update = None
-    if progress:
-        holder: list[Progress] = []
-        on_update = lambda j: holder[0].on_update(j) if holder else None  # noqa: E731
-    _open_by_process_0(cfg, out, resume, writer, several)   # refused before any compiling
-    trainer = Trainer(cfg, on_update=on_update, devices=devices, checkpoint_s=checkpoint_s)
+    bar = Progress(cfg, cfg.ppo_config().batch_size, progress)
+    r = open_run(cfg, out, resume, log)          # refused before any compiling
+    trainer = Trainer(cfg, on_update=bar.on_update if progress else None, devices=devs,
+                      checkpoint_s=checkpoint_s)
     if trainer.n_devices > 1:
         log(f"training each generation split over {trainer.n_devices} devices"
-            + (f" of {jax.process_count()} processes" if several else ""))
-    r = Run(cfg, out, resume=True, log=log, write=writer)
-    if progress:
-        bar = Progress(cfg, trainer.pcfg.batch_size)
-        holder.append(bar)
-        bar.bar.update(r.n_trained * cfg.ppo_updates)
+            + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""))
+    bar.bar.update(r.n_trained * cfg.ppo_updates)
     try:
-        while (p := r.propose()) is not None:
-            if bar is not None:
-                bar.start_batch(len(p.to_train), p.gen, r.n_trained, cfg.budget, r.best)
-            curves = trainer.run(p.to_train, p.parents_pop, p.rng, p.gen, out / rf.TRAINING,
-                                 log)
-            r.commit(p, curves, after_generation)
-            if bar is not None:
-                bar.start_batch(0, r.gen, r.n_trained, cfg.budget, r.best)
+        train_generations({0: r}, {0: trainer}, bar, after_generation=after_generation,
+                          log=log)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     if at_end is not None and writer:
         at_end(out, log)
     r.summary()
     return out
-
-
-def _open_by_process_0(cfg: EvolveConfig, out: Path, resume: bool, writer: bool,
-                       several: bool) -> None:
-    """`open_folder` (which may start the run in `out`) by process 0 alone; the others learn
-    whether it succeeded (a broadcast: none of them goes on to train alone, none checks the
-    folder before process 0 has written it) and then read the folder as a resume."""
-    if not several:
-        open_folder(cfg, out, resume)
-        return
-    refused = None
-    if writer:
-        try:
-            open_folder(cfg, out, resume)
-        except (RunFolderError, ConfigError) as e:
-            refused = e
-    if not bool(sim.shard.broadcast(refused is None)):
-        raise refused or RunFolderError(f"process 0 refused the run folder {out} (its log "
-                                        f"says why)")

@@ -94,17 +94,26 @@ class Trainer:
     """Trains batches of robots of one run, one PPO update per jitted call (`Pieces`: its
     init / update / finish programs compile once per batch size). Trainers of runs with the
     same PPO settings can share one `Pieces` and train their generations together
-    (`train_together`)."""
+    (`train_together`).
+
+    `devices`: the devices its batches are split over, as `sim.shard.start_runtime(n,
+    cluster)` returns them (every process's, under jax.distributed). The runtime is started
+    there, before JAX's first operation, because that is when the CPU's device count and the
+    cluster are fixed; None: the devices of the runtime as it is (this process's)."""
 
     def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
-                 devices: int | None = None, checkpoint_s: float = 600.0,
+                 devices: list | None = None, checkpoint_s: float = 600.0,
                  pieces: Pieces | None = None):
+        if isinstance(devices, int):
+            raise TypeError("Trainer(devices=...) takes the devices of "
+                            "sim.shard.start_runtime(n), not a count")
         self.cfg = cfg
         self.pcfg = cfg.ppo_config()
         self.on_update = on_update
         self.checkpoint_s = checkpoint_s
         self.net = ppo.network(self.pcfg)
-        devs = sim.shard.batch_devices(devices)   # every process's, under jax.distributed
+        devs = list(devices) if devices is not None else sim.shard.batch_devices(
+            jax.local_device_count())
         self.n_devices = len(devs)
         if pieces is None:
             mesh = sim.shard.batch_mesh(devs) if len(devs) > 1 else None

@@ -11,6 +11,7 @@ CPU cache key holds the process's own topology), so each two-process start costs
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -30,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 HEARTBEAT_S = 10
 #: JAXVOX_SLOW_TESTS=1: the test of a killed process (its run also resumed by one process)
 SLOW = os.environ.get("JAXVOX_SLOW_TESTS", "") == "1"
-LOST_MARGIN_S = 30             # jaxvox.evolve.LOST_MARGIN_S: the stated bound past the heartbeat
+LOST_MARGIN_S = 30             # jaxvox.cluster.LOST_MARGIN_S: the stated bound past the heartbeat
 # one worker runs this file: its tests share one uninterrupted reference run
 pytestmark = pytest.mark.xdist_group("distributed")
 
@@ -50,24 +51,24 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def one_process(args, devices=2):
-    p = subprocess.run([sys.executable, "-m", "jaxvox.evolve", *args, "--devices", str(devices)],
+def one_process(args, devices=2, module="jaxvox.evolve"):
+    p = subprocess.run([sys.executable, "-m", module, *args, "--devices", str(devices)],
                        cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=1200)
-    assert p.returncode == 0, f"evolve failed ({p.returncode}):\n{p.stdout}\n{p.stderr}"
+    assert p.returncode == 0, f"{module} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}"
     return p
 
 
 class Procs:
-    """Two `python -m jaxvox.evolve` processes of one run (process 1 may be given a fault
-    point), their output in files."""
+    """Two `python -m jaxvox.evolve` (or `module`) processes of one run (process 1 may be
+    given a fault point), their output in files."""
 
-    def __init__(self, args, logs: Path, kill_at=None):
+    def __init__(self, args, logs: Path, kill_at=None, module="jaxvox.evolve"):
         port = _free_port()
         self.logs = logs
         logs.mkdir(parents=True, exist_ok=True)
         self.procs = []
         for i in range(2):
-            cmd = [sys.executable, "-m", "jaxvox.evolve", *args, "--devices", "1",
+            cmd = [sys.executable, "-m", module, *args, "--devices", "1",
                    "--coordinator", f"localhost:{port}", "--num-processes", "2",
                    "--process-id", str(i), "--heartbeat-timeout", str(HEARTBEAT_S)]
             with open(logs / f"p{i}.out", "w") as out, open(logs / f"p{i}.err", "w") as err:
@@ -96,8 +97,8 @@ class Procs:
                 p.wait()
 
 
-def two_processes(args, logs: Path):
-    ps = Procs(args, logs)
+def two_processes(args, logs: Path, module="jaxvox.evolve"):
+    ps = Procs(args, logs, module=module)
     try:
         rcs = [ps.wait(0), ps.wait(1)]
     finally:
@@ -191,6 +192,42 @@ def test_a_killed_process_stops_the_other_and_the_run_resumes(reference, tmp_pat
     ps = two_processes(["--resume", str(out), "--no-progress"], tmp_path / "resumed")
     assert "resuming generation 1's training after update 2 of 3" in ps.out(0), ps.out(0)
     assert folder_files(out) == folder_files(reference)
+
+
+EXPERIMENT = ["--protocol", "tiny", "--no-progress", "--no-analysis"]
+
+
+def test_an_experiment_over_two_processes_writes_what_one_process_writes(tmp_path):
+    """`python -m jaxvox.experiment` (the tiny grid: Walker-v0, seed 0, the three arms side
+    by side, generation 0 trained by the first arm and copied) over two processes with one
+    device each against one process with two: every run folder byte for byte; the manifest
+    holds the same runs, done; process 1 writes and prints nothing (its folder files are
+    process 0's: no claim, heartbeat or log of its own)."""
+    ref = tmp_path / "one" / "exp"
+    t = time.perf_counter()
+    one_process(EXPERIMENT + ["--out", str(ref)], module="jaxvox.experiment")
+    print(f"one process, 2 devices: {time.perf_counter() - t:.0f} s")
+    exp = tmp_path / "two" / "exp"
+    t = time.perf_counter()
+    ps = two_processes(EXPERIMENT + ["--out", str(exp)], tmp_path / "logs",
+                       module="jaxvox.experiment")
+    print(f"two processes, 1 device each: {time.perf_counter() - t:.0f} s")
+    assert "training each generation split over 2 devices of 2 processes" in ps.out(0)
+    assert "3 arms finished side by side" in ps.out(0) and "all 3 runs finished" in ps.out(0)
+    assert [ln for ln in ps.out(1).splitlines() if not ln.startswith("[Gloo]")] == [], ps.out(1)
+    assert sorted(f.name for f in exp.iterdir()) == sorted(f.name for f in ref.iterdir())
+    runs = sorted(d.name for d in ref.iterdir() if d.is_dir())
+    assert len(runs) == 3
+    for name in runs:
+        mine, theirs = folder_files(exp / name), folder_files(ref / name)
+        assert sorted(mine) == sorted(theirs) and "best.gif" in mine, name
+        differ = [n for n in theirs if mine[n] != theirs[n]]
+        assert not differ, (name, differ)
+    m = json.loads((exp / "experiment.json").read_text())
+    assert [r["key"] for r in m["runs"]] == \
+        [r["key"] for r in json.loads((ref / "experiment.json").read_text())["runs"]]
+    assert all(r["status"] == "done" for r in m["runs"])
+    assert not list(exp.glob("*.claim")) and not list(exp.glob("lockstep-*.npz"))
 
 
 def _refused(args, *needles):

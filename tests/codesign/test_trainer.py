@@ -14,6 +14,8 @@ import jax
 import numpy as np
 import pytest
 
+import sim.shard
+
 from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
@@ -48,8 +50,8 @@ def test_train_together_gives_each_run_its_own_bits():
     lam, base = (dataclasses.replace(TINY, method=m, population=7)
                  for m in ("lamarck", "baseline"))
     assert bucket(3, 14, 8) == 4
-    t_lam = Trainer(lam, devices=1)
-    t_base = Trainer(base, devices=1, pieces=t_lam.pieces)
+    t_lam = Trainer(lam, devices=sim.shard.start_runtime(1))
+    t_base = Trainer(base, devices=sim.shard.start_runtime(1), pieces=t_lam.pieces)
     parents, kids, fresh = _robots()
     together = copy.deepcopy((kids, fresh))
     curves = train_together([t_lam, t_base], [(together[0], parents, np.random.default_rng(5), 1),
@@ -79,7 +81,8 @@ def test_train_together_gives_each_run_its_own_bits():
 def test_a_resumed_training_counts_the_updates_it_took_over(tmp_path, monkeypatch):
     """`resumed_robot_updates` counts what a checkpoint brought (the experiment runner's pace
     per robot-update is this process's own training only)."""
-    t = Trainer(dataclasses.replace(TINY, population=7), devices=1, checkpoint_s=0.0)
+    t = Trainer(dataclasses.replace(TINY, population=7), devices=sim.shard.start_runtime(1),
+                checkpoint_s=0.0)
     parents, kids, _ = _robots()
     ckpt = tmp_path / "training.npz"
 
