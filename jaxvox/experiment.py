@@ -181,7 +181,6 @@ def _one_run(book: Book, specs, cfgs, k: int, devices: int, common, rate, mine) 
             st = "partial"
             print(f"[{k + 1}/{len(specs)}] {spec.key}: generation 0 copied from "
                   f"{donor.key}")
-    rf.fault(f"experiment-run-{k}")
     argv = (["--resume", str(out)] if st != "new"
             else [*spec.evolve_args, "--out", str(out)]) + common
     print(f"[{k + 1}/{len(specs)}] {spec.key}: "

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import faults
 from handmade import curve_rows
 from jaxvox import evolve
 from jaxvox import analysis as an
@@ -29,6 +29,7 @@ from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 
 ROOT = Path(__file__).resolve().parent.parent
+FAULTS = ROOT / "tests" / "faults.py"      # a command with a fault injected
 
 
 class Killed(BaseException):
@@ -261,14 +262,13 @@ def test_tiny_protocol_for_real(tmp_path):
     generation 0 the runner copied (that such a run ends byte-identical to one that trained its
     own generation 0 was measured once, 25 of 25 files, and follows from evolve's resume)."""
     exp = tmp_path / "exp"
-    env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"),
-               JAXVOX_KILL_AT="experiment-run-1")
-    cmd = [sys.executable, "-m", "jaxvox.experiment", "--protocol", "tiny", "--arms",
+    env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"))
+    cmd = [sys.executable, str(FAULTS), "--kill-at", "experiment-run-1", "jaxvox.experiment",
+           "--protocol", "tiny", "--arms",
            "lamarck", "baseline", "--out", str(exp), "--no-progress", "--one-by-one"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
     assert p.returncode == -9, p.stdout + p.stderr
     assert "generation 0 copied from Walker-v0/lamarck/s0" in p.stdout
-    env.pop("JAXVOX_KILL_AT")
     p = subprocess.run([sys.executable, "-m", "jaxvox.experiment", "--resume", str(exp),
                         "--no-progress"], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=1500)
@@ -342,15 +342,14 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
     assert len(calls) == 7 and all(len(c) == 1 for c in calls)    # 3 + 2 + 2 generations
     calls.clear()
 
-    real_fault, hits = rf.fault, []
+    hits = []
 
-    def fault(point):
-        hits.append(point)
-        if point == "finished-1" and hits.count(point) == 1:
+    def fault():
+        hits.append(1)
+        if len(hits) == 1:
             raise Killed                       # after the first arm saved generation 1
-        real_fault(point)
 
-    monkeypatch.setattr(rf, "fault", fault)
+    faults.install(monkeypatch.setattr, "finished-1", fault)
     with pytest.raises(Killed):
         ex.main(base + ["--out", str(side)])
     lam_cx, lam, bl = ("lamarck", 0.5), ("lamarck", 0.0), ("baseline", 0.0)
@@ -404,16 +403,14 @@ def test_tiny_protocol_side_by_side_for_real(tmp_path):
     saved generation 1, resumed; the other two arms train generation 1 again together, then
     all three the last generation."""
     exp = tmp_path / "exp"
-    env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"),
-               JAXVOX_KILL_AT="finished-1")
-    cmd = [sys.executable, "-m", "jaxvox.experiment", "--protocol", "tiny", "--out", str(exp),
-           "--no-progress", "--no-analysis"]
+    env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(tmp_path / "xla"))
+    cmd = [sys.executable, str(FAULTS), "--kill-at", "finished-1", "jaxvox.experiment",
+           "--protocol", "tiny", "--out", str(exp), "--no-progress", "--no-analysis"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
     assert p.returncode == -9, p.stdout + p.stderr
     assert "generation 1: 3 robots x 3 PPO updates trained in" in p.stdout
     runs = [exp / f"Walker-v0-{a}-s0" for a in protocols.ARMS]
     assert [ex.trained(r) for r in runs] == [4, 3, 3]
-    env.pop("JAXVOX_KILL_AT")
     p = subprocess.run([sys.executable, "-m", "jaxvox.experiment", "--resume", str(exp),
                         "--no-progress", "--no-analysis"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=1500)

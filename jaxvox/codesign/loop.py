@@ -70,12 +70,9 @@ def _generation_record(gen: int, pop: list[Robot], survivors: list[int], n_train
 
 def _save_generation(out: Path, gen: int, pop: list[Robot], survivors: list[int],
                      n_trained: int, born: list[Robot], curves: dict) -> dict:
-    rf.fault(f"trained-{gen}")
-    for k, r in enumerate(born):
+    for r in born:
         ctrl = None if r.params is None else rf.controller_bytes(r.params, r.obs_stats)
         rf.save_robot(out, r.info(), ctrl, curves.get(r.id))
-        if k == 0:
-            rf.fault(f"saving-{gen}")
     rec = _generation_record(gen, pop, survivors, n_trained, born)
     rf.write_json(rf.gen_dir(out, gen) / rf.GENERATION, rec)
     return rec
@@ -211,7 +208,6 @@ class Run:
             (out / rf.TRAINING).unlink(missing_ok=True)      # the generation is committed
             if after_generation is not None:
                 after_generation(out, self.log)
-        rf.fault(f"finished-{p.gen}")
         self.pop = p.new_pop
         self.gen += 1
 

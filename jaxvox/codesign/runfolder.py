@@ -23,7 +23,6 @@ import csv
 import io
 import json
 import os
-import signal
 import tempfile
 import zipfile
 from pathlib import Path
@@ -214,14 +213,7 @@ def write_fitness_csv(run: Path, generations: list[dict]) -> None:
               + [f"slot_{i}" for i in range(P)], rows)
 
 
-def fault(point: str) -> None:
-    """Fault injection for the resume tests: `JAXVOX_KILL_AT=point` makes the process kill
-    itself with SIGKILL (as `kill -9` would) when it reaches `point`."""
-    if os.environ.get("JAXVOX_KILL_AT") == point:
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
 __all__ = ["RunFolderError", "write_bytes", "write_json", "write_csv", "write_npy", "read_json",
            "read_npy", "gen_dir", "robot_dir", "finished_generations", "save_robot",
            "load_robot_info", "controller_bytes", "load_controller", "write_fitness_csv",
-           "fault", "CONFIG", "FITNESS", "GENERATION"]
+           "CONFIG", "FITNESS", "GENERATION"]

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -50,20 +49,6 @@ def controller_templates(cfg: EvolveConfig, body):
     """The structure a controller file of `body` restores into: `fresh_controller`'s shapes
     and dtypes only (computing the fresh network op by op runs one small program per op)."""
     return jax.eval_shape(lambda: fresh_controller(cfg, body))
-
-
-def _fault_nan(bodies, robots):
-    """Fault injection for the tests: `JAXVOX_NAN_ROBOTS=id,...` gives those robots NaN rest
-    lengths on their actuated springs. evogym's step then reports every step unstable, as after
-    a NaN action, and a test checks that the run and the robot's batch mates are unaffected."""
-    ids = os.environ.get("JAXVOX_NAN_ROBOTS")
-    if not ids:
-        return bodies
-    want = {int(i) for i in ids.split(",")}
-    sel = np.array([r.id in want for r in robots])[:, None]
-    m = bodies.env.model
-    rest = jnp.where(sel & (m.act_count > 0), jnp.nan, m.rest)
-    return bodies.replace(env=bodies.env.replace(model=m.replace(rest=rest)))
 
 
 @dataclasses.dataclass
@@ -151,7 +136,7 @@ class Trainer:
         cfg, n = self.cfg, len(robots)
         B = bucket(n, cfg.population) if size is None else size
         pad = robots + [robots[0]] * (B - n)
-        bodies = _fault_nan(ppo.make_bodies(self.pcfg, [r.body for r in pad]), pad)
+        bodies = ppo.make_bodies(self.pcfg, [r.body for r in pad])
         base = jax.random.fold_in(jax.random.key(cfg.seed), gen)
         keys = jnp.stack([jax.random.fold_in(base, r.id) for r in pad])
         init = stats = None
@@ -199,7 +184,6 @@ class Trainer:
                 if ckpt is not None and self._checkpoint_now(saved, ck.done):
                     save(ck)
                     saved = time.monotonic()
-                    rf.fault(f"update-{batch.gen}-{ck.done}")
         except KeyboardInterrupt:
             # Ctrl-C: keep the updates done so far (one process alone cannot: saving is a
             # collective; there the last periodic checkpoint stays)

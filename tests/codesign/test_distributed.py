@@ -36,13 +36,8 @@ LOST_MARGIN_S = 30             # jaxvox.cluster.LOST_MARGIN_S: the stated bound 
 pytestmark = pytest.mark.xdist_group("distributed")
 
 
-def _env(kill_at=None):
-    env = dict(os.environ)
-    env.pop("JAXVOX_KILL_AT", None)
-    env.pop("JAXVOX_NAN_ROBOTS", None)
-    if kill_at:
-        env["JAXVOX_KILL_AT"] = kill_at
-    return env
+def _env():
+    return dict(os.environ)
 
 
 def _free_port() -> int:
@@ -68,12 +63,15 @@ class Procs:
         logs.mkdir(parents=True, exist_ok=True)
         self.procs = []
         for i in range(2):
-            cmd = [sys.executable, "-m", module, *args, "--devices", "1",
+            # the fault from outside the product code (tests/faults.py)
+            launch = [sys.executable, str(ROOT / "tests" / "faults.py"), "--kill-at", kill_at,
+                      module] if kill_at and i == 1 else [sys.executable, "-m", module]
+            cmd = [*launch, *args, "--devices", "1",
                    "--coordinator", f"localhost:{port}", "--num-processes", "2",
                    "--process-id", str(i), "--heartbeat-timeout", str(HEARTBEAT_S)]
             with open(logs / f"p{i}.out", "w") as out, open(logs / f"p{i}.err", "w") as err:
                 self.procs.append(subprocess.Popen(
-                    cmd, cwd=ROOT, env=_env(kill_at if i == 1 else None), stdout=out,
+                    cmd, cwd=ROOT, env=_env(), stdout=out,
                     stderr=err, text=True))
 
     def wait(self, i, timeout=1200) -> int:

@@ -22,6 +22,7 @@ TINY = ["--task", "Walker-v0", "--population", "3", "--budget", "5", "--ppo-upda
         "--ppo-envs", "2", "--ppo-steps", "16", "--episode-steps", "20", "--eval-interval", "2",
         "--seed", "3", "--no-progress"]
 ROOT = Path(__file__).resolve().parents[2]
+FAULTS = ROOT / "tests" / "faults.py"     # runs evolve with a fault injected
 # one worker runs this file: its tests share one uninterrupted reference run
 pytestmark = pytest.mark.xdist_group("evolve")
 
@@ -34,13 +35,12 @@ def xla_cache(tmp_path_factory):
 def evolve(args, cache, kill_at=None, check=True, nan_robots=None):
     env = dict(os.environ, JAXVOX_COMPILATION_CACHE=str(cache))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)     # the suite's shared cache (conftest): the
-    env.pop("JAXVOX_KILL_AT", None)                 # tests here count this run's own entries
-    env.pop("JAXVOX_NAN_ROBOTS", None)
-    if kill_at:
-        env["JAXVOX_KILL_AT"] = kill_at
-    if nan_robots:
-        env["JAXVOX_NAN_ROBOTS"] = nan_robots
-    p = subprocess.run([sys.executable, "-m", "jaxvox.evolve", *args], cwd=ROOT, env=env,
+    # tests here count this run's own entries; faults from outside (tests/faults.py)
+    inject = (["--kill-at", kill_at] if kill_at else []) + \
+        (["--nan-robots", nan_robots] if nan_robots else [])
+    cmd = [sys.executable, str(FAULTS), *inject, "jaxvox.evolve"] if inject else \
+        [sys.executable, "-m", "jaxvox.evolve"]
+    p = subprocess.run([*cmd, *args], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=1200)
     if check and p.returncode != 0:
         raise AssertionError(f"evolve failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")

@@ -14,9 +14,9 @@ import jax
 import numpy as np
 import pytest
 
+import faults
 import sim.shard
 
-from jaxvox.codesign import runfolder as rf
 from jaxvox.codesign import structure as S
 from jaxvox.codesign.config import EvolveConfig
 from jaxvox.codesign.population import Robot
@@ -86,10 +86,9 @@ def test_a_resumed_training_counts_the_updates_it_took_over(tmp_path, monkeypatc
     parents, kids, _ = _robots()
     ckpt = tmp_path / "training.npz"
 
-    def stop(point):
-        if point == "update-1-1":
-            raise KeyboardInterrupt
-    monkeypatch.setattr(rf, "fault", stop)
+    def stop():
+        raise KeyboardInterrupt
+    faults.install(monkeypatch.setattr, "update-1-1", stop)
     with pytest.raises(KeyboardInterrupt):
         t.train(t.prepare(copy.deepcopy(kids), parents, np.random.default_rng(5), 1, size=4),
                 ckpt, log=lambda s: None)
