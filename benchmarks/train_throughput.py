@@ -158,17 +158,17 @@ def curve(ns) -> dict:
     import jax
     from jaxvox.rl import ppo
     from jaxvox.codesign import runfolder as rf
-    from jaxvox.rl.pieces import Pieces
+    from jaxvox.rl.stepwise import StepwisePPO
     bodies = [np.asarray(GOOD_WALKER)] + (list(sample_bodies(ns.bodies - 1, ns.seed))
                                            if ns.bodies > 1 else [])
     cfg = ppo.PPOConfig(task=ns.task, num_updates=ns.updates, precision=ns.precisions[0])
-    pieces = Pieces(cfg, _mesh(max(ns.device_counts)))
+    stepwise = StepwisePPO(cfg, _mesh(max(ns.device_counts)))
     # every (seed, body) in one batch: body i of seed s gets key fold_in(key(s), i), the key
     # train(key(s), bodies) would give it, so the batch changes nothing but the wall time
     nb, n = len(bodies), len(bodies) * ns.seeds
     keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(s), i)
                             for s in range(ns.seeds) for i in range(nb)])
-    keys, b = pieces.pad((keys, ppo.make_bodies(cfg, bodies * ns.seeds)))
+    keys, b = stepwise.pad((keys, ppo.make_bodies(cfg, bodies * ns.seeds)))
     RESULTS.mkdir(parents=True, exist_ok=True)
     tag = "" if cfg.precision == "float64" else f"-{cfg.precision}"
     base = RESULTS / f"learning_curve-{ns.task}-{nb}x{ns.seeds}x{ns.updates}{tag}"
@@ -189,30 +189,30 @@ def curve(ns) -> dict:
                              f"remove it or pass another --checkpoint")
         wall, steady, steady_updates = (float(arrays.pop(k)) for k in
                                         ("wall_s", "steady_s", "steady_updates"))
-        ck = pieces.from_arrays(arrays, keys, b)
+        ck = stepwise.from_arrays(arrays, keys, b)
         print(f"resuming from {ckpt}: {ck.done}/{ns.updates} updates done, {wall:.0f} s so far",
               flush=True)
     else:
-        ck = pieces.begin(keys, b)
+        ck = stepwise.begin(keys, b)
     compiled = set()
     while ck.done < ns.updates:
         length = min(ns.piece, ns.updates - ck.done)
         t = time.perf_counter()
-        ck = pieces.advance(ck, b, length)
+        ck = stepwise.advance(ck, b, length)
         jax.block_until_ready(ck.state.best_return)
         dt = time.perf_counter() - t
         wall += dt
         if length in compiled:
             steady, steady_updates = steady + dt, steady_updates + length
         compiled.add(length)
-        arrays = pieces.to_arrays(ck)
+        arrays = stepwise.to_arrays(ck)
         arrays.update(wall_s=np.asarray(wall), steady_s=np.asarray(steady),
                       steady_updates=np.asarray(steady_updates), bodies=body_arr)
         rf.write_bytes(ckpt, rf.npz_bytes(arrays))
         best = np.asarray(ck.state.best_return[:n])
         print(f"{ck.done}/{ns.updates} updates, {wall:.0f} s, {rate():.0f} env steps/s; best "
               f"so far {np.round(best, 3).tolist()}", flush=True)
-    res = jax.device_get(pieces.result(ck, n))
+    res = jax.device_get(stepwise.result(ck, n))
     rows, finals = [], {}
     for seed in range(ns.seeds):
         for i in range(nb):

@@ -291,7 +291,7 @@ def _lockstep_group(book: Book, group, devs: list, checkpoint_minutes: float,
                     checkpoint_s=60.0 * checkpoint_minutes)
     trainers = {k: first if k == 0 else Trainer(c, on_update=on_update, devices=devs,
                                                 checkpoint_s=60.0 * checkpoint_minutes,
-                                                pieces=first.pieces)
+                                                stepwise=first.stepwise)
                 for k, (_, c) in enumerate(group)}
     if first.n_devices > 1:
         print(f"training each generation split over {first.n_devices} devices"

@@ -11,6 +11,7 @@ from jax import lax
 
 from . import constants as C
 from . import lattice
+from .batching import batched_like, false_like
 from .contacts import contact_forces, contact_forces_fast
 from .exactmath import glibc_tanh, no_contraction, runtime_zero
 from .stability import unstable as _unstable
@@ -24,24 +25,6 @@ from .types import Model, State
 # must be exact under these options (e.g. observations) needs `no_contraction` too.
 EXACT_COMPILER_OPTIONS = {"xla_disable_hlo_passes": "algsimp"}
 MODES = ("fast", "exact")
-
-
-def false_like(x) -> jax.Array:
-    """A False computed from the array `x`: under vmap it is batched wherever `x` is.
-
-    A scan whose carry starts unbatched in an entry that its body makes batched is batched
-    twice by vmap (JAX batches the body again with that entry batched), and a scan inside it
-    twice per outer pass: exact mode's rollout traced in 28 s instead of 14 (docs/engine.md,
-    "Tracing"). Carries start batched with this: `signbit(v) & ~signbit(v)` is False for every
-    value, NaN included."""
-    v = jnp.ravel(x)[0]
-    return jnp.signbit(v) & ~jnp.signbit(v)
-
-
-def batched_like(tree, no):
-    """`tree` with every array leaf passed through `where(no, leaf, leaf)` (the same bits) so
-    that it is batched wherever the False `no` (`false_like`) is."""
-    return jax.tree.map(lambda a: jnp.where(no, a, a), tree)
 
 
 def init(model: Model) -> State:

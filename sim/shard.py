@@ -84,7 +84,8 @@ def _traced(xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
-def _is_key(x) -> bool:
+def is_key(x) -> bool:
+    """Is `x` an array of typed PRNG keys (`jax.random.key`)?"""
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
@@ -93,7 +94,7 @@ def take_rows(x, idx):
     unless `x` is traced (PRNG keys stay typed keys)."""
     if _traced([x]):
         return x[idx]
-    if _is_key(x):
+    if is_key(x):
         data = np.asarray(jax.random.key_data(x))[idx]
         return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
     return np.asarray(x)[idx]
@@ -103,7 +104,7 @@ def stack_rows(xs):
     """`jnp.stack(xs)`, as a numpy array unless an entry is traced. The dtype is the entries'
     (numpy arrays carry no weak type: a weakly typed scalar stacks as its full dtype)."""
     xs = list(xs)
-    if _traced(xs) or any(_is_key(x) for x in xs):
+    if _traced(xs) or any(is_key(x) for x in xs):
         return jnp.stack(xs)
     return np.stack([np.asarray(x) for x in xs])
 
@@ -248,11 +249,11 @@ def place(tree, sharding):
 
     def one(x):
         global_ = isinstance(x, jax.Array) and not x.is_fully_addressable
-        if _is_key(x) and not global_:
+        if is_key(x) and not global_:
             return jax.random.wrap_key_data(one(jax.random.key_data(x)),
                                             impl=jax.random.key_impl(x))
         if global_:
-            if x.sharding == sharding or _is_key(x):
+            if x.sharding == sharding or is_key(x):
                 return jax.device_put(x, sharding)
             if x.sharding.is_equivalent_to(sharding, x.ndim):
                 return jax.make_array_from_single_device_arrays(
@@ -273,7 +274,7 @@ def gather(tree, mesh: Mesh):
     """Every leaf of `tree` (arrays over `mesh`'s devices, which may span processes) as a numpy
     array on every process, in one program (an all-gather over the mesh; typed keys come as
     their key data)."""
-    tree = jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+    tree = jax.tree.map(lambda x: jax.random.key_data(x) if is_key(x) else x, tree)
     return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), _replicate(mesh)(tree))
 
 

@@ -11,7 +11,8 @@ from jax import lax
 
 from . import constants as C
 from .build import _options, build
-from .dynamics import MODES, false_like, init, step
+from .batching import false_like
+from .dynamics import MODES, init, step
 from .types import Model
 
 

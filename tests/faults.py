@@ -16,7 +16,7 @@ the product code knows about them):
     finished-G      generation G is committed: folder, fitness.csv, summary (`loop.Run.commit`)
     update-G-D      the training checkpoint after update D of generation G is written
                     (`runfolder.write_bytes` of a .npz holding gen and done; in the other
-                    processes of a run over several, once they gathered it: `Pieces.to_arrays`)
+                    processes of a run over several, once they gathered it: `StepwisePPO.to_arrays`)
     experiment-run-K  `jaxvox.experiment --one-by-one` is about to run its run K (evolve's
                     `main`, named by the run folder in its arguments)
 
@@ -106,13 +106,13 @@ def _at_checkpoint(patch, g: int, d: int, action) -> None:
     """`action()` once the checkpoint after update `d` of generation `g` is taken: in the
     process that writes it (process 0), after `runfolder.write_bytes` wrote it; in the other
     processes of a run over several, which take part in it but write nothing, after its
-    arrays are gathered (`Pieces.to_arrays`, the generation noted by `Trainer.train`)."""
+    arrays are gathered (`StepwisePPO.to_arrays`, the generation noted by `Trainer.train`)."""
     import jax
 
     from jaxvox.codesign import runfolder as rf
     from jaxvox.codesign import trainer as tr
 
-    write, train, to_arrays, gen = rf.write_bytes, tr.Trainer.train, tr.Pieces.to_arrays, {}
+    write, train, to_arrays, gen = rf.write_bytes, tr.Trainer.train, tr.StepwisePPO.to_arrays, {}
 
     def write_bytes(path, data):
         write(path, data)
@@ -132,7 +132,7 @@ def _at_checkpoint(patch, g: int, d: int, action) -> None:
         return arrays
     patch(rf, "write_bytes", write_bytes)
     patch(tr.Trainer, "train", train_noting)
-    patch(tr.Pieces, "to_arrays", gathered)
+    patch(tr.StepwisePPO, "to_arrays", gathered)
 
 
 def nan_robots(patch: Callable, ids) -> None:

@@ -322,7 +322,7 @@ def test_lockstep_saves_what_one_by_one_saves(tmp_path, monkeypatch, capsys):
     calls = []
 
     def together(trainers, jobs, ckpt=None, log=print):
-        assert len({t.pieces for t in trainers}) == 1       # one batch, one program
+        assert len({t.stepwise for t in trainers}) == 1       # one batch, one program
         calls.append([(t.cfg.method, t.cfg.crossover_rate, gen, len(robots))
                       for t, (robots, _, _, gen) in zip(trainers, jobs)])
         return [_fake_training(robots, t.cfg, parents, gen)

@@ -1,5 +1,5 @@
 """Training a generation of a co-design run: all its new robots in one batched PPO training
-(`jaxvox.rl.pieces.Pieces`, one update per jitted call), their controllers inherited from the
+(`jaxvox.rl.stepwise.StepwisePPO`, one update per jitted call), their controllers inherited from the
 previous generation under `--method lamarck` (`jaxvox.codesign.inherit`), checkpointed to the
 run folder's `training.npz` between updates and resumed from it.
 
@@ -28,7 +28,7 @@ from jaxvox.envs.env import make
 from jaxvox.rl import policy as pol
 from jaxvox.rl import ppo
 from jaxvox.rl import ppo_core as core
-from jaxvox.rl.pieces import Pieces
+from jaxvox.rl.stepwise import StepwisePPO
 
 
 def bucket(n: int, population: int, parts: int = 4) -> int:
@@ -76,9 +76,9 @@ def fresh_stats(bodies: ppo.Bodies):
 
 
 class Trainer:
-    """Trains batches of robots of one run, one PPO update per jitted call (`Pieces`: its
+    """Trains batches of robots of one run, one PPO update per jitted call (`StepwisePPO`: its
     init / update / finish programs compile once per batch size). Trainers of runs with the
-    same PPO settings can share one `Pieces` and train their generations together
+    same PPO settings can share one `StepwisePPO` and train their generations together
     (`train_together`).
 
     `devices`: the devices its batches are split over, as `sim.shard.start_runtime(n,
@@ -88,7 +88,7 @@ class Trainer:
 
     def __init__(self, cfg: EvolveConfig, on_update: Callable | None = None,
                  devices: list | None = None, checkpoint_s: float = 600.0,
-                 pieces: Pieces | None = None):
+                 stepwise: StepwisePPO | None = None):
         if isinstance(devices, int):
             raise TypeError("Trainer(devices=...) takes the devices of "
                             "sim.shard.start_runtime(n), not a count")
@@ -100,17 +100,17 @@ class Trainer:
         devs = list(devices) if devices is not None else sim.shard.batch_devices(
             jax.local_device_count())
         self.n_devices = len(devs)
-        if pieces is None:
+        if stepwise is None:
             mesh = sim.shard.batch_mesh(devs) if len(devs) > 1 else None
             # one update per jitted piece: progress from the host (no callbacks in the
             # programs, so they can be cached on disk) and a checkpoint between any two updates
-            pieces = Pieces(self.pcfg, mesh)
-        elif pieces.cfg != self.pcfg:
-            raise ValueError("a shared Pieces must have this run's PPO settings")
-        self.pieces = pieces
+            stepwise = StepwisePPO(self.pcfg, mesh)
+        elif stepwise.cfg != self.pcfg:
+            raise ValueError("a shared StepwisePPO must have this run's PPO settings")
+        self.stepwise = stepwise
         #: several processes train each batch together (jax.distributed): they decide the
         #: same way at every step and only process 0 writes the checkpoint
-        self.multiprocess = pieces.multiprocess
+        self.multiprocess = stepwise.multiprocess
         self.writer = jax.process_index() == 0
         self._apply = self._fresh = None
         #: robot-updates taken over from checkpoints by `train` (not trained by this process)
@@ -150,7 +150,7 @@ class Trainer:
               log: Callable[[str], None] = print):
         """The TrainResult (on the host) of `batch`'s robots, checkpointed to `ckpt`."""
         n = len(batch.robots)
-        keys, bodies, init, stats = self.pieces.pad((batch.keys, batch.bodies, batch.init,
+        keys, bodies, init, stats = self.stepwise.pad((batch.keys, batch.bodies, batch.init,
                                                      batch.stats))
         tag = {"gen": np.asarray(batch.gen), "bodies": batch.grids,
                "devices": np.asarray(self.n_devices)}
@@ -160,20 +160,20 @@ class Trainer:
         t0 = time.perf_counter()
         ck, before = self._resume(ckpt, tag, keys, bodies, init, stats, log)
         if ck is None:
-            ck = self.pieces.begin(keys, bodies, init, stats)
+            ck = self.stepwise.begin(keys, bodies, init, stats)
         else:
             self.resumed_robot_updates += n * int(ck.done)
         # wall time of this training, over every process that worked on it (compilation in)
         took = lambda: before + time.perf_counter() - t0  # noqa: E731
         def save(ck):
-            arrays = self.pieces.to_arrays(ck)   # waits for the dispatched updates to finish
+            arrays = self.stepwise.to_arrays(ck)   # waits for the dispatched updates to finish
             if self.writer:
                 rf.write_bytes(ckpt, rf.npz_bytes({**tag, "train_s": np.asarray(took()),
                                                    **arrays}))
         saved = time.monotonic()
         try:
             while ck.done < self.pcfg.num_updates:
-                prev, ck = ck, self.pieces.advance(ck, bodies, 1)
+                prev, ck = ck, self.stepwise.advance(ck, bodies, 1)
                 # at most one update queued behind the running one: the host never runs far
                 # ahead of the devices (dispatch is asynchronous), so the checkpoint clock and
                 # Ctrl-C's save follow the training itself
@@ -190,7 +190,7 @@ class Trainer:
             if ckpt is not None and ck.done and not self.multiprocess:
                 save(ck)
             raise
-        res = jax.device_get(self.pieces.result(ck, n))
+        res = jax.device_get(self.stepwise.result(ck, n))
         log(f"generation {batch.gen}: {n} robots x {self.pcfg.num_updates} PPO updates "
             f"trained in {took():.0f} s" + (" (over several processes)" if before else ""))
         return res
@@ -238,7 +238,7 @@ class Trainer:
                                  f"{int(tag['gen'])}; remove it to retrain that generation")
         try:
             before = float(arrays["train_s"])
-            ck = self.pieces.from_arrays(
+            ck = self.stepwise.from_arrays(
                 {k: v for k, v in arrays.items() if k not in tag and k != "train_s"},
                 keys, bodies, init, stats)
         except (KeyError, ValueError, TypeError) as e:
@@ -298,16 +298,16 @@ class Trainer:
 def train_together(trainers: list[Trainer], jobs: list[tuple], ckpt: Path | None = None,
                    log: Callable[[str], None] = print) -> list[list]:
     """Train one generation of several runs in one batch: `jobs[k]` = (robots, parents_pop,
-    rng, gen) of the run of `trainers[k]` (the trainers share one `Pieces`, so the runs have
+    rng, gen) of the run of `trainers[k]` (the trainers share one `StepwisePPO`, so the runs have
     the same PPO settings). Each run's robots are prepared as `Trainer.run` prepares them
     (their keys and inheritance are the run's own); the joint batch is padded (with its first
     robot) to a `bucket` of the summed populations in steps of a quarter of one population, so
     a group of runs compiles for a bounded set of sizes. Returns each run's learning curves. A
     robot's bits can differ from a training of its run alone: another batch size is another
     program."""
-    pieces = trainers[0].pieces
-    if any(t.pieces is not pieces for t in trainers):
-        raise ValueError("train_together needs trainers that share one Pieces")
+    stepwise = trainers[0].stepwise
+    if any(t.stepwise is not stepwise for t in trainers):
+        raise ValueError("train_together needs trainers that share one StepwisePPO")
     parts = [t.prepare(*job, size=len(job[0])) for t, job in zip(trainers, jobs)]
     gens = {p.gen for p in parts}
     if len(gens) != 1:

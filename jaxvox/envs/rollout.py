@@ -18,7 +18,7 @@ import numpy as np
 from jax import lax
 
 import sim
-from sim.dynamics import batched_like, false_like
+from sim.batching import batched_like, false_like
 
 from jaxvox.envs.env import Env, EnvParams, make, stack_params
 

@@ -9,7 +9,7 @@
 The stages are public functions of a `Setup` (settings, envs, network, optimiser, mesh):
 per body `init_body`, `collect`, `loss`, `update`, `evaluate` (`evaluate_episode` records
 it), `eval_point`; per batch `init`, `advance`, `finish`, which `make_train` composes and
-`jaxvox.rl.pieces.Pieces` runs a few updates at a time. `key` is one key (body i uses
+`jaxvox.rl.stepwise.StepwisePPO` runs a few updates at a time. `key` is one key (body i uses
 `fold_in(key, i)`) or one key per body; `init_params` / `init_obs_stats` (batched, optional)
 replace the fresh network / observation statistics, e.g. inherited ones.
 """
@@ -29,7 +29,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 import sim.shard
-from sim.dynamics import batched_like, false_like
+from sim.batching import batched_like, false_like
 
 from jaxvox.rl import ppo_core as core
 from jaxvox.rl import policy as pol
@@ -414,7 +414,7 @@ def eval_point(su: Setup, s: BodyState, ep, layout, j):
     return s, jnp.where(ok, ret, jnp.nan)
 
 
-# --- the batch: the program that `make_train` and `Pieces` run ---------------------------------
+# --- the batch: the program that `make_train` and `StepwisePPO` run ---------------------------------
 
 def _per_device(su: Setup, f, n_batched: int, n_shared: int = 0):
     """`f` (over a batch of bodies, its first `n_batched` arguments split on their leading
@@ -457,7 +457,7 @@ def init(su: Setup, key, bodies: Bodies, init_params=None, init_obs_stats=None) 
 def advance(su: Setup, s: BodyState, bodies: Bodies, start, length: int):
     """Updates start .. start + length - 1 (`length` static, `start` may be traced):
     `(state, metrics (length, B), eval returns (length, B), nan off evaluation points)`.
-    Running 0 .. num_updates - 1 in pieces gives the bits of one piece."""
+    Running 0 .. num_updates - 1 a few updates per call gives the bits of one call."""
     cfg = su.cfg
     v_update = _over_bodies(su, update, 3)
     v_eval = _per_device(su, functools.partial(_eval_if_ready, su), 3, 2)

@@ -41,7 +41,7 @@ import sim
 import sim.constants
 import sim.dynamics
 import sim.exactmath
-from sim.dynamics import false_like
+from sim.batching import false_like
 from tests.reference import cases as C
 from tests.reference.recorder import episode_params
 
@@ -149,7 +149,7 @@ def exact_program(model, acts):
         return (new, dead | bad), (new.snap_pos, st, first + (cf,))
 
     s0 = sim.init(model)
-    # the carry starts batched (sim.dynamics.false_like): one batching pass
+    # the carry starts batched (sim.batching.false_like): one batching pass
     (last, _), (P, states, sub) = lax.scan(step, (s0, false_like(s0.pos)), acts)
     return jnp.concatenate([s0.snap_pos[None], P]), states, sub, last.overflow
 

@@ -17,7 +17,7 @@ import jaxvox
 from jaxvox.rl import policy as pol
 from jaxvox.rl import ppo
 from jaxvox.rl import ppo_core as core
-from jaxvox.rl.pieces import Pieces
+from jaxvox.rl.stepwise import StepwisePPO
 
 WALKER_BODY = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3],
                         [3, 3, 0, 3, 3]])
@@ -249,26 +249,26 @@ def test_short_training_improves_walker():
 
 
 @pytest.mark.xdist_group("ppo-tiny-train")   # one compilation of tiny_train
-def test_pieces_equal_one_program(tiny_train):
-    """Training in pieces of one update (with a checkpoint round trip through plain arrays
+def test_stepwise_equals_one_program(tiny_train):
+    """Training stepwise, one update per call (with a checkpoint round trip through plain arrays
     after the first) gives every bit of the one-program training."""
     keys = jax.random.split(jax.random.key(3), 2)
     bodies = ppo.make_bodies(TINY, [WALKER_BODY, SMALL_BODY])
     want = tiny_train(keys, bodies)
-    pieces = Pieces(TINY)
-    ck = pieces.advance(pieces.begin(keys, bodies), bodies, 1)
-    arrays = pieces.to_arrays(ck)
+    stepwise = StepwisePPO(TINY)
+    ck = stepwise.advance(stepwise.begin(keys, bodies), bodies, 1)
+    arrays = stepwise.to_arrays(ck)
     assert all(isinstance(a, np.ndarray) and a.dtype != object for a in arrays.values())
-    ck = pieces.from_arrays(arrays, keys, bodies)
+    ck = stepwise.from_arrays(arrays, keys, bodies)
     while ck.done < TINY.num_updates:
-        ck = pieces.advance(ck, bodies, 1)
-    assert pieces.advance(ck, bodies, 5) is ck                 # nothing left to train
+        ck = stepwise.advance(ck, bodies, 1)
+    assert stepwise.advance(ck, bodies, 5) is ck                 # nothing left to train
     assert ck.done == TINY.num_updates
-    got = pieces.result(ck)
+    got = stepwise.result(ck)
     for u, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(w))
     with pytest.raises(ValueError, match="does not fit"):
-        pieces.from_arrays(arrays, keys[:1], ppo.make_bodies(TINY, [WALKER_BODY]))
+        stepwise.from_arrays(arrays, keys[:1], ppo.make_bodies(TINY, [WALKER_BODY]))
 
 
 @pytest.mark.xdist_group("ppo-tiny-train")   # one compilation of tiny_train

@@ -80,7 +80,7 @@ PPO_SCRIPT = textwrap.dedent("""
     got = jax.device_get(compiled(keys, ppo.make_bodies(cfg, bodies)))
     # the devices never meet in a collective during the training: XLA's CPU runtime aborts a
     # process whose device comes 40 s late to one (benchmarks/cpu_collective_timeout.py);
-    # only dropping the padding body at the end gathers (make_train; Pieces pads outside)
+    # only dropping the padding body at the end gathers (make_train; StepwisePPO pads outside)
     hlo = compiled.as_text()
     found = [op for op in ("all-reduce", "all-to-all", "collective-permute", "reduce-scatter")
              if op in hlo]

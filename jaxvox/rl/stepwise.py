@@ -1,13 +1,13 @@
-"""PPO training in pieces of a few updates each, with the whole state on the host between
-pieces (progress without host callbacks, so the programs can be cached on disk; checkpoints
+"""PPO training stepwise, a few updates per call, with the whole state on the host between
+calls (progress without host callbacks, so the programs can be cached on disk; checkpoints
 inside a long training as plain npz arrays, never pickle).
 
-    pieces = Pieces(cfg, mesh)
-    keys, bodies, init, stats = pieces.pad((keys, bodies, init, stats))
-    ck = pieces.begin(keys, bodies, init, stats)
+    stepwise = StepwisePPO(cfg, mesh)
+    keys, bodies, init, stats = stepwise.pad((keys, bodies, init, stats))
+    ck = stepwise.begin(keys, bodies, init, stats)
     while ck.done < cfg.num_updates:
-        ck = pieces.advance(ck, bodies, 10)      # save here if wanted: pieces.to_arrays(ck)
-    res = pieces.result(ck, n)                   # the first n bodies
+        ck = stepwise.advance(ck, bodies, 10)      # save here if wanted: stepwise.to_arrays(ck)
+    res = stepwise.result(ck, n)                   # the first n bodies
 """
 from __future__ import annotations
 
@@ -23,10 +23,10 @@ from jaxvox.rl import ppo
 from jaxvox.rl.ppo import Bodies, BodyState, PPOConfig, TrainResult, UpdateMetrics
 
 
-class Pieces:
+class StepwisePPO:
     """`ppo.init`, `ppo.advance` and `ppo.finish`, each jitted, with the state in hand between
-    them. A body's bits depend on how its updates are cut into pieces only through XLA's choices
-    for each program; the pieces of one length always give the same bits."""
+    them. A body's bits depend on how its updates are cut into calls only through XLA's choices
+    for each program; calls of one length always give the same bits."""
 
     def __init__(self, cfg: PPOConfig, mesh=None):
         self.cfg = cfg
@@ -57,8 +57,7 @@ class Pieces:
         if self.multiprocess:
             return sim.shard.gather(tree, self.mesh)
         return jax.tree.map(lambda x: np.asarray(
-            jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
-            else x), tree)
+            jax.random.key_data(x) if sim.shard.is_key(x) else x), tree)
 
     def pad(self, tree):
         """`tree`'s batch (leading axis; None leaves stay None) padded to the device count
@@ -111,7 +110,7 @@ class Pieces:
         got = []
         for i, t in enumerate(leaves):
             a = np.asarray(arrays[f"state_{i}"]) if f"state_{i}" in arrays else None
-            typed = jax.dtypes.issubdtype(t.dtype, jax.dtypes.prng_key)
+            typed = sim.shard.is_key(t)
             want = jax.random.key_data(jax.random.key(0)).dtype if typed else t.dtype
             if a is None or a.dtype != want or a.shape[:t.ndim] != t.shape or \
                     (not typed and a.ndim != t.ndim):
@@ -137,8 +136,8 @@ class Pieces:
 
 @dataclasses.dataclass(frozen=True)
 class Checkpoint:
-    """Where a `Pieces` training stands: `done` updates, the batched state after them, and
-    their metrics / evaluation returns (lists of pieces, update axis first)."""
+    """Where a `StepwisePPO` training stands: `done` updates, the batched state after them, and
+    their metrics / evaluation returns (lists of calls' results, update axis first)."""
     done: int
     state: BodyState
     metrics: list
