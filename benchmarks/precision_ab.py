@@ -19,8 +19,7 @@ import time
 import numpy as np
 
 import common  # noqa: E402  (the repository on sys.path)
-VARIANTS = {"full": (), "springs_rk4": ("self", "terrain_points", "terrain_vertices", "edges",
-                                        "rigid")}
+VARIANTS = {"full": (), "springs_rk4": common.LATTICE_STAGES}
 
 
 def main(argv=None) -> int:
@@ -53,10 +52,9 @@ def main(argv=None) -> int:
             st, _ = step(m, st, a * (1 + 0.1 * (t % 3)))
         goals = jax.vmap(D.actuator_goals)(m, a)
         for name, off in VARIANTS.items():
-            stages = tuple(s for s in L.STAGES if s not in off)
-            f = jax.jit(jax.vmap(lambda mm, ss, gg, stages=stages:
-                                 L.advance(mm, ss, gg, C.SUBSTEPS, stages)[0]),
-                        compiler_options=opts)
+            with common.lattice_without(off):        # the stages off, compiled ahead of time
+                f = jax.jit(jax.vmap(lambda mm, ss, gg: L.advance(mm, ss, gg, C.SUBSTEPS)[0]),
+                            compiler_options=opts).lower(m, st, goals).compile()
             jax.block_until_ready(f(m, st, goals))
             progs[(prec, name)] = (f, m, st, goals)
     times = {k: [] for k in progs}

@@ -1,8 +1,9 @@
 """Where fast mode's time goes: one env step (30 substeps) with stages switched off.
 
 Worlds on the lattice engine (`model.lattice`, e.g. Walker-v0, BridgeWalker-v0, Carrier-v0)
-are profiled through `sim.lattice.advance(..., stages=...)`: each contact kind (robot self,
-robot point in terrain, terrain vertex in robot), both projections, and springs + RK4 alone.
+are profiled through `sim.lattice.advance` with stages switched off from here
+(`common.lattice_without`): each contact kind (robot self, robot point in terrain, terrain
+vertex in robot), both projections, and springs + RK4 alone.
 Worlds on the earlier fast path (Traverser-v0, Catcher-v0, ...) are profiled as below.
 
     python benchmarks/step_profile.py                       # Walker-v0, batches 16,64,256
@@ -26,7 +27,7 @@ import platform
 import sys
 import time
 
-from common import ROOT  # noqa: E402  (the repository on sys.path)
+import common  # noqa: E402  (the repository on sys.path)
 ROBOT_POS = {"Walker-v0": (1, 1), "BridgeWalker-v0": (2, 5), "ObstacleTraverser-v1": (2, 4),
              "Carrier-v0": (1, 1)}
 VARIANTS = {"full": {}, "no_contacts": {"contacts": False}, "no_rigid": {"rigid": False},
@@ -34,28 +35,31 @@ VARIANTS = {"full": {}, "no_contacts": {"contacts": False}, "no_rigid": {"rigid"
             "springs_rk4_only": {"contacts": False, "rigid": False, "edges": False}}
 
 
-LATTICE_VARIANTS = {"full": None, "no_self": ("self",), "no_terrain_points": ("terrain_points",),
+LATTICE_VARIANTS = {"full": (), "no_self": ("self",), "no_terrain_points": ("terrain_points",),
                     "no_terrain_vertices": ("terrain_vertices",),
                     "no_contacts": ("self", "terrain_points", "terrain_vertices"),
                     "no_edges": ("edges",), "no_rigid": ("rigid",),
-                    "springs_rk4_only": ("self", "terrain_points", "terrain_vertices", "edges",
-                                         "rigid")}
+                    "springs_rk4_only": common.LATTICE_STAGES}
 
 
-def make_lattice_step(off=None):
+def make_lattice_step(off=()):
+    """A function (batch, state, goals) -> the compiled step with stages `off` switched off."""
     import jax
 
     import sim
     from sim import constants as C
     from sim import lattice as L
 
-    stages = tuple(s for s in L.STAGES if s not in (off or ()))
-
     def run(model, state, goals):
-        return L.advance(model, state, goals, C.SUBSTEPS, stages)[0]
+        return L.advance(model, state, goals, C.SUBSTEPS)[0]
 
     # the lattice engine's programs compile with XLA's algebraic simplifier off
-    return jax.jit(jax.vmap(run), compiler_options=sim.EXACT_COMPILER_OPTIONS)
+    f = jax.jit(jax.vmap(run), compiler_options=sim.EXACT_COMPILER_OPTIONS)
+
+    def compile_(*args):
+        with common.lattice_without(off):
+            return f.lower(*args).compile()
+    return compile_
 
 
 def make_step(contacts=True, rigid=True, edges=True):
@@ -89,7 +93,8 @@ def make_step(contacts=True, rigid=True, edges=True):
         return lax.scan(lambda c, _: (sub(model, c, goals), None), state, None,
                         length=C.SUBSTEPS)[0]
 
-    return jax.jit(jax.vmap(run))
+    f = jax.jit(jax.vmap(run))
+    return lambda *args: f.lower(*args).compile()
 
 
 def main(argv=None) -> int:
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
         compiled = {}
         for name, f in steps.items():
             t = time.perf_counter()
-            compiled[name] = f.lower(batch, st, goals).compile()
+            compiled[name] = f(batch, st, goals)
             jax.block_until_ready(compiled[name](batch, st, goals))
             row[name] = {"compile_s": time.perf_counter() - t}
         # the variants in turn, round after round (this machine's speed drifts): medians
@@ -167,7 +172,7 @@ def main(argv=None) -> int:
         print("  shares of the full step: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()),
               flush=True)
         out["batches"][str(B)] = row
-    path = ROOT / "benchmarks" / "results" / f"step_profile-{a.task}-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    path = common.RESULTS / f"step_profile-{a.task}-{time.strftime('%Y%m%d-%H%M%S')}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {path}")

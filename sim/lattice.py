@@ -56,8 +56,6 @@ K_WIDEST = 64
 SHAPES = ("cpu", "accelerator")
 SHAPE_ENV = "JAXVOX_LATTICE_SHAPE"      # overrides the backend's shape, e.g. to read the
 #                                        accelerator program on a CPU (benchmarks/gpu_shape.py)
-# the stages of a substep; benchmarks/step_profile.py switches some off to measure their share
-STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
 
 
 class Units(NamedTuple):
@@ -582,7 +580,7 @@ def _listed_count(lat, boxes, box, H, W):
     return 2 * jnp.sum(ov, axis=0).astype(jnp.int32)
 
 
-def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=False):
+def _contacts(lat: Lattice, X, Y, VX, VY, H, W, near=None, accel=False):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
     `near`: (X, Y at the block's start, then `_self_near`'s gate and `NearLists`), to skip
     or shorten the dense tests. `accel`: the accelerator shape (`SHAPES`)."""
@@ -614,38 +612,8 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=
         z = lambda f: jnp.where(ok, f, 0.0)
         return _take_rows(lat.corner_slot, i), z(fr[0]), z(fr[1])
 
-    # (A) a point inside a cell of the robot, a free object or a piece that it is not a corner
-    # of (evogym resolves a same-object pair in both traversal orders: weight 2; a pair of two
-    # objects once). Candidates come in parts: (flags (n, B), their (slot, cell) records).
-    def self_contacts(F, parts):
-        masks = [m for m, _ in parts]
-        flags = masks[0] if len(masks) == 1 else jnp.concatenate(masks)
-        n_hit = flags.shape[0]
-        packed = _set_bits(flags, _word(lat))
-
-        def self_pass(k, F):
-            idx, ok = _kth(packed, k, n_hit)
-            if len(parts) == 1:
-                j, i = parts[0][1](idx)
-            else:
-                off = 0
-                for m, decode in parts:
-                    jk, ik = decode(jnp.clip(idx - off, 0, m.shape[0] - 1))
-                    j, i = (jk, ik) if off == 0 else (jnp.where(idx >= off, jk, j),
-                                                      jnp.where(idx >= off, ik, i))
-                    off += m.shape[0]
-            p, vp, q, pc = record_point(j)
-            R, RV = record_cell(i)
-            ok = ok & _inside(p[0], p[1], R)
-            same = _take(lat.slot_obj, j) == _take(lat.cell_obj, i)
-            fp, fr = _resolve(units(lat.scale), p, vp, q, pc, R, RV, _take(lat.side_code, i),
-                              jnp.where(ok, jnp.where(same, _c(lat.stiff, 2.0),
-                                                      _c(lat.stiff, 1.0)), _c(lat.stiff, 0.0)))
-            z = lambda f: jnp.where(ok, f, 0.0)[None]
-            return _add_records(F, [(j[None], z(fp[0]), z(fp[1])), cell_group(i, fr, ok)],
-                                accel)
-
-        return _all_records(packed[3], n_hit, self_pass, F, accel)
+    def self_contacts(F, parts):         # (A): `_self_contacts`
+        return _self_contacts(lat, F, parts, record_point, record_cell, cell_group, accel)
 
     def group_hits(pieces=False):
         return _self_hits(lat, X, Y, box, surf, has_main, pieces=pieces).reshape(-1, B)
@@ -662,11 +630,11 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=
 
     if lat.window is None:
         def dense(F):
-            F = self_contacts(F, [(group_hits(), group_records())]) if "self" in stages else F
+            F = self_contacts(F, [(group_hits(), group_records())])
             return F + (overlap_count(),)
 
         def listed(F):
-            F = self_contacts(F, [listed_part()]) if "self" in stages else F
+            F = self_contacts(F, [listed_part()])
             return F + (lax.cond(boxes.fits, listed_count, overlap_count),)
 
         if near is None:
@@ -698,7 +666,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=
                    lambda idx: (_take(ws, idx // nca), _lookup(lat.contact_cells, idx % nca)))]
 
         def with_robot(F, m0, count):
-            F = self_contacts(F, [(m0, group_records())] + wparts) if "self" in stages else F
+            F = self_contacts(F, [(m0, group_records())] + wparts)
             return F + (count,)
 
         if near is None:
@@ -714,23 +682,57 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, stages=STAGES, near=None, accel=
 
             def listed(F):      # the robot group's listed pairs, then the window's
                 part = listed_part()
-                F = self_contacts(F, [part] + wparts) if "self" in stages else F
+                F = self_contacts(F, [part] + wparts)
                 return F + (listed_count(),)
 
             FX, FY, self_count = lax.cond(moved & pairs.fits & boxes.fits, listed, dense,
                                           (FX, FY))
-        if "self" in stages:
-            if near is None:
-                FX, FY = piece_group((FX, FY))
-            else:
-                FX, FY = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
-                                  lambda F: F, (FX, FY))
+        if near is None:
+            FX, FY = piece_group((FX, FY))
+        else:
+            FX, FY = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
+                              lambda F: F, (FX, FY))
 
     gate = None if near is None else (near[3], moved_little(_bc_slots(lat)))
-    FX, FY, wide = _terrain_gated(lat, (FX, FY), gate, X, Y, has_main, box, surf, H, W, stages,
+    FX, FY, wide = _terrain_gated(lat, (FX, FY), gate, X, Y, has_main, box, surf, H, W,
                                   record_point, record_cell, cell_group, accel)
     overflow |= wide
     return FX, FY, self_count, overflow
+
+
+def _self_contacts(lat, F, parts, record_point, record_cell, cell_group, accel):
+    """(A)'s records -> forces F (x, y) plus theirs: a point inside a cell of the robot, a free
+    object or a piece that it is not a corner of (evogym resolves a same-object pair in both
+    traversal orders: weight 2; a pair of two objects once). Candidates come in parts: (flags
+    (n, B), their (slot, cell) records)."""
+    masks = [m for m, _ in parts]
+    flags = masks[0] if len(masks) == 1 else jnp.concatenate(masks)
+    n_hit = flags.shape[0]
+    packed = _set_bits(flags, _word(lat))
+
+    def self_pass(k, F):
+        idx, ok = _kth(packed, k, n_hit)
+        if len(parts) == 1:
+            j, i = parts[0][1](idx)
+        else:
+            off = 0
+            for m, decode in parts:
+                jk, ik = decode(jnp.clip(idx - off, 0, m.shape[0] - 1))
+                j, i = (jk, ik) if off == 0 else (jnp.where(idx >= off, jk, j),
+                                                  jnp.where(idx >= off, ik, i))
+                off += m.shape[0]
+        p, vp, q, pc = record_point(j)
+        R, RV = record_cell(i)
+        ok = ok & _inside(p[0], p[1], R)
+        same = _take(lat.slot_obj, j) == _take(lat.cell_obj, i)
+        fp, fr = _resolve(units(lat.scale), p, vp, q, pc, R, RV, _take(lat.side_code, i),
+                          jnp.where(ok, jnp.where(same, _c(lat.stiff, 2.0),
+                                                  _c(lat.stiff, 1.0)), _c(lat.stiff, 0.0)))
+        z = lambda f: jnp.where(ok, f, 0.0)[None]
+        return _add_records(F, [(j[None], z(fp[0]), z(fp[1])), cell_group(i, fr, ok)],
+                            accel)
+
+    return _all_records(packed[3], n_hit, self_pass, F, accel)
 
 
 def _terrain_gated(lat, F, near, *args):
@@ -745,7 +747,7 @@ def _terrain_gated(lat, F, near, *args):
     return lax.cond(use, run((lists.points, lists.cells)), run(None), F)
 
 
-def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_point, record_cell,
+def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, record_point, record_cell,
                       cell_group, accel, listed=None):
     """(B) and (C): one narrow phase over both kinds' records, (B)'s first -> forces F (x, y)
     plus theirs, and the envs with a cell box too wide for (C) (overflow). `listed`: the
@@ -755,13 +757,15 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
     S, B = X.shape
     FX, FY = F
     wide = jnp.zeros((B,), bool)
-    on_p, on_v = "terrain_points" in stages, "terrain_vertices" in stages
+    cand_p = _point_kind(lat, X, Y, has_main, lp)
+    cand_v = _vertex_kind(lat, box, surf, H, W, lv)
+    on_p, on_v = cand_p is not None, cand_v is not None
     if on_p or on_v:
         if on_p:
-            mask_p, feat_p = _terrain_point_candidates(lat, X, Y, has_main, listed=lp)
+            mask_p, feat_p = cand_p
             packed_p = _set_bits(mask_p, _word(lat))
         if on_v:
-            mask_v, feat_v, wide = _terrain_vertex_candidates(lat, *box, surf, H, W, lv)
+            mask_v, feat_v, wide = cand_v
             packed_v = _set_bits(mask_v, _word(lat))
         totals = ([packed_p[3]] if on_p else []) + ([packed_v[3]] if on_v else [])
         caps = ([mask_p.shape[0]] if on_p else []) + ([mask_v.shape[0]] if on_v else [])
@@ -808,6 +812,16 @@ def _terrain_contacts(lat, F, X, Y, has_main, box, surf, H, W, stages, record_po
         FX, FY = _all_records(functools.reduce(jnp.maximum, totals), max(caps), terrain_pass,
                               (FX, FY), accel)
     return FX, FY, wide
+
+
+# the two kinds of terrain contact as `_terrain_contacts` takes them; a kind whose candidates
+# are None has none (benchmarks/step_profile.py measures each kind's share by swapping these)
+def _point_kind(lat, X, Y, has_main, listed):
+    return _terrain_point_candidates(lat, X, Y, has_main, listed=listed)
+
+
+def _vertex_kind(lat, box, surf, H, W, listed):
+    return _terrain_vertex_candidates(lat, *box, surf, H, W, listed)
 
 
 def _terrain_point_candidates(lat, X, Y, has_main, pad=0.0, listed=None):
@@ -1216,11 +1230,11 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
 
 
-def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=None, accel=False):
+def _substep(lat, carry, goals, H, W, near=None, rigid_tables=None, accel=False):
     X, Y, VX, VY, VTX, VTY, bad, overflow = carry
     S, B = X.shape
     shape4 = (2, H + 1, W + 1, B)
-    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, stages, near, accel)
+    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, near, accel)
     X4, Y4 = X.reshape(shape4), Y.reshape(shape4)
     VX4, VY4 = VX.reshape(shape4), VY.reshape(shape4)
     CFX, CFY = CFX.reshape(shape4), CFY.reshape(shape4)
@@ -1228,11 +1242,8 @@ def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=Non
     rest_eq = d + (goals - d) * C.ACT_RATE
     NX, NY, NVX, NVY = _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel)
     m = lat.slot_mask.reshape(shape4)
-    PX, PY = NX, NY
-    if "edges" in stages:
-        PX, PY = _project_edges(lat, PX, PY, H, W, accel)
-    if "rigid" in stages:
-        PX, PY = _project_rigid(lat, PX, PY, H, W, rigid_tables, accel)
+    PX, PY = _project_edges(lat, NX, NY, H, W, accel)
+    PX, PY = _project_rigid(lat, PX, PY, H, W, rigid_tables, accel)
     PX, PY = jnp.where(m, PX, NX), jnp.where(m, PY, NY)
     flat = lambda a: a.reshape(S, B)
     PX, PY, NVX, NVY = flat(PX), flat(PY), flat(NVX), flat(NVY)
@@ -1243,7 +1254,7 @@ def _substep(lat, carry, goals, H, W, stages=STAGES, near=None, rigid_tables=Non
     return out + (bad | now_bad, overflow | (over & ~bad))
 
 
-def _run(lat: Lattice, P, V, VT, goals, n_sub, stages, shape):
+def _run(lat: Lattice, P, V, VT, goals, n_sub, shape):
     """The batched core: blocks P, V, VT (M, 2, B) of the moving points (`Lattice.block_point`),
     goals (6, H, W, B) -> new P, V, VT, unstable (B,), overflow (B,)."""
     accel = shape == "accelerator"
@@ -1259,7 +1270,7 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, stages, shape):
     def block(carry, n):
         """n substeps with the margin tests and lists (`_self_near`) made at their start."""
         near = (carry[0], carry[1]) + _self_near(lat, carry[0], carry[1], H, W)
-        body = lambda c, _: (_substep(lat, c, goals, H, W, stages, near, tables, accel), None)
+        body = lambda c, _: (_substep(lat, c, goals, H, W, near, tables, accel), None)
         return lax.scan(body, carry, None, length=n)[0]
 
     blocks, rest = divmod(n_sub, NEAR_EVERY)
@@ -1294,14 +1305,14 @@ def _unfold(y, n):
 # and a program holds several env steps (rollout, evaluation), so many of these traces repeat
 # one already made; a repeated shape is a cache hit here (docs/engine.md, "Tracing"). XLA
 # inlines the call: the compiled program computes the same bits.
-_run_jit = jax.jit(_run, static_argnums=(5, 6, 7))
+_run_jit = jax.jit(_run, static_argnums=(5, 6))
 
 
 @functools.lru_cache(maxsize=None)
-def _core(n_sub: int, stages: tuple, shape: str):
+def _core(n_sub: int, shape: str):
     @custom_vmap
     def core(lat, P, V, VT, goals):
-        return _run_jit(lat, P, V, VT, goals, n_sub, stages, shape)
+        return _run_jit(lat, P, V, VT, goals, n_sub, shape)
 
     @core.def_vmap
     def _core_vmap(axis_size, in_batched, lat, P, V, VT, goals):
@@ -1319,10 +1330,9 @@ def lattice_goals(model, goals):
     return jnp.where(lat.spring_mask, goals[lat.spring_edge], lat.rest)
 
 
-def advance(model, state, goals, n_sub, stages=STAGES, shape=None):
+def advance(model, state, goals, n_sub, shape=None):
     """`n_sub` substeps from `state` (goals in spring order) -> (pos, vel, vel_true, unstable,
-    overflow) of the whole point set in evogym's order. `stages`: a subset of STAGES (all by
-    default; fewer only to measure what a stage costs). `shape`: the program's shape (`SHAPES`;
+    overflow) of the whole point set in evogym's order. `shape`: the program's shape (`SHAPES`;
     None: `default_shape()`)."""
     shape = default_shape() if shape is None else shape
     if shape not in SHAPES:
@@ -1330,7 +1340,7 @@ def advance(model, state, goals, n_sub, stages=STAGES, shape=None):
     idx = model.lattice.block_point
     ex = lambda a: a[idx][..., None]
     lat = jax.tree.map(lambda a: a[..., None], model.lattice)
-    P, V, VT, bad, over = _core(n_sub, tuple(stages), shape)(lat, ex(state.pos), ex(state.vel),
+    P, V, VT, bad, over = _core(n_sub, shape)(lat, ex(state.pos), ex(state.vel),
                                                       ex(state.vel_true),
                                                       lattice_goals(model, goals)[..., None])
     put = lambda full, blk: full.at[idx].set(blk[..., 0])

@@ -25,8 +25,8 @@ def _listed_and_dense(model, state):
     lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
     near = (X, Y) + L._self_near(lat, X, Y, H, W)
-    listed = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near)
-    dense = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, None)
+    listed = L._contacts(lat, X, Y, VX, VY, H, W, near)
+    dense = L._contacts(lat, X, Y, VX, VY, H, W, None)
     pairs, boxes, points, cells = near[3]
     n_listed = jnp.stack([jnp.sum(pairs.ok) + jnp.sum(boxes.ok), jnp.sum(points.ok),
                           jnp.sum(cells.ok)])

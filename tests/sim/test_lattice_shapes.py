@@ -39,7 +39,7 @@ def _forces(model, state, accel, listed):
     lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
     near = (X, Y) + L._self_near(lat, X, Y, H, W) if listed else None
-    fx, fy, count, _ = L._contacts(lat, X, Y, VX, VY, H, W, L.STAGES, near, accel)
+    fx, fy, count, _ = L._contacts(lat, X, Y, VX, VY, H, W, near, accel)
     # the candidates of the dense tests, the records the passes resolve: (A) of the robot's
     # group (and of the pieces'), (B) and (C)
     has_main = (lat.point_code >> 8) != 0
