@@ -8,7 +8,7 @@ or against itself with its contact tests over the whole lattice.
 Builds a batch of sampled bodies (seeded), walks it 10 random-action env steps into a contact
 state, then compiles one env step (`sim.step`, vmapped) of the same batch twice: as built (the
 lattice engine, `sim.compiler_options("fast", task)`) and either with `lattice=None` (`--versus
-earlier`: the earlier fast path, XLA's default options) or with `lattice_build.whole` (`--versus
+earlier`: the earlier fast path, XLA's default options) or with `whole` below (`--versus
 whole`: contact tests over every slot and voxel, the same options), and times them
 interleaved. Prints compile times, the largest position difference after the step, and the
 median time per batched env step. Only ratios mean anything on a shared machine.
@@ -19,6 +19,22 @@ import argparse
 import time
 
 import common  # noqa: E402,F401  (puts the repository on sys.path)
+
+
+def whole(lat):
+    """`lat` with its contact tests over the whole lattice (every slot and voxel), as before
+    `contact_slots`, `contact_cells` and `robot_cells` existed: the same forces, for A/B
+    timing (`--versus whole`). Batched or not; not for a world with
+    pieces (their own test group would then count twice)."""
+    if lat.piece_slots is not None:
+        raise ValueError("whole(): the world has pieces (an object with pinned and free points)")
+    import jax.numpy as jnp
+
+    cs = lat.corner_slot                                       # (..., 4, HW)
+    S = lat.slot_mask.shape[-1]
+    hit = cs[..., :, None, :] == jnp.arange(S, dtype=cs.dtype)[:, None]   # (..., 4, S, HW)
+    return lat.replace(not_corner=~jnp.any(hit, axis=-3), contact_slots=None,
+                       contact_cells=None, robot_cells=None)
 
 
 def main(argv=None) -> int:
@@ -35,7 +51,6 @@ def main(argv=None) -> int:
 
     import sim
     from jaxvox.codesign.structure import sample_body
-    from sim.lattice_build import whole
     from jaxvox.envs.tasks import TASKS
 
     sim.enable_x64()

@@ -379,20 +379,6 @@ def _piece_tables(whole, own, n_pts0, n_cells0, block_point, b0, vertex, terrain
                   vert_slot=vert_slot, piece_col=np.asarray(piece_col, np.float64)), corner_gv
 
 
-def whole(lat: Lattice) -> Lattice:
-    """`lat` with its contact tests over the whole lattice (every slot and voxel), as before
-    `contact_slots`, `contact_cells` and `robot_cells` existed: the same forces, for A/B
-    timing (`benchmarks/path_ab.py --versus whole`). Batched or not; not for a world with
-    pieces (their own test group would then count twice)."""
-    if lat.piece_slots is not None:
-        raise ValueError("whole(): the world has pieces (an object with pinned and free points)")
-    cs = lat.corner_slot                                       # (..., 4, HW)
-    S = lat.slot_mask.shape[-1]
-    hit = cs[..., :, None, :] == jnp.arange(S, dtype=cs.dtype)[:, None]   # (..., 4, S, HW)
-    return lat.replace(not_corner=~jnp.any(hit, axis=-3), contact_slots=None,
-                       contact_cells=None, robot_cells=None)
-
-
 def mesh_lattice(mesh, robot_size):
     """Lattice arrays of a mesh (`combine`'s) on a lattice of `robot_size` voxels, indices the
     mesh's own."""
