@@ -3,7 +3,7 @@ are written.
 
 Every script here runs as `python benchmarks/NAME.py`. Python puts benchmarks/ first on
 sys.path, so `import common` finds this module; importing it makes the repository's packages
-importable from a checkout (sim, jaxvox, and tests.reference, which runs evogym 2.0.0 side by
+importable from a checkout (sim, jaxvox, and oracle, which runs evogym 2.0.0 side by
 side). It imports nothing heavy, so a script can still configure JAX (device count, x64)
 before importing it.
 """

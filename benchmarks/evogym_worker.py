@@ -4,10 +4,10 @@
     python evogym_worker.py bench IN.npz OUT.json   # env steps/s of gym.make(task, body=...)
 
 The main project never imports evogym; ``sim_throughput.py`` runs this script through a
-subprocess with the venv's python (``tests/reference/evogym_venv.ensure_venv``).
+subprocess with the venv's python (``oracle/evogym_venv.ensure_venv``).
 
 sample: for each seed s, ``random.seed(s); np.random.seed(s); body, conns = sample_robot((5, 5))``
-(the same convention as ``tests/reference/record_evogym.py``). Writes ``bodies`` (N, 5, 5) int64.
+(the same convention as ``oracle/record_evogym.py``). Writes ``bodies`` (N, 5, 5) int64.
 
 bench: IN.npz holds ``request`` (0-d JSON string: task, n_procs, envs_per_proc, duration_s,
 warmup_steps), ``bodies`` (K, 5, 5) int64 and ``actions`` (K, L, A) float64 (body k uses its

@@ -12,7 +12,7 @@
    `--behaviour-only` skips 1 and 2 (e.g. `--tasks all --behaviour 64 --behaviour-only`: every
    lattice task).
 
-The measurements and their yardsticks are tests/reference/precision.py's. Bodies come from
+The measurements and their yardsticks are oracle/precision.py's. Bodies come from
 `sample_body` with a fixed seed: never picked. Writes
 benchmarks/results/f32_fidelity-<date>.json.
 """
@@ -28,7 +28,7 @@ import numpy as np
 
 from common import ROOT  # noqa: E402  (the repository on sys.path)
 
-from tests.reference import precision as R  # noqa: E402
+from oracle import precision as R  # noqa: E402
 
 
 def main(argv=None) -> int:

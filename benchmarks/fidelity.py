@@ -5,11 +5,11 @@
     python benchmarks/fidelity.py --tasks Walker-v0 --out results/f.json   # resumable
     python benchmarks/fidelity.py --markdown results/a.json,results/b.json     # table only
 
-The protocol of `tests/test_fast_fidelity.py` (`tests/reference/fidelity.py`), on every task:
+The protocol of `tests/test_fast_fidelity.py` (`oracle/fidelity.py`), on every task:
 per task the first `--sampled` evogym-sampled bodies of the task's seeds and the edge shapes
 (corner_touch, u_shape, one_column, ring), seeded uniform random actions, 100 env steps;
 evogym 2.0.0 recorded at simulator level in its Python 3.10 venv (cached under
-tests/reference/cache/). Per body: exact mode's divergence from evogym (0: bit-identical), the
+oracle/cache/). Per body: exact mode's divergence from evogym (0: bit-identical), the
 largest divergence of 3 exact rollouts with every action moved by one ulp, fast mode's
 divergence and their ratio (voxel units, every point, over the 100 steps), the verdict (fast
 within 10x the nudged divergence or 1e-9), the largest divergence of `--state-nudged` exact
@@ -48,9 +48,9 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)       # the simulator computes in float64
 
-from tests.reference import cases as C  # noqa: E402
-from tests.reference import fidelity as F  # noqa: E402
-from tests.reference import recorder  # noqa: E402
+from oracle import cases as C  # noqa: E402
+from oracle import fidelity as F  # noqa: E402
+from oracle import recorder  # noqa: E402
 
 
 def parse_args(argv=None):

@@ -59,7 +59,7 @@ ACTION_LEN = 64   # L: rows of the per-body action table, cycled
 # --------------------------------------------------------------------------- evogym side
 
 def _venv_python() -> Path:
-    from tests.reference.evogym_venv import ensure_venv
+    from oracle.evogym_venv import ensure_venv
     return ensure_venv()
 
 

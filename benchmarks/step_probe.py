@@ -2,7 +2,7 @@
 
     python benchmarks/step_probe.py Traverser-v0 u_shape
 
-For one body of the fidelity protocol (`tests/reference/fidelity.py`: evogym's recording, its
+For one body of the fidelity protocol (`oracle/fidelity.py`: evogym's recording, its
 seeded actions, 100 steps) it prints fast mode's whole env step from each exact state against
 exact mode's next state (voxel units), and at the worst step: the points that differ, 30 chained
 single substeps of both modes (exact's compiled without its no-contraction guard and XLA
@@ -23,8 +23,8 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import sim  # noqa: E402
-from tests.reference import fidelity as F  # noqa: E402
-from tests.reference import recorder  # noqa: E402
+from oracle import fidelity as F  # noqa: E402
+from oracle import recorder  # noqa: E402
 
 
 def main(argv=None):

@@ -47,7 +47,7 @@ GOOD_WALKER = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3
 
 
 def _evogym_python() -> Path:
-    from tests.reference.evogym_venv import ensure_venv
+    from oracle.evogym_venv import ensure_venv
     return ensure_venv()
 
 

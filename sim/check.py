@@ -3,7 +3,7 @@
 Exact mode is bit-identical to evogym only under conditions this package cannot see from the
 outside (XLA's compiler flags, the emulated glibc tanh, an x86-64 CPU), so this replays a few
 trajectories recorded with the real evogym 2.0.0 (`sim/golden/*.npz`, written by
-`tests/reference/make_golden.py`; one case feeds NaN actions from step 60) in both modes and
+`oracle/make_golden.py`; one case feeds NaN actions from step 60) in both modes and
 compares every stored snapshot: positions and velocities of the moving points, and the step
 at which evogym found its instability. Exact mode must match every bit; fast mode may differ
 by at most `FAST_LIMIT` voxels in position. The exit status is 0 when both hold, 1 otherwise.

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 _ROOT = Path(__file__).resolve().parent.parent
-if str(_ROOT) not in sys.path:  # make `tests.reference` importable under plain `pytest` too
+if str(_ROOT) not in sys.path:  # make `oracle` importable under plain `pytest` too
     sys.path.insert(0, str(_ROOT))
 
 # Fast-mode programs take tens of seconds to compile on a 2-core CPU, and many tests compile the
@@ -37,9 +37,9 @@ def evogym():
     """The real evogym 2.0.0, run in its Python 3.10 side venv (created on first use).
 
     Exposes ``record(cases, cache_dir=None)``, ``sample_bodies(seeds, ...)`` (see
-    ``tests/reference/recorder.py``) and ``python`` (the venv's interpreter).
+    ``oracle/recorder.py``) and ``python`` (the venv's interpreter).
     """
-    from tests.reference import recorder
+    from oracle import recorder
 
     return recorder.client()
 

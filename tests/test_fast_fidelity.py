@@ -3,7 +3,7 @@
 The fixed 1e-9 of `test_sim_equivalence.py` holds only for bodies whose evogym trajectory is
 not too sensitive to its last bits; a soft body can amplify a rounding difference by e every few
 steps, and evogym itself then leaves its own trajectory when its actions move by one ulp. So fast
-mode is held here to what chaotic physics allows (tests/reference/fidelity.py has the protocol):
+mode is held here to what chaotic physics allows (oracle/fidelity.py has the protocol):
 
 * exact mode's rollouts are evogym's, bit for bit (the premise of the two checks below);
 * one fast substep from each recorded exact state (before every one of the T_ROLL = 100 env
@@ -40,8 +40,8 @@ import os
 
 import pytest
 
-from tests.reference import cases as C
-from tests.reference import fidelity as F
+from oracle import cases as C
+from oracle import fidelity as F
 
 SLOW = os.environ.get("JAXVOX_SLOW_TESTS", "") == "1"
 CI_TASKS = ("Walker-v0", "Carrier-v0")

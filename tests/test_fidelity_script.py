@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from tests.reference import benchmark
+from scripts import benchmark
 
 
 

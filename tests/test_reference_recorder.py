@@ -1,4 +1,4 @@
-"""Tests of the evogym 2.0.0 reference recorder (tests/reference/)."""
+"""Tests of the evogym 2.0.0 reference recorder (oracle/)."""
 import random
 import subprocess
 import threading
@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from tests.reference import cases as C
-from tests.reference import evogym_venv, recorder
+from oracle import cases as C
+from oracle import evogym_venv, recorder
 
 WALKER_BODY = np.array([
     [3, 3, 3, 3, 3],

@@ -25,7 +25,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 import jaxvox
 from jaxvox.envs import gym_env
 from jaxvox.envs import draw as render
-from tests.reference import cases as C
+from oracle import cases as C
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning"),
               # one worker: its tests (and tests/sim/test_bad_states.py) share compiled steps

@@ -21,7 +21,7 @@ from jax import lax
 import jaxvox
 import sim
 from jaxvox.envs.tasks import common as cm
-from tests.reference import cases as C
+from oracle import cases as C
 
 TASKS = list(C.PAPER_TASKS)
 ORT_TASKS = ("BridgeWalker-v0", "ObstacleTraverser-v1")

@@ -5,7 +5,7 @@ Cases per task: 5 bodies from evogym's own sampler (seeds of their own per task)
 edge bodies, uniform random and slow sinusoidal actions (alternating), 200 steps; Catcher-v0's
 package offset is whatever evogym drew in its reset (read back from its initial snapshot and
 replayed). evogym is recorded once per task (one subprocess, cached under
-tests/reference/cache/).
+oracle/cache/).
 
 Default (CI) protocol, one test per task:
 * the world: evogym's point count per object, in load order, and its initial positions equal
@@ -65,8 +65,8 @@ import jaxvox
 import sim
 import sim.relocate
 import sim.world
-from tests.reference import cases as C
-from tests.reference.recorder import episode_params
+from oracle import cases as C
+from oracle.recorder import episode_params
 from tests.envs.test_tasks import to_layout
 
 TASKS = C.OTHER_TASKS

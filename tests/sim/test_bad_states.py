@@ -37,7 +37,7 @@ import jaxvox
 import sim
 from jaxvox.envs import gym_env
 from sim import stability
-from tests.reference import cases as C
+from oracle import cases as C
 
 pytestmark = pytest.mark.xdist_group("gym-env")     # shares compiled steps with test_gym_env
 

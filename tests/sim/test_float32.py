@@ -1,7 +1,7 @@
 """float32 fast mode (sim.precision; docs/engine.md, "float32"): it runs without x64, its
 compiled program holds no float64 instruction in either lattice shape (the accelerator shape
 in a fresh process without x64, the CPU shape in this one, with x64), and it stays within
-float32's own sensitivity of float64 (tests/reference/precision.py has the yardsticks).
+float32's own sensitivity of float64 (oracle/precision.py has the yardsticks).
 
 Bodies are sampled with a fixed seed, never picked. CI measures Walker-v0 (terrain only);
 `benchmarks/f32_fidelity.py` measures the 7 paper tasks (`--behaviour`: all 32's returns).
@@ -21,7 +21,7 @@ import pytest
 
 import sim
 from sim import precision as P
-from tests.reference import precision as R
+from oracle import precision as R
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK = "Walker-v0"

@@ -17,7 +17,7 @@ from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import constants as C
 from sim import lattice as L
-from tests.reference import benchmark
+from scripts import benchmark
 
 N_BODIES, N_STEPS = 8, 24
 

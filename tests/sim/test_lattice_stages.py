@@ -15,7 +15,7 @@ from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import dynamics as D
 from sim import lattice as L
-from tests.reference import benchmark
+from scripts import benchmark
 
 CONTACTS = ("self", "terrain_points", "terrain_vertices")
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sim
-from tests.reference import cases as C
+from oracle import cases as C
 
 WALKER = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]])
 SMALL = np.array([[0, 4, 0], [1, 3, 2]])

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import sim
-from tests.reference import cases as C
+from oracle import cases as C
 
 WORLDS = C.PAPER_TASKS
 N_SAMPLED = 10
