@@ -112,7 +112,8 @@ def _at_checkpoint(patch, g: int, d: int, action) -> None:
     from jaxvox.codesign import runfolder as rf
     from jaxvox.codesign import trainer as tr
 
-    write, train, to_arrays, gen = rf.write_bytes, tr.Trainer.train, tr.StepwisePPO.to_arrays, {}
+    write, train, to_arrays = rf.write_bytes, tr.Trainer.train, tr.StepwisePPO.to_arrays
+    gen: dict = {}
 
     def write_bytes(path, data):
         write(path, data)
