@@ -51,7 +51,7 @@ def test_train_together_gives_each_run_its_own_bits():
                  for m in ("lamarck", "baseline"))
     assert bucket(3, 14, 8) == 4
     t_lam = Trainer(lam, devices=sim.shard.start_runtime(1))
-    t_base = Trainer(base, devices=sim.shard.start_runtime(1), pieces=t_lam.pieces)
+    t_base = Trainer(base, devices=sim.shard.start_runtime(1), stepwise=t_lam.stepwise)
     parents, kids, fresh = _robots()
     together = copy.deepcopy((kids, fresh))
     curves = train_together([t_lam, t_base], [(together[0], parents, np.random.default_rng(5), 1),
