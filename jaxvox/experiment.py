@@ -489,22 +489,6 @@ def main(argv=None) -> int:
         stop_lost(e, cluster)
 
 
-def _by_process_0(cluster, write, what: str) -> None:
-    """`write()` by process 0 alone (all of it when there is no cluster); the others wait for
-    it and learn whether it succeeded (its error is process 0's to tell)."""
-    if cluster is None:
-        write()
-        return
-    refused = None
-    if jax.process_index() == 0:
-        try:
-            write()
-        except (RunFolderError, ConfigError, ShardError) as e:
-            refused = e
-    if not bool(sim.shard.broadcast(refused is None)):
-        raise refused or RunFolderError(f"process 0 could not {what} (its log says why)")
-
-
 def _main(ns, argv, cluster) -> int:
     shard = parse_shard(ns.shard)
     if ns.resume is not None:
@@ -576,7 +560,8 @@ def _grid(ns, argv, cluster, shard: Shard, exp: Path, m: dict, p: Protocol, arms
             m = create_or_join(exp, m)
             if shard.named:
                 _same_mode(m, ns.lockstep)
-        _by_process_0(cluster, start, f"start the experiment in {exp}")
+        loop.by_process_0(start, f"start the experiment in {exp}",
+                          (RunFolderError, ConfigError, ShardError))
         if not writer:
             m = read_manifest(exp)
     elif ns.lockstep is not None and not shard.named and writer:

@@ -224,19 +224,28 @@ def open_run(cfg: EvolveConfig, out: Path, resume: bool = False,
     whether it succeeded (a broadcast: none of them goes on to train alone, none reads the
     folder before process 0 has written it) and then read it as a resume, keeping the run in
     memory only (`write=False`). In one process: `Run(cfg, out, resume, log)`."""
-    if jax.process_count() == 1:
-        return Run(cfg, out, resume=resume, log=log)
-    refused, run = None, None
-    if jax.process_index() == 0:
-        try:
-            run = Run(cfg, out, resume=resume, log=log)
-        except (RunFolderError, ConfigError) as e:
-            refused = e
-    if not bool(sim.shard.broadcast(refused is None)):
-        raise refused or RunFolderError(f"process 0 refused the run folder {out} (its log "
-                                        f"says why)")
+    run = by_process_0(lambda: Run(cfg, out, resume=resume, log=log),
+                       f"open the run folder {out}")
     return run if run is not None else Run(cfg, out, resume=True, log=lambda msg: None,
                                            write=False)
+
+
+def by_process_0(write: Callable, what: str, errors=(RunFolderError, ConfigError)):
+    """`write()`'s result, computed by process 0 alone when this process is one of several
+    (`jax.distributed`; None on the others, which wait for it and learn whether it succeeded,
+    process 0's error in `errors` being its to tell), by this process otherwise. Starts no
+    JAX backend without a cluster."""
+    if not jax.distributed.is_initialized():
+        return write()
+    refused, result = None, None
+    if jax.process_index() == 0:
+        try:
+            result = write()
+        except errors as e:
+            refused = e
+    if not bool(sim.shard.broadcast(refused is None)):
+        raise refused or RunFolderError(f"process 0 could not {what} (its log says why)")
+    return result
 
 
 def train_generations(runs: dict, trainers: dict, bar: Progress,
