@@ -38,17 +38,26 @@ def write_result(obj, name: str, out=None) -> Path:
 
 #: what `lattice_without` can switch off in the lattice engine's substep: each contact kind
 #: (robot self, robot point in a terrain cell, terrain vertex in a robot cell) and each
-#: projection (edge lengths, RIGID), each by swapping its function in `sim.lattice`
-LATTICE_STAGES = ("self", "terrain_points", "terrain_vertices", "edges", "rigid")
+#: projection (edge lengths, RIGID), each by swapping its function in the stage module whose
+#: code looks it up at call time: stage -> (that module, the function's name there)
+#: (tests/sim/test_lattice_stages.py checks that the module's code does look the name up)
+LATTICE_SEAMS = {"self": ("sim.lattice_contacts", "_self_contacts"),
+                 "terrain_points": ("sim.lattice_terrain", "_point_kind"),
+                 "terrain_vertices": ("sim.lattice_terrain", "_vertex_kind"),
+                 "edges": ("sim.lattice_dynamics", "_project_edges"),
+                 "rigid": ("sim.lattice_dynamics", "_project_rigid")}
+LATTICE_STAGES = tuple(LATTICE_SEAMS)
 
 
 @contextlib.contextmanager
 def lattice_without(off=()):
-    """Within the block, `sim.lattice`'s substep runs without the stages `off` (a subset of
-    LATTICE_STAGES), to measure what each costs (step_profile.py, precision_ab.py): a contact
+    """Within the block, the lattice engine's substep runs without the stages `off` (a subset
+    of LATTICE_STAGES), to measure what each costs (step_profile.py, precision_ab.py): a contact
     kind adds no force, a projection moves nothing. Compile inside the block, ahead of time
     (`jax.jit(f).lower(...).compile()`): JAX's trace caches are cleared on entry and exit, so
     a program traced inside never serves one outside, or the other way round."""
+    import importlib
+
     import jax
 
     from sim import lattice as L
@@ -57,11 +66,12 @@ def lattice_without(off=()):
     if bad:
         raise ValueError(f"unknown lattice stages {sorted(bad)}; known: {LATTICE_STAGES}")
     keep = lambda lat, X, Y, *a, **k: (X, Y)                      # noqa: E731
-    swaps = {"self": ("_self_contacts", lambda lat, F, *a, **k: F),
-             "terrain_points": ("_point_kind", lambda *a, **k: None),
-             "terrain_vertices": ("_vertex_kind", lambda *a, **k: None),
-             "edges": ("_project_edges", keep), "rigid": ("_project_rigid", keep)}
-    saved = {swaps[s][0]: getattr(L, swaps[s][0]) for s in off}
+    stand_in = {"self": lambda lat, F, *a, **k: F,
+                "terrain_points": lambda *a, **k: None, "terrain_vertices": lambda *a, **k: None,
+                "edges": keep, "rigid": keep}
+    swaps = [(importlib.import_module(LATTICE_SEAMS[s][0]), LATTICE_SEAMS[s][1], stand_in[s])
+             for s in off]
+    saved = [(mod, name, getattr(mod, name)) for mod, name, _ in swaps]
 
     def fresh():
         L._core.cache_clear()
@@ -69,10 +79,10 @@ def lattice_without(off=()):
 
     fresh()
     try:
-        for s in off:
-            setattr(L, *swaps[s])
+        for swap in swaps:
+            setattr(*swap)
         yield
     finally:
-        for name, f in saved.items():
-            setattr(L, name, f)
+        for mod, name, f in saved:
+            setattr(mod, name, f)
         fresh()

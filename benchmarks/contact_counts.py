@@ -11,6 +11,14 @@ accelerator shape's first pass). Prints the mean,
 99th percentile and largest count per env, the batch's largest on average, and how often an
 env (and a batch) has more than `K_RECORDS`: how often the accelerator shape's gated passes run.
 Self contact is counted for the robot's group (a world with pieces has window records too).
+
+    python benchmarks/contact_counts.py --run benchmarks/results/codesign/carrier-ga-cpu/Carrier-v0-lamarck-s0
+
+With `--run`, the states are those of PPO-trained robots instead: the `--robots` fittest
+trained robots of the run folder, each replayed in its evaluation episode (as `best.gif`:
+`jaxvox.viz.replay.robot_episode`), counted every third env step; the figures are then per
+state of a trained robot, and "of a batch of B" is 1 - (1 - p)^B for the per-state rate p
+(the robots of a PPO batch taken as independent).
 """
 from __future__ import annotations
 
@@ -25,6 +33,9 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="Walker-v0")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=45)
+    p.add_argument("--run", default=None, help="a run folder: count on its trained robots")
+    p.add_argument("--robots", type=int, default=8, help="with --run: its fittest robots")
+    p.add_argument("--batch-of", type=int, default=64, help="with --run: B of the batch rate")
     a = p.parse_args(argv)
     import jax
     jax.config.update("jax_enable_x64", True)
@@ -32,48 +43,94 @@ def main(argv=None) -> int:
     import numpy as np
 
     import sim
-    from sim import lattice as L
+    from sim import lattice_narrow as LN
+    from sim import lattice_self as LS
+    from sim import lattice_terrain as LT
     from jaxvox.codesign.structure import sample_body
     from jaxvox.envs.tasks import TASKS
 
-    rng = np.random.default_rng(0)
-    B = a.batch
-    models = [sim.build(a.task, sample_body(rng), TASKS[a.task].robot_pos) for _ in range(B)]
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *models)
-    lat = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), batch.lattice)   # batch on the minor axis
-    H, W = lat.sel.shape[1:3]
-    blk = np.asarray(models[0].lattice.block_point)          # the points the engine moves
-
     @jax.jit
-    def counts(state):
-        to_lat = lambda A: jnp.where(lat.slot_mask, jnp.take_along_axis(A.T, lat.point_of_slot, 0), 0.0)
-        X, Y = to_lat(state.pos[:, blk, 0]), to_lat(state.pos[:, blk, 1])
+    def counts(lat, blk, pos):
+        """Records of each kind per env: `lat` (batch on the minor axis), pos (B, N, 2)."""
+        H, W = lat.sel.shape[1:3]
+        to_lat = lambda A: jnp.where(lat.slot_mask, jnp.take_along_axis(A.T, lat.point_of_slot, 0), 0.0)  # noqa: E731
+        X, Y = to_lat(pos[:, blk, 0]), to_lat(pos[:, blk, 1])
         has_main = (lat.point_code >> 8) != 0
-        mask_p, _ = L._terrain_point_candidates(lat, X, Y, has_main)
-        box = L._boxes(L._cell_corners(lat, X, H, W), L._cell_corners(lat, Y, H, W))
+        mask_p, _ = LT._terrain_point_candidates(lat, X, Y, has_main)
+        box = LS._boxes(LS._cell_corners(lat, X, H, W), LS._cell_corners(lat, Y, H, W))
         surf = lat.surface.reshape(H * W, -1)
-        mask_v, _, _ = L._terrain_vertex_candidates(lat, *box, surf, H, W)
-        mask_a = L._self_hits(lat, X, Y, box, surf, has_main)
+        mask_v, _, _ = LT._terrain_vertex_candidates(lat, *box, surf, H, W)
+        mask_a = LS._self_hits(lat, X, Y, box, surf, has_main)
         return mask_p.sum(0), mask_v.sum(0), mask_a.sum((0, 1))
 
-    step = jax.jit(jax.vmap(sim.step))
-    st = jax.vmap(sim.init)(batch)
-    key = jax.random.key(0)
+    minor = lambda batch: jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), batch.lattice)  # noqa: E731
+    stack = lambda ms: jax.tree.map(lambda *x: jnp.stack(x), *ms)  # noqa: E731
     rec = {"robot point in terrain cell": [], "terrain vertex in robot cell": [],
            "robot group self contact (box test)": []}
+    if a.run is not None:
+        return _trained(a, rec, counts, minor, stack, LN.K_RECORDS)
+    rng = np.random.default_rng(0)
+    B = a.batch
+    models = [sim.build(a.task, sample_body(rng), TASKS[a.task].robot_pos, modes=("fast",))
+              for _ in range(B)]
+    batch = stack(models)
+    lat = minor(batch)                                       # batch on the minor axis
+    blk = models[0].lattice.block_point                      # the points the engine moves
+    step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", a.task))
+    st = jax.vmap(sim.init)(batch)
+    key = jax.random.key(0)
     for t in range(a.steps):
         key, k = jax.random.split(key)
         st, _ = step(batch, st, jax.random.uniform(k, (B, batch.action_capacity), minval=0.6,
                                                    maxval=1.6))
         if t % 3 == 0:
-            for v, c in zip(rec.values(), counts(st)):
+            for v, c in zip(rec.values(), counts(lat, blk, st.pos)):
                 v.append(np.asarray(c))
     for name, v in rec.items():
         v = np.stack(v)
         print(f"{a.task} {name}: mean {v.mean():.2f} per env, p99 {np.percentile(v, 99):.0f}, "
               f"max {v.max()}, the batch's largest {v.max(1).mean():.2f} on average; "
-              f"above K_RECORDS = {L.K_RECORDS}: {100 * np.mean(v > L.K_RECORDS):.3f} % of envs, "
-              f"{100 * np.mean(v.max(1) > L.K_RECORDS):.1f} % of states of the batch")
+              f"above K_RECORDS = {LN.K_RECORDS}: {100 * np.mean(v > LN.K_RECORDS):.3f} % of envs, "
+              f"{100 * np.mean(v.max(1) > LN.K_RECORDS):.1f} % of states of the batch")
+    return 0
+
+
+def _trained(a, rec, counts, minor, stack, K):
+    """The counts over the evaluation episodes of a run's fittest trained robots."""
+    from pathlib import Path
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sim
+    from jaxvox.envs.tasks import TASKS
+    from jaxvox.report import load_robots, ranked
+    from jaxvox.viz import replay
+
+    run = Path(a.run)
+    _, _, info = load_robots(run)
+    robots = ranked(info)[:a.robots]
+    per_robot = {n: [] for n in rec}
+    for g, slot in robots:
+        f = info[(g, slot)]["fitness"]
+        pos, ret, task, body = replay.robot_episode(run, g, slot)
+        m = sim.build(task, body, TASKS[task].robot_pos, modes=("fast",))
+        pos = pos[::3]                                        # every third env step
+        lat = minor(stack([m] * len(pos)))                    # one env per recorded state
+        out = counts(lat, m.lattice.block_point, jnp.asarray(pos))
+        for (n, v), c in zip(rec.items(), out):
+            v.append(np.asarray(c))
+            per_robot[n].append(float(np.mean(np.asarray(c) > K)))
+        print(f"gen {g} id {slot}: fitness {f:.3f}, replayed return {ret:.3f}, "
+              f"{len(pos)} states", flush=True)
+    for name, v in rec.items():
+        v = np.concatenate(v)
+        p = float(np.mean(v > K))
+        print(f"{run.name} {name}: mean {v.mean():.2f} per state, p99 {np.percentile(v, 99):.0f}, "
+              f"max {v.max()}; above K_RECORDS = {K}: {100 * p:.3f} % of the states of "
+              f"{len(robots)} trained robots (per robot: "
+              f"{', '.join(f'{100 * q:.1f}' for q in per_robot[name])} %), so in "
+              f"{100 * (1 - (1 - p) ** a.batch_of):.1f} % of a batch of {a.batch_of}'s states")
     return 0
 
 

@@ -4,16 +4,17 @@
     python benchmarks/lattice_ab.py --ref HEAD~1 --task ObstacleTraverser-v1 --batch 256
 
 Builds a batch of sampled bodies, walks it 10 random-action env steps into a realistic contact
-state, then compiles one 30-substep env step of both engines (`sim/lattice.py` of this checkout
-and of `--ref`, loaded from git as a module of its own; both use this checkout's other sim
-modules) and times them interleaved. Prints lower + compile time, the largest position
-difference between the two, and the median time per batched env step. Only ratios mean
-anything on a shared machine.
+state, then compiles one 30-substep env step of both engines (`sim/lattice.py` and its stage
+modules `sim/lattice_*.py`, of this checkout and of `--ref`, loaded from git as modules of their
+own; both use this checkout's other sim modules, `sim/lattice_build.py` included) and times
+them interleaved. Prints lower + compile time, the largest position difference between the
+two, and the median time per batched env step. Only ratios mean anything on a shared machine.
 """
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
+import re
 import subprocess
 import sys
 import tempfile
@@ -24,16 +25,25 @@ from common import ROOT  # noqa: E402  (the repository on sys.path)
 
 
 def load_ref(commit: str):
-    src = subprocess.run(["git", "show", f"{commit}:sim/lattice.py"], cwd=ROOT, check=True,
-                         capture_output=True, text=True).stdout
-    src = src.replace("from . import", "from sim import").replace("from .lattice_build",
-                                                                  "from sim.lattice_build")
-    path = Path(tempfile.mkdtemp()) / "lattice_ref.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("lattice_ref", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The engine at `commit` as modules of their own: its sim/lattice.py and its stage modules
+    (sim/lattice_*.py but lattice_build.py, where the engine is split by stage there), in a
+    package `lattice_ref`; the other sim modules they import (lattice_build too) are this
+    checkout's."""
+    git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, check=True, capture_output=True,
+                                    text=True).stdout
+    stems = [Path(n).stem for n in git("ls-tree", "--name-only", commit, "sim/").split()
+             if re.fullmatch(r"sim/lattice(_\w+)?\.py", n) and n != "sim/lattice_build.py"]
+    pkg = Path(tempfile.mkdtemp()) / "lattice_ref"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    own = lambda m: (m.group(0) if m.group(1) in stems
+                     else f"from sim{'.' + m.group(1) if m.group(1) else ''} import")
+    for stem in stems:
+        src = re.sub(r"^from \.(\w*) import", own, git("show", f"{commit}:sim/{stem}.py"),
+                     flags=re.M)
+        (pkg / f"{stem}.py").write_text(src)
+    sys.path.insert(0, str(pkg.parent))
+    return importlib.import_module("lattice_ref.lattice")
 
 
 def warm_batch(task: str, B: int):

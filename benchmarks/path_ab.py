@@ -7,8 +7,8 @@ or against itself with its contact tests over the whole lattice.
 
 Builds a batch of sampled bodies (seeded), walks it 10 random-action env steps into a contact
 state, then compiles one env step (`sim.step`, vmapped) of the same batch twice: as built (the
-lattice engine, `sim.compiler_options("fast", task)`) and either with `lattice=None` (`--versus
-earlier`: the earlier fast path, XLA's default options) or with `whole` below (`--versus
+lattice engine, `sim.compiler_options("fast", task)`) and either built with
+`fast_engine="earlier"` (`--versus earlier`: the earlier fast path, XLA's default options) or with `whole` below (`--versus
 whole`: contact tests over every slot and voxel, the same options), and times them
 interleaved. Prints compile times, the largest position difference after the step, and the
 median time per batched env step. Only ratios mean anything on a shared machine.
@@ -58,9 +58,12 @@ def main(argv=None) -> int:
     if not sim.on_lattice(task.world):
         raise SystemExit(f"{a.task} is not on the lattice engine")
     rng = np.random.default_rng(0)
-    models = [sim.build(task.world, sample_body(rng), task.robot_pos) for _ in range(min(B, 32))]
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % len(models)] for i in range(B)])
-    earlier = batch.replace(lattice=None)
+    bodies = [sample_body(rng) for _ in range(min(B, 32))]
+    stack = lambda ms: jax.tree.map(lambda *x: jnp.stack(x), *[ms[i % len(ms)] for i in range(B)])  # noqa: E731
+    fast = dict(modes=("fast",))
+    batch = stack([sim.build(task.world, b, task.robot_pos, **fast) for b in bodies])
+    earlier = stack([sim.build(task.world, b, task.robot_pos, fast_engine="earlier", **fast)
+                     for b in bodies])
     step = lambda opts: jax.jit(jax.vmap(sim.step), compiler_options=opts)   # noqa: E731
     warm = step(None)
     st = jax.vmap(sim.init)(batch)

@@ -47,8 +47,7 @@ def main(argv=None):
     one = jax.jit(F.fast_one_steps, compiler_options=fast_opts)(m, acts, states)
     P_ex, one = np.asarray(P_ex), np.asarray(one)
     keep = np.asarray(m.point_mask)
-    mov = np.zeros(keep.shape[0], bool)
-    mov[np.asarray(m.mov_idx)[np.asarray(m.mov_mask)]] = True
+    mov = np.asarray(m.point_free)
     vox = lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b))[keep].max() / 0.1)  # noqa
     d = np.array([vox(one[t], P_ex[t + 1]) for t in range(len(one))])
     print(f"{task} {name}: {int(keep.sum())} points ({int(m.n_robot_points)} robot)")

@@ -76,7 +76,7 @@ def make_step(contacts=True, rigid=True, edges=True):
             CF = CT.contact_forces_fast(model, state.pos, state.vel_true)[0]
         else:
             CF = jnp.zeros_like(state.pos)
-        mi = model.mov_idx
+        mi = model.mesh.mov_idx
         Pm, Vm = state.pos[mi], state.vel[mi]
         _, _, d = D._edge_vectors(model, D._local(model, Pm))
         rest_eq = d + (goals - d) * C.ACT_RATE
@@ -87,7 +87,7 @@ def make_step(contacts=True, rigid=True, edges=True):
             Pm = D._project_rigid(model, Pm)
         pos, vel = state.pos.at[mi].set(Pm), state.vel.at[mi].set(Vm)
         return state.replace(pos=pos, vel=vel, pos_last=pos,
-                             vel_true=(pos - state.pos_last) / model.dt)
+                             vel_true=(pos - state.pos_last) / model.mesh.dt)
 
     def run(model, state, goals):
         return lax.scan(lambda c, _: (sub(model, c, goals), None), state, None,
@@ -139,8 +139,8 @@ def main(argv=None) -> int:
         batch = jax.tree.map(lambda *x: jnp.stack(x), *[models[i % 64] for i in range(B)])
         st = jax.jit(jax.vmap(warm))(batch)
         goals = jax.vmap(D.actuator_goals)(batch, jnp.full((B, batch.action_capacity), 1.3))
-        act = jax.vmap(lambda m, s: D._rigid_terms(m, D._local(m, s.pos[m.mov_idx]),
-                                                  jnp.arange(m.gs_edge.shape[0]))[0])(batch, st)
+        act = jax.vmap(lambda m, s: D._rigid_terms(m, D._local(m, s.pos[m.mesh.mov_idx]),
+                                                  jnp.arange(m.mesh.gs_edge.shape[0]))[0])(batch, st)
         row = {"violated_rigid_edges_per_body": np.asarray(act.sum(-1)).tolist()}
         compiled = {}
         for name, f in steps.items():

@@ -529,10 +529,11 @@ def _main(ns, argv, cluster) -> int:
         # JAX's runtime before its first operation (run_experiment would start it too)
         sim.shard.start_runtime(ns.devices, cluster)
     writer = cluster is None or jax.process_index() == 0
-    if not writer:              # the processes other than 0 keep quiet (errors go to stderr)
-        with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
-            return _grid(ns, argv, cluster, shard, exp, m, p, arms, writer)
-    return _grid(ns, argv, cluster, shard, exp, m, p, arms, writer)
+    with contextlib.ExitStack() as quiet:
+        if not writer:          # the processes other than 0 keep quiet (errors go to stderr)
+            quiet.enter_context(contextlib.redirect_stdout(
+                quiet.enter_context(open(os.devnull, "w"))))
+        return _grid(ns, argv, cluster, shard, exp, m, p, arms, writer)
 
 
 def _grid(ns, argv, cluster, shard: Shard, exp: Path, m: dict, p: Protocol, arms,

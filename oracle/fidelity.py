@@ -103,9 +103,10 @@ def record(evogym, task: str, bodies) -> list[dict]:
 
 
 def model_of(task: str, body, res) -> sim.Model:
-    """The padded simulator model of evogym's episode (the task's world and start cell)."""
+    """The padded simulator model of evogym's episode (the task's world and start cell), for
+    both modes."""
     env = jaxvox.make(task)
-    params = env.params(body, **episode_params(task, res))
+    params = env.params(body, modes=sim.MODES, **episode_params(task, res))
     return env.model(params, env.reset(_KEY, params)[1].task)
 
 
@@ -134,7 +135,7 @@ def _env_step_exact(model, state, action):
 
 
 _exact_env_step = sim.exactmath.no_contraction(
-    _env_step_exact, lambda m, s, a: sim.exactmath.runtime_zero(m.exact_consts))
+    _env_step_exact, lambda m, s, a: sim.exactmath.runtime_zero(m.mesh.exact_consts))
 
 
 def exact_program(model, acts):
@@ -251,8 +252,7 @@ def substep_errors(model, fast, exact) -> dict:
     over them (after the substep); force: max |dF| / max |F| of the contact forces over every
     point (no contact in both: 0; a force where exact mode has none: inf). Also whether the two
     modes agree on the substep's unstable flag in every state."""
-    mov = np.zeros(model.pos0.shape[0], bool)
-    mov[np.asarray(model.mov_idx)[np.asarray(model.mov_mask)]] = True
+    mov = np.asarray(model.point_free)
     fp, fv, fbad, fcf = (np.asarray(x) for x in fast)
     ep, ev, ebad, ecf = (np.asarray(x) for x in exact)
 
@@ -271,8 +271,7 @@ def nudge_start(model, seed):
     """The model with its movable points' initial positions moved by one ulp each (random side,
     seeded): exact mode from there shows evogym's sensitivity to its state's last bits, also
     where the actions cannot reach (a loose object the robot never touches)."""
-    mov = np.zeros(model.pos0.shape[0], bool)
-    mov[np.asarray(model.mov_idx)[np.asarray(model.mov_mask)]] = True
+    mov = np.asarray(model.point_free)
     p = np.asarray(model.pos0)
     moved = nudge(p, seed)
     return model.replace(pos0=jnp.asarray(np.where(mov[:, None], moved, p)))

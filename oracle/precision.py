@@ -112,9 +112,7 @@ def substep_errors(task, bodies, warm, seed, every=1):
     bv = stack([P.to_voxels64(m) for m in m64])
     bq = widened(b32)
     step, f = programs(task)
-    mov = np.zeros(b64.point_mask.shape, bool)          # the movable points, per body
-    for i in range(bodies):
-        mov[i, np.asarray(b64.mov_idx[i])[np.asarray(b64.mov_mask[i])]] = True
+    mov = np.asarray(b64.point_free)                    # the movable points, per body
     st = jax.vmap(sim.init)(b64)
     rng = np.random.default_rng(seed + 1)
     names = ("positions", "velocities", "contact_forces")
@@ -168,8 +166,7 @@ def nudge(acts, seed):
 def _nudge_start(model, seed):
     """The float32 model with its movable points' starts moved by one float32 ulp each."""
     import jax.numpy as jnp
-    mov = np.zeros(model.pos0.shape[0], bool)
-    mov[np.asarray(model.mov_idx)[np.asarray(model.mov_mask)]] = True
+    mov = np.asarray(model.point_free)
     p = np.asarray(model.pos0)
     return model.replace(pos0=jnp.asarray(np.where(mov[:, None], nudge(p, seed), p)))
 

@@ -12,12 +12,12 @@ import numpy as np
 from . import constants as C
 from . import precision as P
 from .bbtree import build_tree, leaf_paths
-from .dynamics import EXACT_COMPILER_OPTIONS
+from .dynamics import EXACT_COMPILER_OPTIONS, MODES
 from .exactmath import CONSTANT_VALUES
 from .mesh import build_mesh
 from .lattice_build import (FREE_CELLS, FREE_OBJECTS, Lattice, body_lattice, mesh_lattice, pieces,
                             terrain_grid, vertex_of_points)
-from .types import FastBlock, Model, Window
+from .types import Earlier, FastBlock, MeshTerms, Model, Window
 from .world import World, check_robot, load_order, load_world, place_robot
 from .x64 import require_x64
 
@@ -140,7 +140,7 @@ def _world_lattice(world, objs, meshes):
 def on_lattice(world, robot_size=C.ROBOT_SIZE) -> bool:
     """Whether fast mode steps bodies of `world` (a name or a `World`) on the lattice engine
     (docs/engine.md). (A body whose custom connections put more than two points at a vertex
-    still takes the earlier path: its `Model.lattice` is None.)"""
+    still takes the earlier path: its `Model.lattice` is None, its `Model.earlier` built.)"""
     if isinstance(world, str):
         world = _world(world)
     key = ("on_lattice", id(world), tuple(robot_size))
@@ -586,22 +586,38 @@ def _capacities(objs, cells, pairs, depth_cap, rc_cap):
                        fast_contacts=int(fast_contacts), path_length=int(path_length))
 
 
-def _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice, robot_size):
-    """The stages' arrays as the Model's device arrays and static fields."""
+def _core(pl, trees, pad, sp, act, robot_size, mesh, earlier, lattice):
+    """The Model: what every engine reads, and the engines' terms built for it."""
     rh, rw = robot_size
     rp_cap, re_cap = robot_capacities(robot_size)
-    (inc_edge, inc_sign), (act_slot, act_count, n_act), (gs_edge, gs_mask, gs_near) = inc, act, gs
-    mov_idx, spring_idx, robot_mesh = sp.mov_idx, sp.spring_idx, pl.meshes[0]
+    act_slot, act_count, n_act = act
+    robot_mesh = pl.meshes[0]
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     return Model(
-        pos0=jnp.asarray(pad.pos0), point_mask=jnp.asarray(pad.point_mask), mov_idx=i32(mov_idx),
-        mov_mask=jnp.asarray(pad.point_mask[mov_idx] & ~pad.fixed[mov_idx]),
+        pos0=jnp.asarray(pad.pos0), point_mask=jnp.asarray(pad.point_mask),
+        point_free=jnp.asarray(pad.point_mask & ~pad.fixed),
+        rest=jnp.asarray(pad.rest[sp.spring_idx]), act_slot=i32(act_slot),
+        act_count=jnp.asarray(act_count),
+        n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
+        n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
+        mesh=mesh, earlier=earlier, lattice=lattice,
+        action_capacity=rh * rw, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
+        robot_size=(rh, rw),
+        objects=tuple((o.name, po, len(m.points))
+                      for o, po, m in zip(pl.objects[1:], pl.point_offset[1:], pl.meshes[1:])))
+
+
+def _mesh(pl, pad, sp, inc, gs, cells, paths, pairs, caps):
+    """The mesh engines' terms (exact mode and the earlier fast path) as device arrays."""
+    (inc_edge, inc_sign), (gs_edge, gs_mask, gs_near) = inc, gs
+    mov_idx, spring_idx = sp.mov_idx, sp.spring_idx
+    i32 = lambda a: jnp.asarray(a, jnp.int32)
+    return MeshTerms(
+        mov_idx=i32(mov_idx), mov_mask=jnp.asarray(pad.point_mask[mov_idx] & ~pad.fixed[mov_idx]),
         pin_pos=jnp.asarray(pad.pos0[np.asarray(sp.pins, np.int64)].reshape(-1, 2)),
         edge_a=i32(pad.edge_a), edge_b=i32(pad.edge_b), on_surface=jnp.asarray(pad.on_surface),
         spring_a=i32(sp.spring_a), spring_b=i32(sp.spring_b),
-        rest=jnp.asarray(pad.rest[spring_idx]), stiff=jnp.asarray(pad.stiff[spring_idx]),
-        spring_mask=jnp.asarray(pad.edge_mask[spring_idx]),
-        act_slot=i32(act_slot), act_count=jnp.asarray(act_count),
+        stiff=jnp.asarray(pad.stiff[spring_idx]), spring_mask=jnp.asarray(pad.edge_mask[spring_idx]),
         inc_edge=i32(inc_edge), inc_sign=jnp.asarray(inc_sign),
         gs_edge=i32(gs_edge), gs_mask=jnp.asarray(gs_mask), gs_near=i32(gs_near),
         cell_pts=i32(cells.pts), cell_edges=i32(cells.edges), cell_mask=jnp.asarray(cells.mask),
@@ -612,18 +628,18 @@ def _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice,
         pair_x=i32(pairs.pair_x), pair_y=i32(pairs.pair_y), pair_rank=i32(pairs.pair_rank),
         pair_mask=jnp.asarray(pairs.pair_mask), robot_self=jnp.asarray(pairs.robot_self),
         windows=tuple(pairs.windows),
-        fast_blocks=_fast_blocks(pairs.pair_x, pairs.pair_y, pairs.pair_mask, cells.pts, cells.obj),
-        n_robot_points=i32(len(robot_mesh.points)), n_robot_edges=i32(len(robot_mesh.edge_a)),
-        n_actuators=i32(n_act), n_robot_surface=i32(len(trees[0].surface)),
         six=jnp.full((len(mov_idx), 2), 6.0), dt=jnp.full((pl.n_points, 2), C.DT),
         k_friction=jnp.asarray(C.K_FRICTION), mu_d=jnp.asarray(C.MU_D),
         k_ground=jnp.asarray(C.K_GROUND), exact_consts=jnp.asarray(CONSTANT_VALUES),
-        lattice=lattice,
-        action_capacity=rh * rw, robot_point_capacity=rp_cap, robot_edge_capacity=re_cap,
-        robot_size=(rh, rw),
-        objects=tuple((o.name, po, len(m.points))
-                      for o, po, m in zip(pl.objects[1:], pl.point_offset[1:], pl.meshes[1:])),
-        tree_depth=int(max(paths.depth_cap)), **caps._asdict())
+        active_capacity=caps.active_capacity, contact_capacity=caps.contact_capacity,
+        path_length=caps.path_length, tree_depth=int(max(paths.depth_cap)))
+
+
+def _earlier(cells, pairs, caps):
+    """The earlier fast path's terms."""
+    return Earlier(blocks=_fast_blocks(pairs.pair_x, pairs.pair_y, pairs.pair_mask, cells.pts,
+                                       cells.obj),
+                   rows=caps.fast_rows, per_row=caps.fast_per_row, contacts=caps.fast_contacts)
 
 
 def check_precision(precision: str, mode: str = "fast", world=None) -> None:
@@ -638,25 +654,38 @@ def check_precision(precision: str, mode: str = "fast", world=None) -> None:
                                f"it (sim.on_lattice); use precision='float64'")
 
 
+FAST_ENGINES = ("lattice", "earlier")
+
+
 def build(world, body, robot_pos, connections=None, robot_size=C.ROBOT_SIZE,
-          precision: str = "float64") -> Model:
+          precision: str = "float64", modes=None, fast_engine: str | None = None) -> Model:
     """Padded Model of `body` (row 0 = top, codes 0..4) at grid cell `robot_pos` in `world`.
 
     `world` is a shipped world name (e.g. "Walker-v0") or a `World`. Two bodies of one world
-    always give Models of identical shapes, dtypes and static fields. `precision`: "float64"
-    (evogym's, in metres; needs JAX's x64 mode) or "float32" (fast mode only, in voxels, with
-    or without x64: `sim.precision`).
+    built alike always give Models of identical shapes, dtypes and static fields. `precision`:
+    "float64" (evogym's, in metres; needs JAX's x64 mode) or "float32" (fast mode only, in
+    voxels, with or without x64: `sim.precision`). `modes`: the modes (`MODES`) the model will
+    be stepped in; it carries only their engines' terms (None: both in float64, fast in
+    float32). `fast_engine`: fast mode's engine, "lattice" or "earlier" (None: the lattice
+    wherever it applies, `on_lattice`), e.g. to compare the two on one world.
     """
     P.check(precision)
+    modes = (MODES if precision == "float64" else ("fast",)) if modes is None else tuple(modes)
+    if not modes or any(m not in MODES for m in modes):
+        raise ValueError(f"modes must be a non-empty subset of {MODES}, got {modes!r}")
+    if fast_engine not in (None,) + FAST_ENGINES:
+        raise ValueError(f"fast_engine must be one of {FAST_ENGINES} or None, got {fast_engine!r}")
+    for m in modes:
+        check_precision(precision, m)
     if precision == "float32":
         with jax.enable_x64(True):
-            m64 = _build(world, body, robot_pos, connections, robot_size)
+            m64 = _build(world, body, robot_pos, connections, robot_size, modes, fast_engine)
         return P.to_float32(m64)
     require_x64()
-    return _build(world, body, robot_pos, connections, robot_size)
+    return _build(world, body, robot_pos, connections, robot_size, modes, fast_engine)
 
 
-def _build(world, body, robot_pos, connections, robot_size) -> Model:
+def _build(world, body, robot_pos, connections, robot_size, modes, fast_engine) -> Model:
     pl = place(world, body, robot_pos, connections, robot_size)
     rp_cap, re_cap = robot_capacities(robot_size)
     rc_cap = robot_size[0] * robot_size[1]
@@ -664,12 +693,22 @@ def _build(world, body, robot_pos, connections, robot_size) -> Model:
              for k, (o, m) in enumerate(zip(pl.objects, pl.meshes))]
     pad = _padded(pl)
     sp = _springs(pad, rp_cap, re_cap)
-    inc = _incidence(sp, pad.edge_mask)
     act = _actuators(pl.meshes[0], sp)
-    gs = _rigid_sequence(pl, sp, rc_cap)
-    cells = _cells(pl, trees, rc_cap, robot_size[1])
-    paths = _paths(trees, cells, rc_cap)
-    pairs = _pairs(pl, pad, cells, robot_size)
-    caps = _capacities(pl.objects, cells, pairs, paths.depth_cap, rc_cap)
-    lattice = _lattice(pl, sp, robot_size, rp_cap)
-    return _model(pl, trees, pad, sp, inc, act, gs, cells, paths, pairs, caps, lattice, robot_size)
+    lattice = None
+    if "fast" in modes and fast_engine != "earlier":
+        lattice = _lattice(pl, sp, robot_size, rp_cap)
+        if lattice is None and fast_engine == "lattice":
+            raise ValueError("the lattice engine does not apply to this world or body "
+                             "(sim.on_lattice); use fast_engine='earlier' or None")
+    earlier_too = "fast" in modes and lattice is None
+    mesh = earlier = None
+    if "exact" in modes or earlier_too:
+        inc = _incidence(sp, pad.edge_mask)
+        gs = _rigid_sequence(pl, sp, rc_cap)
+        cells = _cells(pl, trees, rc_cap, robot_size[1])
+        paths = _paths(trees, cells, rc_cap)
+        pairs = _pairs(pl, pad, cells, robot_size)
+        caps = _capacities(pl.objects, cells, pairs, paths.depth_cap, rc_cap)
+        mesh = _mesh(pl, pad, sp, inc, gs, cells, paths, pairs, caps)
+        earlier = _earlier(cells, pairs, caps) if earlier_too else None
+    return _core(pl, trees, pad, sp, act, robot_size, mesh, earlier, lattice)

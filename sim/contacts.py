@@ -1,7 +1,7 @@
 """Contact forces between surface cells (docs/physics.md §4), evaluated at the start of every substep.
 
 Broad phase: fixed candidate cell pairs (static lists plus an x-window over x-sorted terrain
-cells), box overlap, compaction to `model.active_capacity` pairs. Narrow phase per pair, per
+cells), box overlap, compaction to `model.mesh.active_capacity` pairs. Narrow phase per pair, per
 direction (main, ref) and per main corner: point-in-quad, the nearest crossed surface edge of
 ref, the penalty, damping and friction forces. Fast mode sums the contributions with a scatter
 add; exact mode sums them per point in the C++ bounding-box-tree traversal order.
@@ -24,7 +24,7 @@ _MAIN_EDGES = np.array([[0, 3], [0, 1], [2, 1], [2, 3]], dtype=np.int32)
 
 def cell_boxes(model: Model, pos: jax.Array) -> jax.Array:
     """(C, 4) min x, min y, max x, max y of every surface cell."""
-    P = pos[model.cell_pts]                                  # (C, 4, 2)
+    P = pos[model.mesh.cell_pts]                                  # (C, 4, 2)
     return jnp.concatenate([P.min(axis=1), P.max(axis=1)], axis=-1)
 
 
@@ -35,11 +35,11 @@ def overlap(A, B):
 
 def candidate_pairs(model: Model, boxes: jax.Array):
     """All candidate cell pairs this substep: (x, y, rank, valid), and a window-overflow flag."""
-    xs, ys, ranks, valid = [model.pair_x], [model.pair_y], [model.pair_rank], [model.pair_mask]
+    xs, ys, ranks, valid = [model.mesh.pair_x], [model.mesh.pair_y], [model.mesh.pair_rank], [model.mesh.pair_mask]
     overflow = jnp.bool_(False)
-    for w in model.windows:
+    for w in model.mesh.windows:
         d = jnp.arange(w.driver_lo, w.driver_hi, dtype=jnp.int32)
-        dm = model.cell_mask[d]
+        dm = model.mesh.cell_mask[d]
         lo = jnp.min(jnp.where(dm, boxes[d, 0], jnp.inf)) - C.CELL - w.margin
         hi = jnp.max(jnp.where(dm, boxes[d, 2], -jnp.inf)) + w.margin
         F = w.field_cells.shape[0]
@@ -53,7 +53,7 @@ def candidate_pairs(model: Model, boxes: jax.Array):
         xs.append(X)
         ys.append(Y)
         ranks.append(jnp.full(X.shape, w.rank, jnp.int32))
-        valid.append(model.cell_mask[X] & model.cell_mask[Y])
+        valid.append(model.mesh.cell_mask[X] & model.mesh.cell_mask[Y])
     return (jnp.concatenate(xs), jnp.concatenate(ys), jnp.concatenate(ranks),
             jnp.concatenate(valid), overflow)
 
@@ -118,8 +118,8 @@ def inside_slots(model: Model, pos, x, y, ok):
     pair = jnp.broadcast_to(jnp.arange(K, dtype=jnp.int32)[:, None, None], (K, 2, 4))
     main = jnp.where(d == 0, x[pair], y[pair])
     ref = jnp.where(d == 0, y[pair], x[pair])
-    p = model.cell_pts[main, corner]
-    rpts = model.cell_pts[ref]                               # (K, 2, 4, 4)
+    p = model.mesh.cell_pts[main, corner]
+    rpts = model.mesh.cell_pts[ref]                               # (K, 2, 4, 4)
     shared = jnp.any(rpts == p[..., None], axis=-1)
     inside = ok[pair] & ~shared & _inside(pos, p, rpts)
     f = lambda v: v.reshape(-1)
@@ -133,13 +133,13 @@ def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bo
     in C++ order: p += tp1 then tp2; a += ta1 then ta2; b += tb1 then tb2.
     """
     P = pos
-    p = model.cell_pts[main, corner]
-    me = model.cell_edges[main][jnp.arange(main.shape[0])[:, None], jnp.asarray(_MAIN_EDGES)[corner]]  # (S, 2)
-    re = model.cell_edges[ref]                                # (S, 4) top right bottom left
-    ea, eb = model.edge_a, model.edge_b
+    p = model.mesh.cell_pts[main, corner]
+    me = model.mesh.cell_edges[main][jnp.arange(main.shape[0])[:, None], jnp.asarray(_MAIN_EDGES)[corner]]  # (S, 2)
+    re = model.mesh.cell_edges[ref]                                # (S, 4) top right bottom left
+    ea, eb = model.mesh.edge_a, model.mesh.edge_b
     hit = _intersect(P, ea[me][:, :, None], eb[me][:, :, None],
                      ea[re][:, None, :], eb[re][:, None, :])  # (S, 2, 4)
-    cand = model.on_surface[re] & jnp.any(hit, axis=1)        # (S, 4)
+    cand = model.mesh.on_surface[re] & jnp.any(hit, axis=1)        # (S, 4)
     dist = _point_edge_distance(P, p[:, None], ea[re], eb[re])
     best = jnp.argmin(jnp.where(cand, dist, jnp.inf), axis=-1)     # first minimum wins
     active = ok & jnp.any(cand, axis=-1)
@@ -169,12 +169,12 @@ def _contact_terms(model: Model, Pa, Pb, md, vp, va, vb, active, exact: bool):
     tx, ty = -uy, ux
     proj = tx * vp[:, 0] + ty * vp[:, 1]
     fmag = jnp.sqrt(fnx * fnx + fny * fny)
-    kf, mu = model.k_friction, model.mu_d
+    kf, mu = model.mesh.k_friction, model.mesh.mu_d
     flip = proj < 0
     proj = jnp.where(flip, proj * -1, proj)
     tx, ty = jnp.where(flip, tx * -1, tx), jnp.where(flip, ty * -1, ty)
     arg = proj / jnp.where(active, mu * fmag, 1.0)
-    th = glibc_tanh(arg, model.exact_consts) if exact else jnp.tanh(arg)
+    th = glibc_tanh(arg, model.mesh.exact_consts) if exact else jnp.tanh(arg)
     ffx = kf * tx * (-1) * mu * fmag * th
     ffy = kf * ty * (-1) * mu * fmag * th
     vec = lambda u, v: jnp.stack([u, v], axis=-1)
@@ -188,10 +188,10 @@ def _contact_terms(model: Model, Pa, Pb, md, vp, va, vb, active, exact: bool):
 
 def node_areas(model: Model, boxes: jax.Array) -> jax.Array:
     """(M,) area of every tree node's box, built bottom-up from the cell boxes."""
-    leaf = model.node_child[:, 0] < 0
-    nb = jnp.where(leaf[:, None], boxes[jnp.maximum(model.node_cell, 0)], 0.0)
-    for _ in range(model.tree_depth):
-        ca, cb = nb[jnp.maximum(model.node_child[:, 0], 0)], nb[jnp.maximum(model.node_child[:, 1], 0)]
+    leaf = model.mesh.node_child[:, 0] < 0
+    nb = jnp.where(leaf[:, None], boxes[jnp.maximum(model.mesh.node_cell, 0)], 0.0)
+    for _ in range(model.mesh.tree_depth):
+        ca, cb = nb[jnp.maximum(model.mesh.node_child[:, 0], 0)], nb[jnp.maximum(model.mesh.node_child[:, 1], 0)]
         union = jnp.concatenate([jnp.minimum(ca[:, :2], cb[:, :2]),
                                  jnp.maximum(ca[:, 2:], cb[:, 2:])], axis=-1)
         nb = jnp.where(leaf[:, None], nb, union)
@@ -202,10 +202,10 @@ def traversal_keys(model: Model, area: jax.Array, x, y) -> jax.Array:
     """Position of the leaf pair (x, y) in evogym's depth-first traversal, as left-aligned
     child-choice bits (a lexicographic key): at a node pair, a leaf is never split, otherwise
     the node with the smaller area is kept and the other one split (docs/physics.md §4.2)."""
-    px, py = model.cell_path[x], model.cell_path[y]
-    bx, by = model.cell_bits[x], model.cell_bits[y]
-    lx, ly = model.cell_depth[x], model.cell_depth[y]
-    D = model.cell_bits.shape[1]
+    px, py = model.mesh.cell_path[x], model.mesh.cell_path[y]
+    bx, by = model.mesh.cell_bits[x], model.mesh.cell_bits[y]
+    lx, ly = model.mesh.cell_depth[x], model.mesh.cell_depth[y]
+    D = model.mesh.cell_bits.shape[1]
     rows = jnp.arange(x.shape[0])
 
     def body(_, carry):
@@ -221,8 +221,8 @@ def traversal_keys(model: Model, area: jax.Array, x, y) -> jax.Array:
         return ix, iy, key
 
     zero = jnp.zeros(x.shape, jnp.int32)
-    _, _, key = lax.fori_loop(0, model.path_length, body, (zero, zero, jnp.zeros(x.shape, jnp.int64)))
-    return key << (model.path_length - (lx + ly)).astype(jnp.int64)
+    _, _, key = lax.fori_loop(0, model.mesh.path_length, body, (zero, zero, jnp.zeros(x.shape, jnp.int64)))
+    return key << (model.mesh.path_length - (lx + ly)).astype(jnp.int64)
 
 
 def contact_forces(model: Model, pos, vel_true):
@@ -230,14 +230,14 @@ def contact_forces(model: Model, pos, vel_true):
     boxes = cell_boxes(model, pos)
     x, y, rank, valid, overflow = candidate_pairs(model, boxes)
     hit = valid & overlap(boxes[x], boxes[y])
-    q = model.pair_x.shape[0]
-    self_count = jnp.sum(hit[:q] & model.robot_self)
-    K = model.active_capacity
+    q = model.mesh.pair_x.shape[0]
+    self_count = jnp.sum(hit[:q] & model.mesh.robot_self)
+    K = model.mesh.active_capacity
     n_hit = jnp.sum(hit)
     (idx,) = jnp.nonzero(hit, size=K, fill_value=0)
     x, y, rank = x[idx], y[idx], rank[idx]
     inside, main, ref, corner, pair, d = inside_slots(model, pos, x, y, jnp.arange(K) < n_hit)
-    Kc = model.contact_capacity
+    Kc = model.mesh.contact_capacity
     n_in = jnp.sum(inside)
     overflow |= (n_hit > K) | (n_in > Kc)
     (sl,) = jnp.nonzero(inside, size=Kc, fill_value=0)
@@ -266,10 +266,10 @@ def contact_forces(model: Model, pos, vel_true):
 # lists (nonzero/cumsum over thousands of slots per substep is what XLA's CPU backend does
 # worst under vmap). A main corner inside the ref quad is inside the ref cell's box, so:
 # 1. every candidate (main corner, ref) is tested point-in-box, as dense (rows, D) blocks: the
-#    static pairs regrouped per main cell (`model.fast_blocks`), and per x-window the driver
+#    static pairs regrouped per main cell (`model.earlier.blocks`), and per x-window the driver
 #    cells against the window cells and back;
-# 2. the first `model.fast_rows` corner rows with any hit are kept (top_k on a short vector),
-#    and in each the first `model.fast_per_row` ref cells;
+# 2. the first `model.earlier.rows` corner rows with any hit are kept (top_k on a short vector),
+#    and in each the first `model.earlier.per_row` ref cells;
 # 3. those slots get the exact point-in-quad test and evogym's resolve_point; the forces are
 #    scatter-added, weighted by how often evogym resolves that (main, corner, ref).
 # Measured (2 shared CPU cores): a structure-of-arrays rewrite of resolve_point was slower,
@@ -287,7 +287,7 @@ def _first(mask, k):
 def _window_cells(model: Model, w, box):
     """The x-window of field cells for driver cells [driver_lo, driver_hi), the driver cells'
     mask, and overflow (as `candidate_pairs`); box is (4, C)."""
-    dm = model.cell_mask[w.driver_lo:w.driver_hi]
+    dm = model.mesh.cell_mask[w.driver_lo:w.driver_hi]
     lo = jnp.min(jnp.where(dm, box[0, w.driver_lo:w.driver_hi], jnp.inf)) - C.CELL - w.margin
     hi = jnp.max(jnp.where(dm, box[2, w.driver_lo:w.driver_hi], -jnp.inf)) + w.margin
     F = w.field_cells.shape[0]
@@ -313,16 +313,16 @@ def fast_slots(model: Model, X, Y, box):
         return hit.reshape(n * 4, hit.shape[-1])
 
     rows = []                                   # (main, corner, ref, weight, hit) per block
-    for b in model.fast_blocks:
+    for b in model.earlier.blocks:
         R, D = b.ref.shape
         hit = block(b.main, b.ref, b.weight > 0)
         rows.append((jnp.repeat(b.main, 4), jnp.tile(jnp.arange(4, dtype=jnp.int32), R),
                      jnp.repeat(b.ref, 4, axis=0), b.weight.reshape(R * 4, D), hit))
     overflow = jnp.bool_(False)
-    for w in model.windows:
+    for w in model.mesh.windows:
         win, dm, over = _window_cells(model, w, box)
         overflow |= over
-        wm = model.cell_mask[win]
+        wm = model.mesh.cell_mask[win]
         d = jnp.arange(w.driver_lo, w.driver_hi, dtype=jnp.int32)
         for main, ref, mm, rm in ((d, win, dm, wm), (win, d, wm, dm)):
             n, m = main.shape[0], ref.shape[0]
@@ -346,11 +346,11 @@ def fast_slots(model: Model, X, Y, box):
     # each corner row's hits as the bits of one word
     bits = jnp.concatenate([_pack(r[4]) for r in rows])
     row_hit = bits != 0
-    K1 = min(model.fast_rows, main.shape[0])
+    K1 = min(model.earlier.rows, main.shape[0])
     sel, sel_ok = _first(row_hit, K1)
     overflow |= jnp.sum(row_hit) > K1
     word = jnp.where(sel_ok, bits[sel], jnp.uint64(0))
-    Rk = min(model.fast_per_row, Dm)
+    Rk = min(model.earlier.per_row, Dm)
     overflow |= jnp.any(lax.population_count(word) > Rk)
     cols, oks = [], []
     for _ in range(Rk):
@@ -376,15 +376,15 @@ def _pack(hit):
 
 def contact_forces_fast(model: Model, pos, vel_true):
     """Fast mode's contact forces (N, 2), robot self-overlap count and overflow flag."""
-    cp = model.cell_pts.T                                      # (4, C)
+    cp = model.mesh.cell_pts.T                                      # (4, C)
     X, Y = pos[:, 0][cp], pos[:, 1][cp]
     box = jnp.stack([X.min(axis=0), Y.min(axis=0), X.max(axis=0), Y.max(axis=0)])  # (4, C)
     main, corner, ref, weight, ok, overflow = fast_slots(model, X, Y, box)
-    p = model.cell_pts[main, corner]
-    inside = ok & _inside(pos, p, model.cell_pts[ref])
+    p = model.mesh.cell_pts[main, corner]
+    inside = ok & _inside(pos, p, model.mesh.cell_pts[ref])
     # few candidate slots hold a corner inside its ref quad (Walker-v0: <= 9 of 328 seen):
-    # resolve only the first `fast_contacts` of them (overflow flagged beyond)
-    K2 = min(model.fast_contacts, inside.shape[0])
+    # resolve only the first `earlier.contacts` of them (overflow flagged beyond)
+    K2 = min(model.earlier.contacts, inside.shape[0])
     if K2 < inside.shape[0]:
         overflow |= jnp.sum(inside) > K2
         keep, inside = _first(inside, K2)
@@ -402,9 +402,9 @@ def contact_forces_fast(model: Model, pos, vel_true):
          wt(tb1[:, k] + tb2[:, k])])) for k in (0, 1)], axis=-1)
     nr = model.robot_size[0] * model.robot_size[1]
     nr = nr * (nr - 1)
-    px, py = model.pair_x[:nr], model.pair_y[:nr]
+    px, py = model.mesh.pair_x[:nr], model.mesh.pair_y[:nr]
     bx, by = box[:, px], box[:, py]
     hit = (bx[0] <= by[2]) & (bx[2] >= by[0]) & (bx[1] <= by[3]) & (bx[3] >= by[1])
-    self_count = jnp.sum(hit & model.robot_self[:nr])
+    self_count = jnp.sum(hit & model.mesh.robot_self[:nr])
     return CF, self_count, overflow
 

@@ -48,20 +48,20 @@ def actuator_goals(model: Model, action: jax.Array) -> jax.Array:
 
 def _edge_vectors(model: Model, L):
     """Spring vectors a - b and lengths from local positions L = [movable; pinned ends]."""
-    qx = L[model.spring_a, 0] - L[model.spring_b, 0]
-    qy = L[model.spring_a, 1] - L[model.spring_b, 1]
+    qx = L[model.mesh.spring_a, 0] - L[model.mesh.spring_b, 0]
+    qy = L[model.mesh.spring_a, 1] - L[model.mesh.spring_b, 1]
     return qx, qy, jnp.sqrt(qx * qx + qy * qy)
 
 
 def _local(model: Model, Pm):
-    return jnp.concatenate([Pm, model.pin_pos], axis=0)
+    return jnp.concatenate([Pm, model.mesh.pin_pos], axis=0)
 
 
 def _ordered_point_sum(model: Model, start, fx, fy):
     """start[p] + sum_j sign_j * f[inc_j] in the C++ per-point order (a-sides, then b-sides)."""
     acc = start
-    for j in range(model.inc_edge.shape[1]):
-        e, s = model.inc_edge[:, j], model.inc_sign[:, j]
+    for j in range(model.mesh.inc_edge.shape[1]):
+        e, s = model.mesh.inc_edge[:, j], model.mesh.inc_sign[:, j]
         upd = jnp.stack([acc[:, 0] + s * fx[e], acc[:, 1] + s * fy[e]], axis=-1)
         acc = jnp.where((s != 0)[:, None], upd, acc)
     return acc
@@ -70,8 +70,8 @@ def _ordered_point_sum(model: Model, start, fx, fy):
 def _scatter_point_sum(model: Model, start, fx, fy):
     """start[p] + sum over springs (+f at the b end, -f at the a end), any order (fast mode):
     one scatter-add per coordinate instead of `_ordered_point_sum`'s chain of selects."""
-    n = start.shape[0] + model.pin_pos.shape[0]
-    ends = jnp.concatenate([model.spring_a, model.spring_b])
+    n = start.shape[0] + model.mesh.pin_pos.shape[0]
+    ends = jnp.concatenate([model.mesh.spring_a, model.mesh.spring_b])
     out = [jnp.zeros(n).at[ends].add(jnp.concatenate([-f, f]))[:start.shape[0]] for f in (fx, fy)]
     return start + jnp.stack(out, axis=-1)
 
@@ -83,23 +83,23 @@ def _point_sum(exact: bool):
 
 def _ground_tanh(model: Model, arg, below):
     # no task's terrain reaches y < 0: skip the exact tanh unless a point is below the plane
-    return lax.cond(jnp.any(below), lambda v: glibc_tanh(v, model.exact_consts),
+    return lax.cond(jnp.any(below), lambda v: glibc_tanh(v, model.mesh.exact_consts),
                     jnp.zeros_like, arg)
 
 
 def _slope(model: Model, P, V, rest_eq, CF, exact):
     qx, qy, d = _edge_vectors(model, _local(model, P))
-    safe = jnp.where(model.spring_mask, d, 1.0)
-    s = ((d - rest_eq) * model.stiff) / safe
+    safe = jnp.where(model.mesh.spring_mask, d, 1.0)
+    s = ((d - rest_eq) * model.mesh.stiff) / safe
     force = _point_sum(exact)(model, jnp.zeros_like(P), qx * s, qy * s)
     force = force + V * (-C.DRAG)
     fy = force[:, 1] + (-C.GRAVITY)
     fx = force[:, 0]
     fx, fy = fx + CF[:, 0], fy + CF[:, 1]
     below = P[:, 1] < 0
-    Ng = jnp.where(below, P[:, 1], 0.0) * -model.k_ground
+    Ng = jnp.where(below, P[:, 1], 0.0) * -model.mesh.k_ground
     fy = fy + Ng
-    arg = (V[:, 0] * Ng) * model.mu_d
+    arg = (V[:, 0] * Ng) * model.mesh.mu_d
     ft = _ground_tanh(model, arg, below) if exact else jnp.tanh(arg)
     fx = fx + (-10 * C.MU_D) * (Ng * jnp.where(below, ft, 0.0))
     return jnp.stack([fx, fy], axis=-1)
@@ -112,9 +112,9 @@ def _rk4(model: Model, pos, vel, rest_eq, CF, exact):
     k2p, k2v = (vel + k1v * 0.5) * h, f(pos + k1p * 0.5, vel + k1v * 0.5) * h
     k3p, k3v = (vel + k2v * 0.5) * h, f(pos + k2p * 0.5, vel + k2v * 0.5) * h
     k4p, k4v = (vel + k3v) * h, f(pos + k3p, vel + k3v) * h
-    Tp = (((k1p + 2 * k2p) + 2 * k3p) + k4p) / model.six
-    Tv = (((k1v + 2 * k2v) + 2 * k3v) + k4v) / model.six
-    m = model.mov_mask[:, None]
+    Tp = (((k1p + 2 * k2p) + 2 * k3p) + k4p) / model.mesh.six
+    Tv = (((k1v + 2 * k2v) + 2 * k3v) + k4v) / model.mesh.six
+    m = model.mesh.mov_mask[:, None]
     return jnp.where(m, pos + Tp, pos), jnp.where(m, vel + Tv, vel)
 
 
@@ -122,26 +122,26 @@ def _project_edges(model: Model, pos, exact: bool):
     """Jacobi pass: every edge outside +-25 % of L0 pulls its free ends back (docs/physics.md §3.4)."""
     qx, qy, d = _edge_vectors(model, _local(model, pos))
     L0 = model.rest
-    safe = jnp.where(model.spring_mask, d, 1.0)
+    safe = jnp.where(model.mesh.spring_mask, d, 1.0)
     r = d / L0
     over = (d - L0 * C.EDGE_HI) / (safe * 2)
     under = (d - L0 * C.EDGE_LO) / (safe * 2)
-    is_over, is_under = model.spring_mask & (r > C.EDGE_HI), model.spring_mask & (r < C.EDGE_LO)
+    is_over, is_under = model.mesh.spring_mask & (r > C.EDGE_HI), model.mesh.spring_mask & (r < C.EDGE_LO)
     cx = (jnp.where(is_over, qx * over, 0.0) + jnp.where(is_under, qx * under, 0.0)) * C.EDGE_GAIN
     cy = (jnp.where(is_over, qy * over, 0.0) + jnp.where(is_under, qy * under, 0.0)) * C.EDGE_GAIN
     new = _point_sum(exact)(model, pos, cx, cy)
-    return jnp.where(model.mov_mask[:, None], new, pos)
+    return jnp.where(model.mesh.mov_mask[:, None], new, pos)
 
 
 def _rigid_terms(model: Model, pos, e):
     """Violation test and correction of Gauss-Seidel entries `e` (any shape) at `pos`."""
-    spring = model.gs_edge[e]
-    a, b = model.spring_a[spring], model.spring_b[spring]
+    spring = model.mesh.gs_edge[e]
+    a, b = model.mesh.spring_a[spring], model.mesh.spring_b[spring]
     qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
     d = jnp.sqrt(qx * qx + qy * qy)
     L = model.rest[spring]
     r = d / L
-    mask = model.gs_mask[e]
+    mask = model.mesh.gs_mask[e]
     safe = jnp.where(mask, d, 1.0)
     over = (d - L * C.RIGID_HI) / (safe * 2)
     under = (d - L * C.RIGID_LO) / (safe * 2)
@@ -157,7 +157,7 @@ def _project_rigid(model: Model, pos):
     flags are computed once; a correction moves two points, so afterwards only the entries
     sharing a point with it (`gs_near`) are tested again: each flag is always the one the
     sequential pass would see, at a fraction of re-testing every edge."""
-    G = model.gs_edge.shape[0]
+    G = model.mesh.gs_edge.shape[0]
     idx = jnp.arange(G)
 
     def cond(carry):
@@ -170,25 +170,47 @@ def _project_rigid(model: Model, pos):
         _, a, b, cx, cy = _rigid_terms(model, pos, j)
         c = jnp.stack([cx, cy])
         pos = jnp.where(any_, pos.at[a].add(-c).at[b].add(c), pos)
-        near = model.gs_near[j]
+        near = model.mesh.gs_near[j]
         act = act.at[near].set(_rigid_terms(model, pos, near)[0])
         return jnp.where(any_, j + 1, G), pos, act
 
     L = _local(model, pos)
     act = _rigid_terms(model, L, idx)[0]
     L = lax.while_loop(cond, body, (jnp.zeros((), idx.dtype), L, act))[1]
-    return jnp.where(model.mov_mask[:, None], L[: pos.shape[0]], pos)
+    return jnp.where(model.mesh.mov_mask[:, None], L[: pos.shape[0]], pos)
+
+
+def engine(model: Model, mode: str) -> str:
+    """The engine that steps `model` in `mode` (`MODES`): "exact" (exact mode, on the model's
+    `mesh`), "lattice" (fast mode where the model has its lattice) or "earlier" (fast mode on
+    the earlier path: `mesh` and `earlier`). ValueError naming the missing terms when the model
+    was built without them (`sim.build(..., modes=)`)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    name = "exact" if mode == "exact" else "lattice" if model.lattice is not None else "earlier"
+    needs = {"exact": ("mesh",), "earlier": ("mesh", "earlier"), "lattice": ("lattice",)}[name]
+    missing = [n for n in needs if getattr(model, n) is None]
+    if missing:
+        raise ValueError(f"this model was built without the terms of {mode} mode "
+                         f"({', '.join(missing)} missing): build it with "
+                         f"sim.build(..., modes=(..., {mode!r}))")
+    return name
 
 
 def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     """One substep of dt = 1e-4 s. Returns the new state and evogym's instability flag."""
-    if not exact and model.lattice is not None:
+    if engine(model, "exact" if exact else "fast") == "lattice":
         return _lattice_substeps(model, state, goals, 1)
+    return _mesh_substep(model, state, goals, exact)
+
+
+def _mesh_substep(model: Model, state: State, goals: jax.Array, exact: bool):
+    """One substep of the mesh engines: exact mode's contacts or the earlier fast path's."""
     if exact:
         CF, self_count, overflow = contact_forces(model, state.pos, state.vel_true)
     else:
         CF, self_count, overflow = contact_forces_fast(model, state.pos, state.vel_true)
-    mi = model.mov_idx
+    mi = model.mesh.mov_idx
     Pm, Vm = state.pos[mi], state.vel[mi]
     _, _, d = _edge_vectors(model, _local(model, Pm))
     rest_eq = d + (goals - d) * C.ACT_RATE
@@ -196,7 +218,7 @@ def substep(model: Model, state: State, goals: jax.Array, exact: bool):
     Pm = _project_edges(model, Pm, exact)
     Pm = _project_rigid(model, Pm)
     pos, vel = state.pos.at[mi].set(Pm), state.vel.at[mi].set(Vm)
-    vel_true = (pos - state.pos_last) / model.dt
+    vel_true = (pos - state.pos_last) / model.mesh.dt
     unstable = _unstable(model, state.pos, self_count)      # boxes of the substep's start
     new = state.replace(pos=pos, vel=vel, pos_last=pos, vel_true=vel_true,
                         overflow=state.overflow | overflow)
@@ -211,18 +233,21 @@ def step(model: Model, state: State, action: jax.Array, mode: str = "fast"):
     remaining substeps are skipped and the visible snapshot (`snap_pos`, `snap_vel`, `time`)
     keeps the previous step, as evogym does.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     f32 = model.pos0.dtype == jnp.float32
     if f32 and mode == "exact":
         raise ValueError("exact mode computes in float64: build the model with "
                          "precision='float64' (a float32 model runs in fast mode only)")
-    if mode == "exact":
-        return no_contraction(_step_exact, lambda m, s, a: runtime_zero(m.exact_consts))(
+    name = engine(model, mode)
+    if name == "exact":
+        return no_contraction(_step_exact, lambda m, s, a: runtime_zero(m.mesh.exact_consts))(
             model, state, action)
     if f32:
         action = jnp.asarray(action, jnp.float32)      # no float64 in a float32 program
-    return _step(model, state, action, False)
+    goals = actuator_goals(model, action)
+    if name == "lattice":
+        state, unstable = _lattice_substeps(model, state, goals, C.SUBSTEPS)
+        return _snapshot(state, unstable), unstable
+    return _mesh_step(model, state, goals, False)
 
 
 def _lattice_substeps(model: Model, state: State, goals, n: int):
@@ -234,19 +259,15 @@ def _lattice_substeps(model: Model, state: State, goals, n: int):
 
 
 def _step_exact(model, state, action):
-    return _step(model, state, action, True)
+    return _mesh_step(model, state, actuator_goals(model, action), True)
 
 
-def _step(model: Model, state: State, action: jax.Array, exact: bool):
-    goals = actuator_goals(model, action)
-    if not exact and model.lattice is not None:
-        state, unstable = _lattice_substeps(model, state, goals, C.SUBSTEPS)
-        return _snapshot(state, unstable), unstable
-
+def _mesh_step(model: Model, state: State, goals, exact: bool):
+    """30 substeps of a mesh engine, the rest skipped after an unstable one."""
     def one(carry, _):
         st, bad = carry
         new, now_bad = lax.cond(bad, lambda s: (s, jnp.bool_(False)),
-                                lambda s: substep(model, s, goals, exact), st)
+                                lambda s: _mesh_substep(model, s, goals, exact), st)
         return (new, bad | now_bad), None
 
     (state, unstable), _ = lax.scan(one, (state, false_like(state.pos)), None,
@@ -264,11 +285,10 @@ def _snapshot(state: State, unstable):
 
 def contact_forces_at(model: Model, state: State, mode: str = "fast") -> jax.Array:
     """(N, 2) contact forces the next substep would apply from `state` (evogym point order)."""
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if mode == "exact":
+    name = engine(model, mode)
+    if name == "exact":
         return no_contraction(lambda m, s: contact_forces(m, s.pos, s.vel_true)[0],
-                              lambda m, s: runtime_zero(m.exact_consts))(model, state)
-    if model.lattice is not None:
+                              lambda m, s: runtime_zero(m.mesh.exact_consts))(model, state)
+    if name == "lattice":
         return lattice.contact_forces(model, state)
     return contact_forces_fast(model, state.pos, state.vel_true)[0]

@@ -116,7 +116,7 @@ def _expm1(x, K):
 
 def glibc_tanh(x: jax.Array, consts: jax.Array) -> jax.Array:
     """tanh(x) bit-identical to glibc's on x86-64 (exact mode only). `consts` is the runtime
-    vector `CONSTANT_VALUES` (e.g. `Model.exact_consts`)."""
+    vector `CONSTANT_VALUES` (e.g. `Model.mesh.exact_consts`)."""
     K = {n: consts[i] for i, n in enumerate(CONSTANT_NAMES)}
     ix = _hi(x) & jnp.uint32(0x7FFFFFFF)
     ax = jnp.abs(x)
@@ -237,7 +237,7 @@ def _eval(jaxpr, consts, args, zero):
 def no_contraction(fn, zero_of):
     """`fn` with every floating-point product made opaque to FMA contraction (see above).
 
-    `zero_of(*args)` gives the runtime zero (e.g. `runtime_zero(model.exact_consts)`)."""
+    `zero_of(*args)` gives the runtime zero (e.g. `runtime_zero(model.mesh.exact_consts)`)."""
     def wrapped(*args):
         closed, shape = jax.make_jaxpr(fn, return_shape=True)(*args)
         leaves = jax.tree.leaves(args)

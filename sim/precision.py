@@ -89,7 +89,7 @@ def _static32(st: Static | None, lengths=(), dtype=np.float32) -> Static | None:
 
 
 #: the Model's and Lattice's leaves that are lengths (metres in float64, voxels in float32)
-MODEL_LENGTHS = ("pos0", "pin_pos", "rest")
+MODEL_LENGTHS = ("pos0", "rest")
 LATTICE_LENGTHS = ("rest", "gs_rest")
 
 
@@ -112,7 +112,8 @@ def _to_voxels(model64, dtype):
         raise PrecisionError("float32 runs on fast mode's lattice engine only, and this "
                              "world's objects are off the lattice (sim.on_lattice); use "
                              "precision='float64'")
-    h = jax.tree.map(_host, model64)
+    # the mesh engines' terms are float64 exact mode's and the earlier path's: not carried
+    h = jax.tree.map(_host, model64.replace(mesh=None, earlier=None))
     lat = h.lattice
     nar = lambda a, length=False: _narrow(a, length, dtype)
     lat32 = lat.replace(**{f: nar(getattr(lat, f), f in LATTICE_LENGTHS)
@@ -120,15 +121,11 @@ def _to_voxels(model64, dtype):
                            if lat.__dataclass_fields__[f].metadata.get("pytree_node", True)},
                         terrain=_static32(lat.terrain, ("xs", "ys"), dtype),
                         window=_static32(lat.window, (), dtype), scale=VOXELS_PER_METRE)
-    windows = tuple(w.replace(field_cells=nar(w.field_cells),
-                              field_minx=nar(w.field_minx, True)) for w in h.windows)
-    blocks = tuple(b.replace(main=nar(b.main), ref=nar(b.ref), weight=nar(b.weight))
-                   for b in h.fast_blocks)
-    skip = {"lattice", "windows", "fast_blocks"}
+    skip = {"lattice", "mesh", "earlier"}
     fields = {f: nar(getattr(h, f), f in MODEL_LENGTHS)
               for f, spec in h.__dataclass_fields__.items()
               if f not in skip and spec.metadata.get("pytree_node", True)}
-    return h.replace(lattice=lat32, windows=windows, fast_blocks=blocks, **fields)
+    return h.replace(lattice=lat32, **fields)
 
 
 def state_to_float32(state64, dtype=np.float32):

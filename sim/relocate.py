@@ -39,9 +39,9 @@ class Relocation:
 
 def _object_rows(model: Model, obj, start: int, count: int):
     """One object's rows (positions, tree nodes, cell paths) as `build` lays them out."""
-    cell_pts = np.asarray(model.cell_pts)
-    mask = np.asarray(model.cell_mask)
-    node_cell = np.asarray(model.node_cell)
+    cell_pts = np.asarray(model.mesh.cell_pts)
+    mask = np.asarray(model.mesh.cell_mask)
+    node_cell = np.asarray(model.mesh.node_cell)
     mesh = build_mesh(obj.structure, obj.connections, obj.pos, start, start)
     if len(mesh.points) != count:
         raise ValueError(f"object {obj.name!r} has {len(mesh.points)} points, model {count}")
@@ -63,7 +63,7 @@ def _object_rows(model: Model, obj, start: int, count: int):
             child[nd] = (a + node_off, b + node_off)
         else:
             ncell[nd] = slot[tree.leaf_cell[nd]]
-    D = model.tree_depth
+    D = model.mesh.tree_depth
     cells = sorted(slot.values())
     path = np.zeros((len(cells), D + 1), np.int64)
     bits = np.zeros((len(cells), D), np.int64)
@@ -95,7 +95,7 @@ def relocation(model: Model, worlds, names) -> Relocation:
             raise ValueError("variants lay the moved objects out differently")
     stack = lambda k: np.stack([v[k] for v in variants])
     moved = set(idx[2].tolist())
-    wins = tuple(i for i, w in enumerate(model.windows)
+    wins = tuple(i for i, w in enumerate(model.mesh.windows)
                  if set(np.asarray(w.field_cells).tolist()) <= moved)
     i32 = lambda a: jnp.asarray(a, jnp.int32)
     return Relocation(point_idx=i32(idx[0]), pos=jnp.asarray(stack(1)), node_idx=i32(idx[1]),
@@ -107,16 +107,16 @@ def relocation(model: Model, worlds, names) -> Relocation:
 def relocate(model: Model, table: Relocation, v) -> Model:
     """`model` with the moved objects of `table` in variant `v` (a traced int is fine)."""
     pos0 = model.pos0.at[table.point_idx].set(table.pos[v])
-    windows = list(model.windows)
+    mesh = model.mesh
+    windows = list(mesh.windows)
     for i in table.windows:
         w = windows[i]
-        minx = jnp.min(pos0[model.cell_pts[w.field_cells], 0], axis=1)
+        minx = jnp.min(pos0[mesh.cell_pts[w.field_cells], 0], axis=1)
         windows[i] = w.replace(field_minx=minx)
-    return model.replace(
-        pos0=pos0,
-        node_child=model.node_child.at[table.node_idx].set(table.node_child[v]),
-        node_cell=model.node_cell.at[table.node_idx].set(table.node_cell[v]),
-        cell_path=model.cell_path.at[table.cell_idx].set(table.cell_path[v]),
-        cell_bits=model.cell_bits.at[table.cell_idx].set(table.cell_bits[v]),
-        cell_depth=model.cell_depth.at[table.cell_idx].set(table.cell_depth[v]),
-        windows=tuple(windows))
+    return model.replace(pos0=pos0, mesh=mesh.replace(
+        node_child=mesh.node_child.at[table.node_idx].set(table.node_child[v]),
+        node_cell=mesh.node_cell.at[table.node_idx].set(table.node_cell[v]),
+        cell_path=mesh.cell_path.at[table.cell_idx].set(table.cell_path[v]),
+        cell_bits=mesh.cell_bits.at[table.cell_idx].set(table.cell_bits[v]),
+        cell_depth=mesh.cell_depth.at[table.cell_idx].set(table.cell_depth[v]),
+        windows=tuple(windows)))

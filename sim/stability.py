@@ -48,11 +48,11 @@ def nan_pairs(nan_a: jax.Array, nan_b: jax.Array, counted: jax.Array) -> jax.Arr
 def unstable(model: Model, pos: jax.Array, self_count: jax.Array) -> jax.Array:
     """() bool: evogym's instability flag of a substep whose boxes come from `pos` (N, 2)
     (the positions at the start of the substep), given `self_count`, the ordered robot cell
-    pairs that count for the test (`model.robot_self`) whose finite boxes overlap."""
+    pairs that count for the test (`model.mesh.robot_self`) whose finite boxes overlap."""
     h, w = model.robot_size
     cells = h * w                                  # the robot's cell slots come first
     pairs = cells * (cells - 1)                    # and so do its ordered cell pairs
-    nan_box = jnp.any(jnp.isnan(pos[model.cell_pts[:cells]]), axis=(1, 2))
-    x, y = model.pair_x[:pairs], model.pair_y[:pairs]
-    extra = nan_pairs(nan_box[x], nan_box[y], model.robot_self[:pairs])
+    nan_box = jnp.any(jnp.isnan(pos[model.mesh.cell_pts[:cells]]), axis=(1, 2))
+    x, y = model.mesh.pair_x[:pairs], model.mesh.pair_y[:pairs]
+    extra = nan_pairs(nan_box[x], nan_box[y], model.mesh.robot_self[:pairs])
     return self_count + extra > model.n_robot_surface

@@ -74,7 +74,7 @@ def rollout(world, body, robot_pos, actions, mode: str = "fast", connections=Non
     """Simulate `body` at `robot_pos` in `world` under `actions` (T, n_actuators)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    model = build(world, body, robot_pos, connections)
+    model = build(world, body, robot_pos, connections, modes=(mode,))
     acts = pad_actions(model, actions)
     run = _program(mode, model.lattice is not None, False)
     return _unpad(model, *jax.device_get(run(model, jnp.asarray(acts))))
@@ -89,7 +89,7 @@ def rollout_many(world, bodies, robot_pos, actions, mode: str = "fast") -> list[
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if len(bodies) != len(actions):
         raise ValueError(f"got {len(bodies)} bodies but {len(actions)} action sequences")
-    models = [build(world, b, robot_pos) for b in bodies]
+    models = [build(world, b, robot_pos, modes=(mode,)) for b in bodies]
     acts = [pad_actions(m, a) for m, a in zip(models, actions)]
     if len({a.shape[0] for a in acts}) > 1:
         raise ValueError("every body needs the same number of steps")

@@ -36,10 +36,11 @@ class FastBlock:
 
 
 @struct.dataclass
-class Model:
-    # points (contacts and the visible state use all N)
-    pos0: jax.Array            # (N, 2) float64 initial positions, metres
-    point_mask: jax.Array      # (N,) bool   real point
+class MeshTerms:
+    """What the mesh engines read (exact mode, and the earlier fast path on worlds off the
+    lattice): springs in evogym's order with local ends, surface cells, bounding-box trees,
+    candidate pairs, and the runtime constants that keep XLA from refolding their formulas."""
+    # points carrying RK4 state
     mov_idx: jax.Array         # (Nm,) int32 points carrying RK4 state: robot block, free terrain
     mov_mask: jax.Array        # (Nm,) bool  real and not pinned
     pin_pos: jax.Array         # (Np, 2) float64 pinned spring ends (local indices Nm + j)
@@ -50,11 +51,8 @@ class Model:
     # springs that touch a movable point, in evogym edge order; ends in local indices
     spring_a: jax.Array        # (S,) int32
     spring_b: jax.Array        # (S,) int32
-    rest: jax.Array            # (S,) float64 L0
     stiff: jax.Array           # (S,) float64 k
     spring_mask: jax.Array     # (S,) bool
-    act_slot: jax.Array        # (S, 2) int32 action indices owning the spring, -1 = none
-    act_count: jax.Array       # (S,) float64 number of owning actuators (0 = passive)
     inc_edge: jax.Array        # (Nm, 8) int32 incident springs: a-sides ascending, then b-sides
     inc_sign: jax.Array        # (Nm, 8) float64 -1 (a-side), +1 (b-side), 0 (padding)
     gs_edge: jax.Array         # (G,) int32 springs of RIGID side edges in Gauss-Seidel order
@@ -78,12 +76,6 @@ class Model:
     pair_mask: jax.Array       # (Q,) bool
     robot_self: jax.Array      # (Q,) bool robot pair that counts for the instability test
     windows: tuple             # of Window
-    fast_blocks: tuple         # of FastBlock (fast mode's form of the static pairs)
-    # per-body counts
-    n_robot_points: jax.Array  # () int32
-    n_robot_edges: jax.Array   # () int32
-    n_actuators: jax.Array     # () int32
-    n_robot_surface: jax.Array  # () int32
     # runtime divisors: XLA turns division by a literal into a reciprocal multiply (docs/physics.md §6)
     six: jax.Array             # (Nm, 2) float64 of 6.0
     dt: jax.Array              # (N, 2) float64 of 1e-4
@@ -92,21 +84,50 @@ class Model:
     mu_d: jax.Array            # () float64 0.2
     k_ground: jax.Array        # () float64 1.4e7
     exact_consts: jax.Array    # (15,) float64 constants of exact mode's tanh (exactmath)
-    lattice: object            # fast mode's lattice form of the body (sim.lattice_build.Lattice),
-    #                            None where the world has free objects (old fast path)
+    # static
+    active_capacity: int = struct.field(pytree_node=False)      # overlapping cell pairs kept
+    contact_capacity: int = struct.field(pytree_node=False)     # contacts summed in exact order
+    path_length: int = struct.field(pytree_node=False)          # longest pair path (bits)
+    tree_depth: int = struct.field(pytree_node=False)           # D
+
+
+@struct.dataclass
+class Earlier:
+    """The earlier fast path's terms (fast mode on worlds off the lattice; it reads
+    `MeshTerms` too)."""
+    blocks: tuple              # of FastBlock (fast mode's form of the static pairs)
+    rows: int = struct.field(pytree_node=False)          # corner rows kept
+    per_row: int = struct.field(pytree_node=False)       # ref cells per row
+    contacts: int = struct.field(pytree_node=False)      # inside slots resolved
+
+
+@struct.dataclass
+class Model:
+    """One body in its world. The core is what every engine and the tasks read; each engine's
+    own terms are a sub-struct, None where the model was built without that engine
+    (`sim.build(..., modes=, fast_engine=)`; `sim.dynamics.engine` says which one steps it)."""
+    pos0: jax.Array            # (N, 2) float64 initial positions, metres
+    point_mask: jax.Array      # (N,) bool   real point
+    point_free: jax.Array      # (N,) bool   real and not pinned (the points that move)
+    # actuators: targets in the springs' order (mesh engines: evogym's; the lattice maps them)
+    rest: jax.Array            # (S,) float64 L0
+    act_slot: jax.Array        # (S, 2) int32 action indices owning the spring, -1 = none
+    act_count: jax.Array       # (S,) float64 number of owning actuators (0 = passive)
+    # per-body counts
+    n_robot_points: jax.Array  # () int32
+    n_robot_edges: jax.Array   # () int32
+    n_actuators: jax.Array     # () int32
+    n_robot_surface: jax.Array  # () int32
+    # the engines' own terms
+    mesh: MeshTerms | None     # exact mode's (and the earlier fast path's)
+    earlier: Earlier | None    # the earlier fast path's (worlds off the lattice)
+    lattice: object            # the lattice engine's (sim.lattice_build.Lattice): fast mode
     # static
     action_capacity: int = struct.field(pytree_node=False)
     robot_point_capacity: int = struct.field(pytree_node=False)
     robot_edge_capacity: int = struct.field(pytree_node=False)
     robot_size: tuple = struct.field(pytree_node=False)         # (h, w) capacity
     objects: tuple = struct.field(pytree_node=False)            # ((name, start, count), ...) non-robot
-    active_capacity: int = struct.field(pytree_node=False)      # overlapping cell pairs kept
-    contact_capacity: int = struct.field(pytree_node=False)     # contacts summed in exact order
-    fast_rows: int = struct.field(pytree_node=False)            # fast mode: corner rows kept
-    fast_per_row: int = struct.field(pytree_node=False)         # fast mode: ref cells per row
-    fast_contacts: int = struct.field(pytree_node=False)        # fast mode: inside slots resolved
-    path_length: int = struct.field(pytree_node=False)          # longest pair path (bits)
-    tree_depth: int = struct.field(pytree_node=False)           # D
 
 
 @struct.dataclass

@@ -10,7 +10,6 @@ tables, built on the host once per generation (their layout: docs/codesign.md §
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -88,8 +88,11 @@ class Env:
         return sim.compiler_options(self.mode, self.task.world)
 
     # --- per body ---------------------------------------------------------------------------
-    def params(self, body, connections=None, goals=None, **episode) -> EnvParams:
+    def params(self, body, connections=None, goals=None, modes=None, **episode) -> EnvParams:
         """Padded params of `body` ((h, w) ints, row 0 = top, h, w <= 5).
+
+        `modes`: the modes its model can be stepped in (`sim.build`; None: the env's own),
+        e.g. `sim.MODES` to replay an exact env's task layer on fast mode's physics.
 
         `goals` (BidirectionalWalker-v0 only): goal x's (grid cells) that every reset then uses
         instead of drawing new ones, e.g. the list evogym drew, to replay an evogym episode.
@@ -97,7 +100,7 @@ class Env:
         (Catcher-v0: `offset=(dx, dy)`, evogym's package and peg offset).
         """
         model = sim.build(self.task.world, body, self.task.robot_pos, connections, C.ROBOT_SIZE,
-                          precision=self.precision)
+                          precision=self.precision, modes=modes or (self.mode,))
         R = model.robot_point_capacity
         assert R == self.robot_point_capacity and model.action_capacity == self.action_size
         n = int(model.n_robot_points)

@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-import sim
 from sim.batching import batched_like, false_like
 
 from jaxvox.envs.env import Env, EnvParams, make, stack_params

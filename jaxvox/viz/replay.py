@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
@@ -47,16 +48,32 @@ def best_robot(run: Path) -> tuple[int, int]:
     return where
 
 
+#: bodies in the replay's batch: training evaluates its robots in batches, and XLA compiles a
+#: batch of one (or no batch) into a program whose last bits differ from a batch of two or
+#: more; in a chaotic task (Carrier-v0's package) that changes the return. Any batch of two or
+#: more gives training's bits, so the robot is replayed beside a copy of itself.
+REPLAY_BATCH = 2
+
+
 @functools.lru_cache(maxsize=8)
 def _episode_program(cfg: EvolveConfig):
-    """The PPO setup of a run's training and its jitted recorded evaluation episode."""
+    """The PPO setup of a run's training and its jitted recorded evaluation episode, over a
+    batch of `REPLAY_BATCH` copies of one robot (the first one's result returned)."""
     su = ppo.setup(cfg.ppo_config())
-    return su, jax.jit(functools.partial(ppo.evaluate_episode, su),
-                       compiler_options=su.compiler_options)
+    batched = jax.vmap(functools.partial(ppo.evaluate_episode, su))
+
+    def first(params, stats, ep, layout, key):
+        copies = lambda x: jnp.stack([x] * REPLAY_BATCH)  # noqa: E731
+        out = batched(*jax.tree.map(copies, (params, stats, ep, layout, key)))
+        return jax.tree.map(lambda y: y[0], out)
+
+    return su, jax.jit(first, compiler_options=su.compiler_options)
 
 
 def robot_episode(run: Path, gen: int, slot: int):
-    """(positions (T, n_points, 2) metres, episode return, task, body) of a saved robot."""
+    """(positions (T, n_points, 2) metres, episode return, task, body) of a saved robot, run
+    by the program training evaluates with (`REPLAY_BATCH`): where the task's reset draws
+    nothing at random, the episode that gave the robot its fitness, the return equal to it."""
     run = Path(run)
     cfg = EvolveConfig.from_json(rf.read_json(run / rf.CONFIG), run / rf.CONFIG)
     info = rf.load_robot_info(run, gen, slot)

@@ -124,7 +124,8 @@ def recorded(evogym):
 
 
 def _params(env, case, res):
-    return env.params(case["body"], goals=res["goals"], **episode_params(case["task"], res))
+    return env.params(case["body"], goals=res["goals"], modes=sim.MODES,
+                      **episode_params(case["task"], res))
 
 
 _REPLAY = {}

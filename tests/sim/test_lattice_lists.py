@@ -1,7 +1,7 @@
-"""Fast mode's lists (sim/lattice.py, docs/engine.md): the (A) pairs, the instability test's
-box pairs, the (B) slots and the (C) voxels within the margin at the start of a block of
-substeps (`NEAR_EVERY`) stand in for the dense tests there. Within the block they must give
-the dense tests' forces and count, to the bit."""
+"""Fast mode's lists (sim/lattice_contacts.py `_self_near`, docs/engine.md): the (A) pairs,
+the instability test's box pairs, the (B) slots and the (C) voxels within the margin at the
+start of a block of substeps (`NEAR_EVERY`) stand in for the dense tests there. Within the
+block they must give the dense tests' forces and count, to the bit."""
 from __future__ import annotations
 
 import jax
@@ -13,6 +13,7 @@ import sim
 from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import lattice as L
+from sim import lattice_contacts as LC
 
 N_BODIES, N_STEPS = 8, 36
 
@@ -24,9 +25,9 @@ def _listed_and_dense(model, state):
     whether the terrain lists held every candidate."""
     lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
-    near = (X, Y) + L._self_near(lat, X, Y, H, W)
-    listed = L._contacts(lat, X, Y, VX, VY, H, W, near)
-    dense = L._contacts(lat, X, Y, VX, VY, H, W, None)
+    near = (X, Y) + LC._self_near(lat, X, Y, H, W)
+    listed = LC._contacts(lat, X, Y, VX, VY, H, W, near)
+    dense = LC._contacts(lat, X, Y, VX, VY, H, W, None)
     pairs, boxes, points, cells = near[3]
     n_listed = jnp.stack([jnp.sum(pairs.ok) + jnp.sum(boxes.ok), jnp.sum(points.ok),
                           jnp.sum(cells.ok)])

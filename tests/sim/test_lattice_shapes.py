@@ -17,6 +17,10 @@ from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import constants as C
 from sim import lattice as L
+from sim import lattice_contacts as LC
+from sim import lattice_narrow as LN
+from sim import lattice_self as LS
+from sim import lattice_terrain as LT
 from scripts import benchmark
 
 N_BODIES, N_STEPS = 8, 24
@@ -38,18 +42,18 @@ def _forces(model, state, accel, listed):
     the lists made at this state or the dense tests."""
     lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
-    near = (X, Y) + L._self_near(lat, X, Y, H, W) if listed else None
-    fx, fy, count, _ = L._contacts(lat, X, Y, VX, VY, H, W, near, accel)
+    near = (X, Y) + LC._self_near(lat, X, Y, H, W) if listed else None
+    fx, fy, count, _ = LC._contacts(lat, X, Y, VX, VY, H, W, near, accel)
     # the candidates of the dense tests, the records the passes resolve: (A) of the robot's
     # group (and of the pieces'), (B) and (C)
     has_main = (lat.point_code >> 8) != 0
-    box = L._boxes(L._cell_corners(lat, X, H, W), L._cell_corners(lat, Y, H, W))
+    box = LS._boxes(LS._cell_corners(lat, X, H, W), LS._cell_corners(lat, Y, H, W))
     surf = lat.surface.reshape(H * W, 1)
-    n = [jnp.sum(L._self_hits(lat, X, Y, box, surf, has_main)),
-         jnp.sum(L._terrain_point_candidates(lat, X, Y, has_main)[0]),
-         jnp.sum(L._terrain_vertex_candidates(lat, *box, surf, H, W)[0])]
+    n = [jnp.sum(LS._self_hits(lat, X, Y, box, surf, has_main)),
+         jnp.sum(LT._terrain_point_candidates(lat, X, Y, has_main)[0]),
+         jnp.sum(LT._terrain_vertex_candidates(lat, *box, surf, H, W)[0])]
     if lat.window is not None:
-        n.append(jnp.sum(L._self_hits(lat, X, Y, box, surf, has_main, pieces=True)))
+        n.append(jnp.sum(LS._self_hits(lat, X, Y, box, surf, has_main, pieces=True)))
     return fx, fy, count, functools.reduce(jnp.maximum, n)
 
 
@@ -61,9 +65,9 @@ def test_accelerator_shape_finds_the_same_contacts(task, least, monkeypatch):
     = 2 here, so that every kind of gated pass beyond the first resolves records too (record 1
     in a doubling pass, records 2.. in the widest passes; checked: some env had `least` records
     of a kind in some state: 2 on Walker-v0, 3 on the others, so they reach the widest)."""
-    monkeypatch.setattr(L, "K_RECORDS", 1)
-    monkeypatch.setattr(L, "K_MORE", 1)
-    monkeypatch.setattr(L, "K_WIDEST", 2)
+    monkeypatch.setattr(LN, "K_RECORDS", 1)
+    monkeypatch.setattr(LN, "K_MORE", 1)
+    monkeypatch.setattr(LN, "K_WIDEST", 2)
     batch = _batch(task)
     state = jax.vmap(sim.init)(batch)
     step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", task))

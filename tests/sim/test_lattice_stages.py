@@ -1,9 +1,14 @@
 """The stage switch of the profiling benchmarks (`benchmarks/common.py`, `lattice_without`):
-sim.lattice has no switch of its own, the benchmark swaps a stage's function from outside.
-The switch must do what it says (no contact force with the contact kinds off, a different
-step), and leave nothing behind: the same program compiled after the block gives the bits of
-one compiled before it."""
+the lattice engine has no switch of its own, the benchmark swaps a stage's function from
+outside, in the stage module whose code looks it up at call time (`LATTICE_SEAMS`). The switch
+must do what it says (no contact force with the contact kinds off, a different step), and
+leave nothing behind: the same program compiled after the block gives the bits of one compiled
+before it."""
 from __future__ import annotations
+
+import importlib
+import inspect
+import types
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +20,7 @@ from jaxvox.codesign.structure import sample_body
 from jaxvox.envs.tasks import TASKS
 from sim import dynamics as D
 from sim import lattice as L
+from sim import lattice_contacts as LC
 from scripts import benchmark
 
 CONTACTS = ("self", "terrain_points", "terrain_vertices")
@@ -31,7 +37,7 @@ def test_stages_are_switched_off_from_outside_and_back():
     def forces():
         lat, (X, Y, VX, VY) = L.one_env(model, state)
         H, W = lat.sel.shape[1:3]
-        return jax.jit(lambda: L._contacts(lat, X, Y, VX, VY, H, W)[:2])()
+        return jax.jit(lambda: LC._contacts(lat, X, Y, VX, VY, H, W)[:2])()
 
     # the first state (of the first 40 steps) where the ground pushes back
     state = sim.init(model)
@@ -63,3 +69,24 @@ def test_stages_are_switched_off_from_outside_and_back():
     with pytest.raises(ValueError, match="unknown lattice stages"):
         with common.lattice_without(("springs",)):
             pass
+
+
+def _code_objects(code):
+    yield code
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            yield from _code_objects(c)
+
+
+def test_each_stage_is_swapped_where_its_function_is_looked_up():
+    """A swap in a module whose code does not read the name at call time would switch nothing
+    off: some function of the seam's module reads it (as a global, nested functions too)."""
+    common = benchmark("common")
+    assert common.LATTICE_STAGES == tuple(common.LATTICE_SEAMS)
+    for stage, (module, name) in common.LATTICE_SEAMS.items():
+        mod = importlib.import_module(module)
+        assert inspect.isfunction(getattr(mod, name)), stage
+        readers = [f for f in vars(mod).values()
+                   if inspect.isfunction(f) and f.__module__ == module and f.__name__ != name
+                   and any(name in c.co_names for c in _code_objects(f.__code__))]
+        assert readers, f"{stage}: no function of {module} reads {name}"

@@ -50,6 +50,71 @@ def test_on_lattice_and_compiler_options_follow_the_world():
     assert sim.on_lattice(sim.load_world("Walker-v0"))
 
 
+def _leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return (jax.tree.structure(a) == jax.tree.structure(b)
+            and all(np.array_equal(x, y) for x, y in zip(la, lb)))
+
+
+@pytest.mark.parametrize("world,pos,fast_engine", [("Carrier-v0", (1, 1), "lattice"),
+                                                   ("Traverser-v0", (2, 2), "earlier")])
+def test_a_model_carries_only_its_modes_engines(world, pos, fast_engine):
+    """`sim.build(..., modes=)` builds the terms of those modes' engines only, and stepping a
+    model in a mode it was built without is a clear error; each engine steps a model built
+    for its mode alone to the same bits as one built for both modes."""
+    both = sim.build(world, WALKER, pos)
+    fast = sim.build(world, WALKER, pos, modes=("fast",))
+    exact = sim.build(world, WALKER, pos, modes=("exact",))
+    D = sim.dynamics
+    assert D.engine(both, "fast") == D.engine(fast, "fast") == fast_engine
+    assert D.engine(both, "exact") == D.engine(exact, "exact") == "exact"
+    on = fast_engine == "lattice"
+    assert (fast.mesh is None) == on and (fast.earlier is None) == on
+    assert (fast.lattice is None) != on and exact.lattice is None and exact.earlier is None
+    assert (both.earlier is None) == on and both.mesh is not None
+    core = [f for f, spec in sim.Model.__dataclass_fields__.items()
+            if f not in ("mesh", "earlier", "lattice")]
+    for m in (fast, exact):
+        assert all(_leaves_equal(getattr(m, f), getattr(both, f)) for f in core)
+    if on:
+        with pytest.raises(ValueError, match="without the terms of exact mode .*mesh missing"):
+            D.engine(fast, "exact")
+    else:                      # the earlier path's terms include all that exact mode reads
+        assert D.engine(fast, "exact") == "exact"
+    with pytest.raises(ValueError, match="without the terms of fast mode"):
+        D.engine(exact, "fast")
+    with pytest.raises(ValueError, match="modes must be a non-empty subset"):
+        sim.build(world, WALKER, pos, modes=())
+    with pytest.raises(ValueError, match="modes must be"):
+        sim.build(world, WALKER, pos, modes=("fast", "quick"))
+    st = sim.init(both)
+    act = jnp.full(both.action_capacity, 1.4)
+    for mode, alone in (("fast", fast), ("exact", exact)):
+        step = jax.jit(sim.step, static_argnums=3, compiler_options=sim.compiler_options(mode, world))
+        for _ in range(3):
+            a, b = step(both, st, act, mode)[0], step(alone, st, act, mode)[0]
+            assert _leaves_equal(a, b), (world, mode)
+            st = a
+
+
+def test_fast_engine_earlier_builds_the_earlier_path_on_a_lattice_world():
+    """`fast_engine="earlier"` gives a lattice world the earlier fast path (for A/B runs); it
+    steps the same physics as the lattice engine (within the chaos of a few steps)."""
+    lat = sim.build("Walker-v0", WALKER, (1, 1), modes=("fast",))
+    old = sim.build("Walker-v0", WALKER, (1, 1), modes=("fast",), fast_engine="earlier")
+    assert old.lattice is None and old.earlier is not None and old.mesh is not None
+    assert sim.dynamics.engine(old, "fast") == "earlier"
+    with pytest.raises(ValueError, match="fast_engine must be"):
+        sim.build("Walker-v0", WALKER, (1, 1), fast_engine="quick")
+    with pytest.raises(ValueError, match="lattice engine does not apply"):
+        sim.build("Traverser-v0", WALKER, (2, 2), fast_engine="lattice")
+    st = sim.init(lat)
+    act = jnp.full(lat.action_capacity, 1.4)
+    a = jax.jit(sim.step, compiler_options=sim.compiler_options("fast", lat))(lat, st, act)[0]
+    b = jax.jit(sim.step)(old, st, act)[0]
+    assert np.abs(np.asarray(a.pos) - np.asarray(b.pos)).max() < 1e-9
+
+
 def test_contact_tests_cover_every_slot_and_voxel_a_body_uses():
     """The (A) test runs on the lattice's contact slots and voxels only, the instability test on
     the robot capacity's voxels: on every lattice world, for sampled and edge-shape bodies, they
