@@ -33,7 +33,7 @@ from jax.custom_batching import custom_vmap
 from .lattice_base import NEAR_EVERY, Units, units
 from .lattice_build import Lattice
 from .lattice_contacts import _contacts, _self_near
-from .lattice_dynamics import _rigid_tables, _substep
+from .lattice_dynamics import Slots, _rigid_tables, _substep
 from .lattice_narrow import _take
 
 # the public face (the stages' own functions are imported from their modules)
@@ -68,12 +68,12 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, shape):
     to_lat = lambda A: jnp.where(valid, _take(A, lat.point_of_slot), 0.0)
     X, Y, VX, VY = to_lat(P[:, 0]), to_lat(P[:, 1]), to_lat(V[:, 0]), to_lat(V[:, 1])
     VTX, VTY = to_lat(VT[:, 0]), to_lat(VT[:, 1])
-    carry = (X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
+    carry = Slots(X, Y, VX, VY, VTX, VTY, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
     tables = _rigid_tables(lat, H, W)
 
     def block(carry, n):
         """n substeps with the margin tests and lists (`_self_near`) made at their start."""
-        near = (carry[0], carry[1]) + _self_near(lat, carry[0], carry[1], H, W)
+        near = _self_near(lat, carry.x, carry.y, H, W)
         body = lambda c, _: (_substep(lat, c, goals, H, W, near, tables, accel), None)
         return lax.scan(body, carry, None, length=n)[0]
 
@@ -83,12 +83,12 @@ def _run(lat: Lattice, P, V, VT, goals, n_sub, shape):
                          length=blocks)[0]
     if rest:
         carry = block(carry, rest)
-    X, Y, VX, VY, VTX, VTY, bad, overflow = carry
+    c = carry
     back = lambda A, old: jnp.where(lat.block_mask, _take(A, lat.slot_of_point), old)
-    newP = jnp.stack([back(X, P[:, 0]), back(Y, P[:, 1])], axis=1)
-    newV = jnp.stack([back(VX, V[:, 0]), back(VY, V[:, 1])], axis=1)
-    newVT = jnp.stack([back(VTX, VT[:, 0]), back(VTY, VT[:, 1])], axis=1)
-    return newP, newV, newVT, bad, overflow
+    newP = jnp.stack([back(c.x, P[:, 0]), back(c.y, P[:, 1])], axis=1)
+    newV = jnp.stack([back(c.vx, V[:, 0]), back(c.vy, V[:, 1])], axis=1)
+    newVT = jnp.stack([back(c.vtx, VT[:, 0]), back(c.vty, VT[:, 1])], axis=1)
+    return newP, newV, newVT, c.unstable, c.overflow
 
 
 def _fold(x, batched, n):

@@ -16,7 +16,7 @@ from .lattice_base import (NEAR_BOXES, NEAR_CELLS, NEAR_PAIRS, NEAR_POINTS, _loo
                            units)
 from .lattice_build import Lattice
 from .lattice_narrow import _take, _take_rows
-from .lattice_self import (NearLists, _boxes, _cell_corners, _group, _listed_count, _listed_part,
+from .lattice_self import (Near, NearLists, _boxes, _cell_corners, _group, _listed_count, _listed_part,
                            _moved_little, _near_list, _overlap_count, _overlaps, _pair_mask,
                            _robot, _self_contacts, _self_hits, _window)
 from .lattice_terrain import (_bc_slots, _terrain_gated, _terrain_point_candidates,
@@ -29,7 +29,8 @@ def _self_near(lat, X, Y, H, W):
     and no point moves more than half the margin, no substep of the block can have one (a box
     grows by at most the half margin, the point moves at most as much). Also the lists
     (`NearLists`) of the robot group's pairs, the instability test's box pairs, the (B) test's
-    slots and the (C) test's voxels within the margin, for the substeps to test only those."""
+    slots and the (C) test's voxels within the margin, for the substeps to test only those:
+    the block's `Near`, with X, Y as its start."""
     B = X.shape[-1]
     surf = lat.surface.reshape(H * W, B)
     has_main = (lat.point_code >> 8) != 0
@@ -47,16 +48,16 @@ def _self_near(lat, X, Y, H, W):
                       _near_list(near_b, NEAR_POINTS, wd),
                       _near_list(_terrain_vertex_near(lat, box, surf, H, W), NEAR_CELLS, wd))
     if lat.window is None:
-        return hit | ov, lists
+        return Near(X, Y, hit | ov, lists)
     # the pieces' own (A) test is gated on its own (robot-piece pairs use the window)
-    return jnp.stack([hit | ov, jnp.any(_self_hits(lat, X, Y, box, surf, has_main, margin,
-                                                   True))]), lists
+    return Near(X, Y, jnp.stack([hit | ov, jnp.any(_self_hits(lat, X, Y, box, surf, has_main,
+                                                              margin, True))]), lists)
 
 
 def _contacts(lat: Lattice, X, Y, VX, VY, H, W, near=None, accel=False):
     """Contact forces on the robot slots (S, B) x and y, self-overlap count and overflow (B,).
-    `near`: (X, Y at the block's start, then `_self_near`'s gate and `NearLists`), to skip
-    or shorten the dense tests. `accel`: the accelerator shape (`SHAPES`)."""
+    `near`: the block's `Near` (`_self_near`), to skip or shorten the dense tests. `accel`:
+    the accelerator shape (`SHAPES`)."""
     S, B = X.shape
     Cx, Cy, Cvx, Cvy = (_cell_corners(lat, A, H, W) for A in (X, Y, VX, VY))     # (4, HW, B)
     box = minx, maxx, miny, maxy = _boxes(Cx, Cy)                                    # (HW, B)
@@ -97,7 +98,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, near=None, accel=False):
                             _lookup(cells, idx % _n(cells, H * W)))
 
     moved_little = lambda slots: _moved_little(lat, near, X, Y, slots)
-    pairs, boxes = (None, None) if near is None else near[3][:2]     # `NearLists`
+    pairs, boxes = (None, None) if near is None else near.lists[:2]
     listed_part = lambda: _listed_part(lat, pairs, X, Y, box, H, W)
     listed_count = lambda: _listed_count(lat, boxes, box, H, W)
 
@@ -118,8 +119,8 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, near=None, accel=False):
             # if an env's pairs within the margin outnumber NEAR_PAIRS; if no env had a pair
             # within it, nothing runs; otherwise the listed pairs are tested
             skip = lambda F: F + (jnp.zeros((B,), jnp.int32),)
-            branch = jnp.where(~moved_little(None) | (near[2] & ~pairs.fits), 2,
-                               jnp.where(near[2], 1, 0))
+            branch = jnp.where(~moved_little(None) | (near.gate & ~pairs.fits), 2,
+                               jnp.where(near.gate, 1, 0))
             FX, FY, self_count = lax.switch(branch, [skip, listed, dense], (FX, FY))
     else:
         # the robot's group and the pieces' are gated apart; robot-piece pairs come from the
@@ -149,7 +150,7 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, near=None, accel=False):
             moved = moved_little(lat.contact_slots)
 
             def dense(F):
-                m0, count = lax.cond(near[2][0] | ~moved, robot_group,
+                m0, count = lax.cond(near.gate[0] | ~moved, robot_group,
                                      lambda: (jnp.zeros((n0, B), bool), jnp.zeros((B,), jnp.int32)))
                 return with_robot(F, m0, count)
 
@@ -163,10 +164,10 @@ def _contacts(lat: Lattice, X, Y, VX, VY, H, W, near=None, accel=False):
         if near is None:
             FX, FY = piece_group((FX, FY))
         else:
-            FX, FY = lax.cond(near[2][1] | ~moved_little(lat.piece_slots), piece_group,
+            FX, FY = lax.cond(near.gate[1] | ~moved_little(lat.piece_slots), piece_group,
                               lambda F: F, (FX, FY))
 
-    gate = None if near is None else (near[3], moved_little(_bc_slots(lat)))
+    gate = None if near is None else (near.lists, moved_little(_bc_slots(lat)))
     FX, FY, wide = _terrain_gated(lat, (FX, FY), gate, X, Y, has_main, box, surf, H, W,
                                   record_point, record_cell, cell_group, accel)
     overflow |= wide

@@ -8,7 +8,9 @@ benchmarks switch a projection off by swapping it in this module: `benchmarks/co
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -17,6 +19,20 @@ from . import constants as C
 from .lattice_base import _corners, _family_to_corners, _springs, _to_vertices, units
 from .lattice_build import CORNERS, SIDES
 from .lattice_contacts import _contacts
+
+
+class Slots(NamedTuple):
+    """The substep loop's state on the lattice slots: positions, velocities and vel_true (S, B)
+    each (`Lattice.point_of_slot`; 0 on unused slots), and per env (B,) whether it went
+    unstable (then frozen) and whether a contact list overflowed."""
+    x: jax.Array
+    y: jax.Array
+    vx: jax.Array
+    vy: jax.Array
+    vtx: jax.Array
+    vty: jax.Array
+    unstable: jax.Array
+    overflow: jax.Array
 
 
 def _spring_forces(lat, X4, Y4, rest_eq, H, W):
@@ -221,13 +237,14 @@ def _rk4(lat, X4, Y4, VX4, VY4, rest_eq, CFX, CFY, H, W, accel=False):
     return upd(X4, out[4]), upd(Y4, out[5]), upd(VX4, out[6]), upd(VY4, out[7])
 
 
-def _substep(lat, carry, goals, H, W, near=None, rigid_tables=None, accel=False):
-    X, Y, VX, VY, VTX, VTY, bad, overflow = carry
-    S, B = X.shape
+def _substep(lat, s: Slots, goals, H, W, near=None, rigid_tables=None, accel=False) -> Slots:
+    """One substep in evogym's order: contact forces, RK4, the edge and RIGID projections, the
+    instability test. An env that went unstable keeps its state."""
+    S, B = s.x.shape
     shape4 = (2, H + 1, W + 1, B)
-    CFX, CFY, self_count, over = _contacts(lat, X, Y, VTX, VTY, H, W, near, accel)
-    X4, Y4 = X.reshape(shape4), Y.reshape(shape4)
-    VX4, VY4 = VX.reshape(shape4), VY.reshape(shape4)
+    CFX, CFY, self_count, over = _contacts(lat, s.x, s.y, s.vtx, s.vty, H, W, near, accel)
+    X4, Y4 = s.x.reshape(shape4), s.y.reshape(shape4)
+    VX4, VY4 = s.vx.reshape(shape4), s.vy.reshape(shape4)
     CFX, CFY = CFX.reshape(shape4), CFY.reshape(shape4)
     _, _, d = _lengths(lat, X4, Y4, H, W)
     rest_eq = d + (goals - d) * C.ACT_RATE
@@ -239,7 +256,7 @@ def _substep(lat, carry, goals, H, W, near=None, rigid_tables=None, accel=False)
     flat = lambda a: a.reshape(S, B)
     PX, PY, NVX, NVY = flat(PX), flat(PY), flat(NVX), flat(NVY)
     now_bad = self_count > lat.n_surface
-    keep = lambda old, new: jnp.where(bad, old, new)
-    out = (keep(X, PX), keep(Y, PY), keep(VX, NVX), keep(VY, NVY),
-           keep(VTX, (PX - X) / C.DT), keep(VTY, (PY - Y) / C.DT))
-    return out + (bad | now_bad, overflow | (over & ~bad))
+    keep = lambda old, new: jnp.where(s.unstable, old, new)
+    return Slots(keep(s.x, PX), keep(s.y, PY), keep(s.vx, NVX), keep(s.vy, NVY),
+                 keep(s.vtx, (PX - s.x) / C.DT), keep(s.vty, (PY - s.y) / C.DT),
+                 s.unstable | now_bad, s.overflow | (over & ~s.unstable))

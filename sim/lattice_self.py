@@ -108,6 +108,15 @@ class NearLists(NamedTuple):
     cells: NearList     # (C) voxels (positions in `_bc_cells`)
 
 
+class Near(NamedTuple):
+    """What the start of a block of substeps knows (`lattice_contacts._self_near`)."""
+    x0: jax.Array       # positions of the slots (S, B) at the block's start
+    y0: jax.Array
+    gate: jax.Array     # could an env have an (A) candidate or an instability-test pair within
+    #                     the margin: () bool; with pieces (2,): the robot's group, the pieces'
+    lists: NearLists
+
+
 def _near_list(flags, K=NEAR_PAIRS, word=64):
     """Candidate flags (n, B) -> their `NearList` of K entries per column."""
     packed = _set_bits(flags, word)
@@ -150,7 +159,7 @@ def _overlap_count(lat, box, surf, H, W):
 def _moved_little(lat, near, X, Y, slots):
     """No real point of the slots `slots` (a static table; None: all) has moved more than
     half the self-contact margin since the block's start (false where NaN)."""
-    d = jnp.maximum(jnp.abs(X - near[0]), jnp.abs(Y - near[1]))
+    d = jnp.maximum(jnp.abs(X - near.x0), jnp.abs(Y - near.y0))
     return jnp.all(_rows(jnp.where(lat.slot_mask, d <= 0.45 * units(lat.scale).margin, True), slots))
 
 

@@ -25,7 +25,7 @@ def _listed_and_dense(model, state):
     whether the terrain lists held every candidate."""
     lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
-    near = (X, Y) + LC._self_near(lat, X, Y, H, W)
+    near = LC._self_near(lat, X, Y, H, W)
     listed = LC._contacts(lat, X, Y, VX, VY, H, W, near)
     dense = LC._contacts(lat, X, Y, VX, VY, H, W, None)
     pairs, boxes, points, cells = near[3]

@@ -42,7 +42,7 @@ def _forces(model, state, accel, listed):
     the lists made at this state or the dense tests."""
     lat, (X, Y, VX, VY) = L.one_env(model, state)
     H, W = lat.sel.shape[1:3]
-    near = (X, Y) + LC._self_near(lat, X, Y, H, W) if listed else None
+    near = LC._self_near(lat, X, Y, H, W) if listed else None
     fx, fy, count, _ = LC._contacts(lat, X, Y, VX, VY, H, W, near, accel)
     # the candidates of the dense tests, the records the passes resolve: (A) of the robot's
     # group (and of the pieces'), (B) and (C)

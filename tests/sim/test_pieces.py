@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
