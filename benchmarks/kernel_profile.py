@@ -4,6 +4,7 @@ engine function.
     pip install xprof                    # reads JAX's traces (not a dependency of jaxvox)
     python benchmarks/kernel_profile.py --task BridgeWalker-v0 --batch 64
     python benchmarks/kernel_profile.py --task Walker-v0 --batch 64 --devices 1 --top 40
+    python benchmarks/kernel_profile.py --task Walker-v0 --devices 1 --xla-defaults   # plain jit
 
 Builds a batch of sampled bodies, walks it 10 random-action env steps into a contact state,
 compiles one 30-substep env step (`sim.lattice.advance`) split over `--devices` forced host
@@ -93,6 +94,8 @@ def main(argv=None) -> int:
     p.add_argument("--devices", type=int, default=0, help="forced host devices (0: one per core)")
     p.add_argument("--calls", type=int, default=3, help="traced env steps")
     p.add_argument("--top", type=int, default=25, help="kernels listed")
+    p.add_argument("--xla-defaults", action="store_true",
+                   help="compile with XLA's default passes, not the world's compiler options")
     a = p.parse_args(argv)
     try:
         from xprof.convert import raw_to_tool_data
@@ -113,7 +116,7 @@ def main(argv=None) -> int:
     batch, st, goals, opts = warm_batch(a.task, B)
     mesh = shard.batch_mesh(jax.devices()[:n_dev])
     f = shard.sharded(lambda m, s, g: L.advance(m, s, g, C.SUBSTEPS)[0], mesh,
-                      compiler_options=opts)
+                      compiler_options=None if a.xla_defaults else opts)
     args = shard.put((batch, st, goals), mesh)
     compiled = f.lower(*args).compile()
     stacks = _stacks(compiled.as_text())
@@ -153,14 +156,16 @@ def main(argv=None) -> int:
     for name, (us, n, where) in top:
         print(f"  {us / 1e3:8.2f} ms  {n:6.0f} x  {us / max(n, 1):8.1f} us each  {name}  ({where})")
     res = {"benchmark": "kernel_profile", "task": a.task, "batch": B, "devices": n_dev,
-           "time": time.strftime("%Y-%m-%d %H:%M:%S"), "jax_version": jax.__version__,
+           "xla_defaults": a.xla_defaults, "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+           "jax_version": jax.__version__,
            "ms_per_env_step_untraced": wall * 1e3, "kernel_ms_per_env_step": total / 1e3,
            "per_function_ms": {k: v / 1e3 for k, v in per_fn.most_common()},
            "kernels_per_function": dict(n_fn),
            "top_kernels": [{"name": n, "ms": v[0] / 1e3, "count": v[1], "source": v[2]}
                            for n, v in top]}
     print()
-    common.write_result(res, f"kernel_profile-{a.task}-B{B}-{common.stamp()}")
+    tag = "-xla-defaults" if a.xla_defaults else ""
+    common.write_result(res, f"kernel_profile-{a.task}-B{B}-{common.stamp()}{tag}")
     return 0
 
 

@@ -2,6 +2,7 @@
 
     python benchmarks/lattice_ab.py --ref 468fc4b                  # Walker-v0, B = 64
     python benchmarks/lattice_ab.py --ref HEAD~1 --task ObstacleTraverser-v1 --batch 256
+    python benchmarks/lattice_ab.py --ref HEAD~1 --xla-defaults    # as a plain jax.jit compiles
 
 Builds a batch of sampled bodies, walks it 10 random-action env steps into a realistic contact
 state, then compiles one 30-substep env step of both engines (`sim/lattice.py` and its stage
@@ -84,6 +85,9 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="Walker-v0", help="a task whose world is on the lattice engine")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--xla-defaults", action="store_true",
+                   help="compile both with XLA's default passes (what a plain jax.jit does), and "
+                        "time this checkout with the world's compiler options beside them")
     a = p.parse_args(argv)
     import jax
     jax.config.update("jax_enable_x64", True)
@@ -96,15 +100,22 @@ def main(argv=None) -> int:
     B = a.batch
     batch, st, goals, opts = warm_batch(a.task, B)
     progs = {}
-    for name, L in ((f"ref {a.ref}", old), ("this checkout", new)):
+    variants = [(f"ref {a.ref}", old, opts), ("this checkout", new, opts)]
+    if a.xla_defaults:
+        variants = [(f"ref {a.ref}, XLA defaults", old, None),
+                    ("this checkout, XLA defaults", new, None),
+                    ("this checkout, the world's options", new, opts)]
+    for name, L, o in variants:
         f = jax.jit(jax.vmap(lambda m, s, g, L=L: L.advance(m, s, g, C.SUBSTEPS)[0]),
-                    compiler_options=opts)
+                    compiler_options=o)
         t = time.perf_counter()
         progs[name] = f.lower(batch, st, goals).compile()
         print(f"{name}: lower + compile {time.perf_counter() - t:.1f} s", flush=True)
         jax.block_until_ready(progs[name](batch, st, goals))
     outs = [np.asarray(c(batch, st, goals)) for c in progs.values()]
-    print(f"largest |dpos| between the two after one env step: {np.abs(outs[0] - outs[1]).max():.3g} m")
+    for o, name in zip(outs[1:], list(progs)[1:]):
+        print(f"largest |dpos| of {name} from {list(progs)[0]} after one env step: "
+              f"{np.abs(outs[0] - o).max():.3g} m")
     times = {k: [] for k in progs}
     for _ in range(a.repeats):
         for k, c in progs.items():
@@ -114,7 +125,7 @@ def main(argv=None) -> int:
     med = {k: float(np.median(v)) for k, v in times.items()}
     for k, m in med.items():
         print(f"{a.task} B={B} {k}: {m * 1e3:.1f} ms per batched env step, {B / m:.0f} env steps/s")
-    ref, mine = med.values()
+    ref, mine = list(med.values())[:2]
     print(f"speed-up: {ref / mine:.2f}x")
     return 0
 
