@@ -18,14 +18,17 @@ With `--run`, the states are those of PPO-trained robots instead: the `--robots`
 trained robots of the run folder, each replayed in its evaluation episode (as `best.gif`:
 `jaxvox.viz.replay.robot_episode`), counted every third env step; the figures are then per
 state of a trained robot, and "of a batch of B" is 1 - (1 - p)^B for the per-state rate p
-(the robots of a PPO batch taken as independent).
+(the robots of a PPO batch taken as independent). It also sizes the first pass: for each width
+K of `--sizes`, the share of states above K and how often a batch of 64, 4096 or 65536 such
+robots would open a gated pass (where no state is above K, the rule of three's 95 % bound:
+these few robots cannot show rarer events); the counts go to results/contact_counts-*.json.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-import common  # noqa: E402,F401  (puts the repository on sys.path)
+import common  # noqa: E402  (puts the repository on sys.path)
 
 
 def main(argv=None) -> int:
@@ -36,6 +39,8 @@ def main(argv=None) -> int:
     p.add_argument("--run", default=None, help="a run folder: count on its trained robots")
     p.add_argument("--robots", type=int, default=8, help="with --run: its fittest robots")
     p.add_argument("--batch-of", type=int, default=64, help="with --run: B of the batch rate")
+    p.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 12, 16],
+                   help="with --run: first-pass widths K to size (`K_RECORDS` candidates)")
     a = p.parse_args(argv)
     import jax
     jax.config.update("jax_enable_x64", True)
@@ -111,6 +116,7 @@ def _trained(a, rec, counts, minor, stack, K):
     _, _, info = load_robots(run)
     robots = ranked(info)[:a.robots]
     per_robot = {n: [] for n in rec}
+    at_start = {n: [] for n in rec}                           # the state before the first step
     for g, slot in robots:
         f = info[(g, slot)]["fitness"]
         pos, ret, task, body = replay.robot_episode(run, g, slot)
@@ -121,6 +127,7 @@ def _trained(a, rec, counts, minor, stack, K):
         for (n, v), c in zip(rec.items(), out):
             v.append(np.asarray(c))
             per_robot[n].append(float(np.mean(np.asarray(c) > K)))
+            at_start[n].append(int(np.asarray(c)[0]))
         print(f"gen {g} id {slot}: fitness {f:.3f}, replayed return {ret:.3f}, "
               f"{len(pos)} states", flush=True)
     for name, v in rec.items():
@@ -131,6 +138,28 @@ def _trained(a, rec, counts, minor, stack, K):
               f"{len(robots)} trained robots (per robot: "
               f"{', '.join(f'{100 * q:.1f}' for q in per_robot[name])} %), so in "
               f"{100 * (1 - (1 - p) ** a.batch_of):.1f} % of a batch of {a.batch_of}'s states")
+        later = np.concatenate([c[1:] for c in rec[name]])         # rec: per robot
+        print(f"  at the episodes' start (the reset state): {at_start[name]}; after it: max "
+              f"{later.max()}, above {K} in {int(np.sum(later > K))} of {len(later)} states")
+    sizing = {}
+    for name, v in rec.items():
+        v = np.concatenate(v)
+        sizing[name] = {"histogram": np.bincount(v).tolist(), "widths": {}}
+        for k in a.sizes:
+            n_above = int(np.sum(v > k))
+            # none seen: the rate is only bounded, by the rule of three (95 %: 3 / states)
+            q = n_above / len(v) if n_above else 3.0 / len(v)
+            batch = {B: 1 - (1 - q) ** B for B in (64, 4096, 65536)}
+            sizing[name]["widths"][k] = {"above": n_above, "states": len(v),
+                                         "rate_or_bound": q, "batch_opens": batch}
+            bound = "" if n_above else " at most (none seen: 95 % bound)"
+            print(f"  {name}, first pass of {k}: above it in {n_above} of {len(v)} states; a "
+                  f"batch opens a gated pass{bound} in " + ", ".join(
+                      f"{100 * b:.1f} % (B = {B})" for B, b in batch.items()))
+    common.write_result({"benchmark": "contact_counts", "run": str(run), "robots":
+                         [list(r) for r in robots], "K_RECORDS": K, "sizing": sizing,
+                         "at_start": at_start},
+                        f"contact_counts-{run.name}-{common.stamp()}")
     return 0
 
 
