@@ -3,6 +3,7 @@
     python benchmarks/contact_counts.py                     # Walker-v0, 64 bodies, 45 steps
     python benchmarks/contact_counts.py --task ObstacleTraverser-v1 --steps 90
     python benchmarks/contact_counts.py --task BridgeWalker-v0 --batch 1024
+    python benchmarks/contact_counts.py --task Carrier-v0 --reset-substeps 40   # after a reset
 
 Rolls a batch of sampled bodies forward with random actions and, every third env step,
 counts the candidate records of the robot-point-in-terrain-cell and terrain-vertex-in-robot-cell
@@ -39,6 +40,9 @@ def main(argv=None) -> int:
     p.add_argument("--run", default=None, help="a run folder: count on its trained robots")
     p.add_argument("--robots", type=int, default=8, help="with --run: its fittest robots")
     p.add_argument("--batch-of", type=int, default=64, help="with --run: B of the batch rate")
+    p.add_argument("--reset-substeps", type=int, default=0, metavar="N",
+                   help="count at each of the first N substeps after the reset instead "
+                        "(sampled bodies, the actuators at rest)")
     p.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 12, 16],
                    help="with --run: first-pass widths K to size (`K_RECORDS` candidates)")
     a = p.parse_args(argv)
@@ -83,6 +87,8 @@ def main(argv=None) -> int:
     blk = models[0].lattice.block_point                      # the points the engine moves
     step = jax.jit(jax.vmap(sim.step), compiler_options=sim.compiler_options("fast", a.task))
     st = jax.vmap(sim.init)(batch)
+    if a.reset_substeps:
+        return _after_reset(a, batch, st, lat, blk, counts, rec, LN.K_RECORDS)
     key = jax.random.key(0)
     for t in range(a.steps):
         key, k = jax.random.split(key)
@@ -97,6 +103,32 @@ def main(argv=None) -> int:
               f"max {v.max()}, the batch's largest {v.max(1).mean():.2f} on average; "
               f"above K_RECORDS = {LN.K_RECORDS}: {100 * np.mean(v > LN.K_RECORDS):.3f} % of envs, "
               f"{100 * np.mean(v.max(1) > LN.K_RECORDS):.1f} % of states of the batch")
+    return 0
+
+
+def _after_reset(a, batch, st, lat, blk, counts, rec, K):
+    """The counts at each of the first substeps after the reset (actuators at rest)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import sim
+
+    goals = jax.vmap(sim.actuator_goals)(batch, jnp.ones((a.batch, batch.action_capacity)))
+    sub = jax.jit(jax.vmap(lambda m, s, g: sim.substep(m, s, g, False)[0]),
+                  compiler_options=sim.compiler_options("fast", a.task))
+    for _ in range(a.reset_substeps):
+        for v, c in zip(rec.values(), counts(lat, blk, st.pos)):
+            v.append(np.asarray(c))
+        st = sub(batch, st, goals)
+    for name, v in rec.items():
+        v = np.stack(v)                                       # (substeps, B)
+        above = np.mean(v > K, axis=1)
+        last = int(np.nonzero(above)[0].max()) if above.any() else None
+        print(f"{a.task} {name}, the first {a.reset_substeps} substeps after the reset of "
+              f"{a.batch} sampled bodies: max per substep {v.max(1).tolist()}; envs above "
+              f"K_RECORDS = {K}: {[round(100 * float(x), 1) for x in above]} %; last substep above: "
+              f"{last}")
     return 0
 
 
