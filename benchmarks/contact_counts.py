@@ -127,8 +127,8 @@ def _after_reset(a, batch, st, lat, blk, counts, rec, K):
         last = int(np.nonzero(above)[0].max()) if above.any() else None
         print(f"{a.task} {name}, the first {a.reset_substeps} substeps after the reset of "
               f"{a.batch} sampled bodies: max per substep {v.max(1).tolist()}; envs above "
-              f"K_RECORDS = {K}: {[round(100 * float(x), 1) for x in above]} %; last substep above: "
-              f"{last}")
+              f"K_RECORDS = {K}: {[round(100 * float(x), 1) for x in above]} %; last substep "
+              f"above: {last}")
     return 0
 
 
