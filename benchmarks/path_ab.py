@@ -8,9 +8,9 @@ or against itself with its contact tests over the whole lattice.
 Builds a batch of sampled bodies (seeded), walks it 10 random-action env steps into a contact
 state, then compiles one env step (`sim.step`, vmapped) of the same batch twice: as built (the
 lattice engine, `sim.compiler_options("fast", task)`) and either built with
-`fast_engine="earlier"` (`--versus earlier`: the earlier fast path, XLA's default options) or with `whole` below (`--versus
-whole`: contact tests over every slot and voxel, the same options), and times them
-interleaved. Prints compile times, the largest position difference after the step, and the
+`fast_engine="earlier"` (`--versus earlier`: the earlier fast path, XLA's default options)
+or with `whole` below (`--versus whole`: contact tests over every slot and voxel, the same
+options), and times them interleaved. Prints compile times, the largest position difference after the step, and the
 median time per batched env step. Only ratios mean anything on a shared machine.
 """
 from __future__ import annotations

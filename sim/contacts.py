@@ -35,7 +35,8 @@ def overlap(A, B):
 
 def candidate_pairs(model: Model, boxes: jax.Array):
     """All candidate cell pairs this substep: (x, y, rank, valid), and a window-overflow flag."""
-    xs, ys, ranks, valid = [model.mesh.pair_x], [model.mesh.pair_y], [model.mesh.pair_rank], [model.mesh.pair_mask]
+    mesh = model.mesh
+    xs, ys, ranks, valid = [mesh.pair_x], [mesh.pair_y], [mesh.pair_rank], [mesh.pair_mask]
     overflow = jnp.bool_(False)
     for w in model.mesh.windows:
         d = jnp.arange(w.driver_lo, w.driver_hi, dtype=jnp.int32)
@@ -134,7 +135,8 @@ def resolve_points(model: Model, pos, vel_true, main, ref, corner, ok, exact: bo
     """
     P = pos
     p = model.mesh.cell_pts[main, corner]
-    me = model.mesh.cell_edges[main][jnp.arange(main.shape[0])[:, None], jnp.asarray(_MAIN_EDGES)[corner]]  # (S, 2)
+    me = model.mesh.cell_edges[main][jnp.arange(main.shape[0])[:, None],
+                                     jnp.asarray(_MAIN_EDGES)[corner]]          # (S, 2)
     re = model.mesh.cell_edges[ref]                                # (S, 4) top right bottom left
     ea, eb = model.mesh.edge_a, model.mesh.edge_b
     hit = _intersect(P, ea[me][:, :, None], eb[me][:, :, None],
@@ -191,7 +193,8 @@ def node_areas(model: Model, boxes: jax.Array) -> jax.Array:
     leaf = model.mesh.node_child[:, 0] < 0
     nb = jnp.where(leaf[:, None], boxes[jnp.maximum(model.mesh.node_cell, 0)], 0.0)
     for _ in range(model.mesh.tree_depth):
-        ca, cb = nb[jnp.maximum(model.mesh.node_child[:, 0], 0)], nb[jnp.maximum(model.mesh.node_child[:, 1], 0)]
+        child = model.mesh.node_child
+        ca, cb = nb[jnp.maximum(child[:, 0], 0)], nb[jnp.maximum(child[:, 1], 0)]
         union = jnp.concatenate([jnp.minimum(ca[:, :2], cb[:, :2]),
                                  jnp.maximum(ca[:, 2:], cb[:, 2:])], axis=-1)
         nb = jnp.where(leaf[:, None], nb, union)
@@ -221,7 +224,8 @@ def traversal_keys(model: Model, area: jax.Array, x, y) -> jax.Array:
         return ix, iy, key
 
     zero = jnp.zeros(x.shape, jnp.int32)
-    _, _, key = lax.fori_loop(0, model.mesh.path_length, body, (zero, zero, jnp.zeros(x.shape, jnp.int64)))
+    _, _, key = lax.fori_loop(0, model.mesh.path_length, body,
+                              (zero, zero, jnp.zeros(x.shape, jnp.int64)))
     return key << (model.mesh.path_length - (lx + ly)).astype(jnp.int64)
 
 

@@ -126,7 +126,8 @@ def _project_edges(model: Model, pos, exact: bool):
     r = d / L0
     over = (d - L0 * C.EDGE_HI) / (safe * 2)
     under = (d - L0 * C.EDGE_LO) / (safe * 2)
-    is_over, is_under = model.mesh.spring_mask & (r > C.EDGE_HI), model.mesh.spring_mask & (r < C.EDGE_LO)
+    real = model.mesh.spring_mask
+    is_over, is_under = real & (r > C.EDGE_HI), real & (r < C.EDGE_LO)
     cx = (jnp.where(is_over, qx * over, 0.0) + jnp.where(is_under, qx * under, 0.0)) * C.EDGE_GAIN
     cy = (jnp.where(is_over, qy * over, 0.0) + jnp.where(is_under, qy * under, 0.0)) * C.EDGE_GAIN
     new = _point_sum(exact)(model, pos, cx, cy)

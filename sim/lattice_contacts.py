@@ -16,7 +16,8 @@ from .lattice_base import (NEAR_BOXES, NEAR_CELLS, NEAR_PAIRS, NEAR_POINTS, _loo
                            units)
 from .lattice_build import Lattice
 from .lattice_narrow import _take, _take_rows
-from .lattice_self import (Near, NearLists, _boxes, _cell_corners, _group, _listed_count, _listed_part,
+from .lattice_self import (Near, NearLists, _boxes, _cell_corners, _group, _listed_count,
+                           _listed_part,
                            _moved_little, _near_list, _overlap_count, _overlaps, _pair_mask,
                            _robot, _self_contacts, _self_hits, _window)
 from .lattice_terrain import (_bc_slots, _terrain_gated, _terrain_point_candidates,

@@ -28,7 +28,7 @@ def _listed_and_dense(model, state):
     near = LC._self_near(lat, X, Y, H, W)
     listed = LC._contacts(lat, X, Y, VX, VY, H, W, near)
     dense = LC._contacts(lat, X, Y, VX, VY, H, W, None)
-    pairs, boxes, points, cells = near[3]
+    pairs, boxes, points, cells = near.lists
     n_listed = jnp.stack([jnp.sum(pairs.ok) + jnp.sum(boxes.ok), jnp.sum(points.ok),
                           jnp.sum(cells.ok)])
     return listed[:3], dense[:3], n_listed, points.fits & cells.fits

@@ -90,7 +90,8 @@ def test_a_model_carries_only_its_modes_engines(world, pos, fast_engine):
     st = sim.init(both)
     act = jnp.full(both.action_capacity, 1.4)
     for mode, alone in (("fast", fast), ("exact", exact)):
-        step = jax.jit(sim.step, static_argnums=3, compiler_options=sim.compiler_options(mode, world))
+        step = jax.jit(sim.step, static_argnums=3,
+                       compiler_options=sim.compiler_options(mode, world))
         for _ in range(3):
             a, b = step(both, st, act, mode)[0], step(alone, st, act, mode)[0]
             assert _leaves_equal(a, b), (world, mode)
